@@ -1,0 +1,1 @@
+"""Motion data: the Motion record, BVH and AMASS import, retargeting, corpus caches, synthesis."""

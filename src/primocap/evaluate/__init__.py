@@ -1,0 +1,1 @@
+"""Evaluation metrics: Chamfer distance (defined once for the project), vertex error, MPJPE."""

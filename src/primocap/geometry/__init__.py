@@ -1,0 +1,1 @@
+"""Pure tensor geometry: rotation representations, surface sampling."""

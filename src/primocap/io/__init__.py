@@ -1,0 +1,1 @@
+"""File formats: point-cloud sequences, meshes, atomic writes."""

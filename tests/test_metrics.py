@@ -1,0 +1,382 @@
+"""Chamfer distance (kdtree == dense == naive), its gradients, robust variants, and errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from primocap.errors import PrimocapError
+from primocap.evaluate import metrics
+from primocap.evaluate.metrics import (
+    chamfer_distance,
+    chamfer_mm,
+    mpjpe,
+    mpjpe_mm,
+    nearest_neighbors_kdtree,
+    vertex_error,
+    vertex_error_mm,
+)
+
+DIRECTIONS = ("both", "points_to_surface", "surface_to_points")
+
+
+# ---------------------------------------------------------------------------- naive references
+
+
+def naive_nn_dists(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float64 full distance matrix: (min over q for each p, min over p for each q)."""
+    D = np.sqrt(((p[:, None, :] - q[None, :, :]) ** 2).sum(-1))
+    return D.min(axis=1), D.min(axis=0)
+
+
+def naive_reduce(d: np.ndarray, robust: dict | None) -> float:
+    if robust is None:
+        return float(d.mean())
+    if robust["kind"] == "trim":
+        k = max(1, math.ceil(robust["keep"] * len(d) - 1e-9))
+        return float(np.sort(d)[:k].mean())
+    delta = robust["delta"]
+    h = np.where(d <= delta, 0.5 * d**2, delta * (d - 0.5 * delta))
+    return float(h.mean())
+
+
+def naive_chamfer(P, Q, directions="both", robust=None, reduction="mean"):
+    per = []
+    for p, q in zip(P, Q):
+        dp, dq = naive_nn_dists(np.asarray(p, np.float64), np.asarray(q, np.float64))
+        a, b = naive_reduce(dp, robust), naive_reduce(dq, robust)
+        per.append({"both": 0.5 * (a + b), "points_to_surface": a, "surface_to_points": b}[directions])
+    per = np.array(per)
+    return per.mean() if reduction == "mean" else per
+
+
+def ragged(rng: np.random.Generator, T: int, lo: int, hi: int) -> list[torch.Tensor]:
+    return [torch.from_numpy(rng.normal(scale=0.5, size=(int(rng.integers(lo, hi)), 3))) for _ in range(T)]
+
+
+def pad(frames: list[torch.Tensor], fill: float = 0.0) -> tuple[torch.Tensor, list[int]]:
+    n = max(f.shape[0] for f in frames)
+    out = torch.full((len(frames), n, 3), fill, dtype=frames[0].dtype)
+    for t, f in enumerate(frames):
+        out[t, : f.shape[0]] = f
+    return out, [f.shape[0] for f in frames]
+
+
+# ---------------------------------------------------------------------------- values
+
+
+def test_double_loop_reference_agrees_with_matrix_reference():
+    rng = np.random.default_rng(0)
+    p, q = rng.normal(size=(7, 3)), rng.normal(size=(5, 3))
+    dp = [min(math.dist(a, b) for b in q) for a in p]
+    dq = [min(math.dist(b, a) for a in p) for b in q]
+    expect = 0.5 * (sum(dp) / len(dp) + sum(dq) / len(dq))
+    got = chamfer_distance([torch.from_numpy(p)], torch.from_numpy(q)[None])
+    assert abs(got.item() - expect) < 1e-12
+    assert abs(naive_chamfer([p], [q]) - expect) < 1e-12
+
+
+@pytest.mark.parametrize("directions", DIRECTIONS)
+def test_ragged_kdtree_dense_naive_agree(directions):
+    rng = np.random.default_rng(1)
+    P = ragged(rng, 5, 3, 60)
+    Q = ragged(rng, 5, 2, 80)
+    expect = naive_chamfer(P, Q, directions, reduction="none")
+    Qp, lq = pad(Q, fill=float("nan"))  # padding content must never matter
+    Pp, lp = pad(P, fill=1e6)
+    for method in ("kdtree", "dense"):
+        for pts, plen in ((P, None), (Pp, lp)):
+            got = chamfer_distance(
+                pts, Qp, lengths=plen, surface_lengths=lq, method=method,
+                directions=directions, reduction="none",
+            )
+            assert got.shape == (5,) and got.dtype == torch.float64
+            np.testing.assert_allclose(got.numpy(), expect, rtol=0, atol=1e-9)
+        got = chamfer_distance(P, Q, method=method, directions=directions)  # lists both sides
+        assert got.ndim == 0
+        assert abs(got.item() - expect.mean()) < 1e-9
+    dense_1 = chamfer_distance(P, Qp, surface_lengths=lq, method="dense", dense_chunk_frames=1,
+                               directions=directions, reduction="none")
+    np.testing.assert_allclose(dense_1.numpy(), expect, rtol=0, atol=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    T=st.integers(1, 3),
+    directions=st.sampled_from(DIRECTIONS),
+)
+def test_property_methods_agree(seed, T, directions):
+    rng = np.random.default_rng(seed)
+    P, Q = ragged(rng, T, 1, 30), ragged(rng, T, 1, 30)
+    expect = naive_chamfer(P, Q, directions, reduction="none")
+    for method in ("kdtree", "dense"):
+        got = chamfer_distance(P, Q, method=method, directions=directions, reduction="none")
+        np.testing.assert_allclose(got.numpy(), expect, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "robust", [dict(kind="trim", keep=0.9), dict(kind="trim", keep=0.5), dict(kind="trim", keep=1.0),
+               dict(kind="huber", delta=0.02), dict(kind="huber", delta=0.5)]
+)
+@pytest.mark.parametrize("directions", DIRECTIONS)
+def test_robust_variants_match_naive(robust, directions):
+    rng = np.random.default_rng(2)
+    P = ragged(rng, 4, 1, 50)
+    Q = ragged(rng, 4, 1, 50)
+    # a few gross outliers in the clouds
+    P[0][0] += 10.0
+    P[2][-1] -= 5.0
+    expect = naive_chamfer(P, Q, directions, robust=robust, reduction="none")
+    Qp, lq = pad(Q)
+    for method in ("kdtree", "dense"):
+        got = chamfer_distance(P, Qp, surface_lengths=lq, method=method, directions=directions,
+                               robust=robust, reduction="none")
+        np.testing.assert_allclose(got.numpy(), expect, rtol=0, atol=1e-9)
+
+
+def test_trim_discards_outliers():
+    rng = np.random.default_rng(3)
+    Q = torch.from_numpy(rng.normal(size=(1, 200, 3)))
+    P = Q.clone()
+    P[0, :10] += 100.0  # 5% outliers
+    plain = chamfer_distance(P, Q, directions="points_to_surface").item()
+    trimmed = chamfer_distance(P, Q, directions="points_to_surface", robust=dict(kind="trim", keep=0.95)).item()
+    assert plain > 1.0 and trimmed == 0.0
+
+
+def test_identical_sets_give_zero_and_finite_gradients():
+    rng = np.random.default_rng(4)
+    X = torch.from_numpy(rng.normal(size=(2, 20, 3)))
+    for method in ("kdtree", "dense"):
+        for robust in (None, dict(kind="trim", keep=0.8), dict(kind="huber", delta=0.02)):
+            P = X.clone().requires_grad_(True)
+            Q = X.clone().requires_grad_(True)
+            cd = chamfer_distance(P, Q, method=method, robust=robust)
+            assert cd.item() == 0.0
+            cd.backward()
+            assert torch.isfinite(P.grad).all() and torch.isfinite(Q.grad).all()
+    # partially coincident: one shared point among distinct ones, float32 too
+    Q32 = X.float().clone().requires_grad_(True)
+    P32 = torch.cat([X[:, :1], X[:, :1] + 0.3], dim=1).float().requires_grad_(True)
+    for method in ("kdtree", "dense"):
+        cd = chamfer_distance(P32, Q32, method=method)
+        g = torch.autograd.grad(cd, (P32, Q32))
+        assert all(torch.isfinite(x).all() for x in g)
+
+
+def test_float32_and_mixed_dtypes():
+    rng = np.random.default_rng(5)
+    P, Q = ragged(rng, 3, 5, 40), ragged(rng, 3, 5, 40)
+    expect = naive_chamfer(P, Q)
+    got32 = chamfer_distance([p.float() for p in P], [q.float() for q in Q])
+    assert got32.dtype == torch.float32 and abs(got32.item() - expect) < 1e-5
+    Qp, lq = pad(Q)
+    mixed = chamfer_distance([p.float() for p in P], Qp, surface_lengths=lq, method="dense")
+    assert mixed.dtype == torch.float64 and abs(mixed.item() - expect) < 1e-6  # float32 input rounding
+
+
+def test_single_frame_and_numpy_inputs():
+    rng = np.random.default_rng(6)
+    p, q = rng.normal(size=(9, 3)), rng.normal(size=(4, 3))
+    expect = naive_chamfer([p], [q])
+    for method in ("kdtree", "dense"):
+        assert abs(chamfer_distance(p[None], q[None], method=method).item() - expect) < 1e-12
+        per = chamfer_distance([torch.from_numpy(p)], q[None], method=method, reduction="none")
+        assert per.shape == (1,)
+    assert abs(chamfer_mm(p[None], q[None]) - 1000 * expect) < 1e-9
+
+
+def test_chamfer_mm():
+    rng = np.random.default_rng(7)
+    P, Q = ragged(rng, 3, 2, 20), ragged(rng, 3, 2, 20)
+    per = naive_chamfer(P, Q, reduction="none")
+    mm = chamfer_mm([p.clone().requires_grad_(True) for p in P], Q)  # no grad needed or kept
+    assert isinstance(mm, float) and abs(mm - 1000 * per.mean()) < 1e-8
+    arr = chamfer_mm(P, Q, per_frame=True, method="dense")
+    assert isinstance(arr, np.ndarray) and arr.shape == (3,)
+    np.testing.assert_allclose(arr, 1000 * per, atol=1e-8, rtol=0)
+    trimmed = chamfer_mm(P, Q, robust=dict(kind="trim", keep=0.5))
+    assert trimmed <= mm
+    with pytest.raises(PrimocapError, match="huber"):
+        chamfer_mm(P, Q, robust=dict(kind="huber", delta=0.02))
+
+
+def test_auto_uses_kdtree_on_cpu(monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("dense path used on CPU")
+
+    monkeypatch.setattr(metrics, "_nn_dense", boom)
+    X = torch.randn(2, 10, 3, dtype=torch.float64)
+    chamfer_distance(X, X + 0.1)
+
+
+# ---------------------------------------------------------------------------- gradients
+
+
+def separated_inputs(seed: int, T: int = 2, N: int = 4, M: int = 5):
+    """Tiny random sets whose nearest neighbours are unambiguous (gaps >> gradcheck eps)."""
+    rng = np.random.default_rng(seed)
+    while True:
+        P = rng.uniform(-1, 1, size=(T, N, 3))
+        Q = rng.uniform(-1, 1, size=(T, M, 3))
+        ok = True
+        for t in range(T):
+            D = np.sqrt(((P[t][:, None] - Q[t][None]) ** 2).sum(-1))
+            for mat in (D, D.T):
+                s = np.sort(mat, axis=1)
+                ok &= bool((s[:, 1] - s[:, 0]).min() > 1e-2)
+            ok &= bool(D.min() > 1e-2)
+            # distinct distances within each direction so trimming's sort is stable too
+            for d in (D.min(1), D.min(0)):
+                s = np.sort(d)
+                ok &= bool(np.diff(s).min() > 1e-3) if len(s) > 1 else True
+        if ok:
+            return torch.from_numpy(P), torch.from_numpy(Q)
+
+
+@pytest.mark.parametrize("method", ["kdtree", "dense"])
+@pytest.mark.parametrize(
+    "robust", [None, dict(kind="trim", keep=0.7), dict(kind="huber", delta=0.3)], ids=["plain", "trim", "huber"]
+)
+def test_gradcheck(method, robust):
+    P, Q = separated_inputs(8)
+    Pr = P.clone().requires_grad_(True)
+    Qr = Q.clone().requires_grad_(True)
+    kw = dict(method=method, robust=robust)
+    assert torch.autograd.gradcheck(lambda p: chamfer_distance(p, Q, **kw), (Pr,))
+    assert torch.autograd.gradcheck(lambda q: chamfer_distance(P, q, **kw), (Qr,))
+    assert torch.autograd.gradcheck(
+        lambda p, q: chamfer_distance(p, q, reduction="none", directions="surface_to_points", **kw), (Pr, Qr)
+    )
+
+
+def test_gradients_match_naive_autograd_ragged():
+    rng = np.random.default_rng(9)
+    P, Q = ragged(rng, 3, 2, 25), ragged(rng, 3, 2, 25)
+
+    def naive_torch(Ps, Qs):
+        per = []
+        for p, q in zip(Ps, Qs):
+            D = (p[:, None] - q[None]).pow(2).sum(-1).sqrt()
+            per.append(0.5 * (D.min(1).values.mean() + D.min(0).values.mean()))
+        return torch.stack(per).mean()
+
+    Pn = [p.clone().requires_grad_(True) for p in P]
+    Qn = [q.clone().requires_grad_(True) for q in Q]
+    gn = torch.autograd.grad(naive_torch(Pn, Qn), Pn + Qn)
+    for method in ("kdtree", "dense"):
+        Pm = [p.clone().requires_grad_(True) for p in P]
+        Qpad, lq = pad(Q)
+        Qpad.requires_grad_(True)
+        cd = chamfer_distance(Pm, Qpad, surface_lengths=lq, method=method)
+        g = torch.autograd.grad(cd, Pm + [Qpad])
+        for a, b in zip(g[:3], gn[:3]):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+        for t in range(3):
+            torch.testing.assert_close(g[3][t, : lq[t]], gn[3 + t], rtol=0, atol=1e-12)
+            assert (g[3][t, lq[t]:] == 0).all()
+
+
+# ---------------------------------------------------------------------------- errors
+
+
+def test_empty_frames_raise_with_frame_index():
+    X = torch.randn(3, 5, 3)
+    frames = [torch.randn(4, 3), torch.zeros(0, 3), torch.randn(2, 3)]
+    with pytest.raises(PrimocapError, match="frame 1: points has 0 points"):
+        chamfer_distance(frames, X)
+    with pytest.raises(PrimocapError, match="frame 2: surface has 0 points"):
+        chamfer_distance(X, X, surface_lengths=[5, 5, 0])
+    with pytest.raises(PrimocapError, match="frame 0: points"):
+        chamfer_distance(X, X, lengths=[0, 5, 5], method="dense")
+    with pytest.raises(PrimocapError, match="frame 0"):
+        chamfer_distance(torch.zeros(1, 0, 3), torch.randn(1, 3, 3))
+
+
+def test_bad_inputs_raise():
+    X = torch.randn(3, 5, 3)
+    with pytest.raises(PrimocapError, match="3 frames.*2"):
+        chamfer_distance(X, X[:2])
+    with pytest.raises(PrimocapError, match=r"\(T, N, 3\)"):
+        chamfer_distance(X[0], X)
+    with pytest.raises(PrimocapError, match="outside"):
+        chamfer_distance(X, X, lengths=[5, 6, 1])
+    with pytest.raises(PrimocapError, match="2 entries"):
+        chamfer_distance(X, X, lengths=[5, 5])
+    with pytest.raises(PrimocapError, match="non-finite"):
+        bad = X.clone()
+        bad[1, 2, 0] = float("nan")
+        chamfer_distance(bad, X)
+    with pytest.raises(PrimocapError, match="method"):
+        chamfer_distance(X, X, method="fast")
+    with pytest.raises(PrimocapError, match="keep"):
+        chamfer_distance(X, X, robust=dict(kind="trim", keep=0.0))
+    with pytest.raises(PrimocapError, match="unknown keys"):
+        chamfer_distance(X, X, robust=dict(kind="huber", delta=0.1, keep=0.5))
+    with pytest.raises(PrimocapError, match="lengths"):
+        chamfer_distance(list(X), X, lengths=[5, 5, 5])
+
+
+# ---------------------------------------------------------------------------- kd-tree helper
+
+
+def test_nearest_neighbors_kdtree():
+    rng = np.random.default_rng(10)
+    src, dst = rng.normal(size=(50, 3)), rng.normal(size=(30, 3))
+    D = np.sqrt(((src[:, None] - dst[None]) ** 2).sum(-1))
+    idx, dist = nearest_neighbors_kdtree(src, dst)
+    assert isinstance(idx, np.ndarray) and idx.dtype == np.int64
+    np.testing.assert_array_equal(idx, D.argmin(1))
+    np.testing.assert_allclose(dist, D.min(1), atol=1e-12, rtol=0)
+    ti, td = nearest_neighbors_kdtree(torch.from_numpy(src).float().requires_grad_(True), torch.from_numpy(dst))
+    assert ti.dtype == torch.long and td.dtype == torch.float32 and not td.requires_grad
+    np.testing.assert_array_equal(ti.numpy(), D.argmin(1))
+    i0, d0 = nearest_neighbors_kdtree(np.zeros((0, 3)), dst)
+    assert i0.shape == (0,) and d0.shape == (0,)
+    with pytest.raises(PrimocapError, match="0 points"):
+        nearest_neighbors_kdtree(src, np.zeros((0, 3)))
+    with pytest.raises(PrimocapError, match=r"\(N, 3\)"):
+        nearest_neighbors_kdtree(src[:, :2], dst)
+
+
+# ---------------------------------------------------------------------------- vertex error, MPJPE
+
+
+def test_vertex_error_and_mpjpe():
+    rng = np.random.default_rng(11)
+    pred, gt = rng.normal(size=(4, 10, 3)), rng.normal(size=(4, 10, 3))
+    d = np.linalg.norm(pred - gt, axis=-1)
+    assert abs(vertex_error(pred, gt).item() - d.mean()) < 1e-12
+    np.testing.assert_allclose(vertex_error(pred, gt, reduction="none").numpy(), d.mean(1), atol=1e-12)
+    assert abs(vertex_error_mm(pred, gt) - 1000 * d.mean()) < 1e-9
+    np.testing.assert_allclose(vertex_error_mm(pred, gt, per_frame=True), 1000 * d.mean(1), atol=1e-9)
+    assert abs(mpjpe(pred, gt).item() - d.mean()) < 1e-12
+    sel = [0, 3, 7]
+    assert abs(mpjpe(pred, gt, joints=sel).item() - d[:, sel].mean()) < 1e-12
+    mask = np.zeros(10, bool)
+    mask[sel] = True
+    assert abs(mpjpe_mm(pred, gt, joints=torch.from_numpy(mask)) - 1000 * d[:, sel].mean()) < 1e-9
+    assert mpjpe_mm(pred, gt, per_frame=True).shape == (4,)
+    # zero error: exact 0 with finite gradient
+    x = torch.from_numpy(pred).requires_grad_(True)
+    e = vertex_error(x, torch.from_numpy(pred))
+    e.backward()
+    assert e.item() == 0.0 and torch.isfinite(x.grad).all()
+
+
+def test_vertex_error_mpjpe_shape_errors():
+    a = torch.zeros(2, 5, 3)
+    with pytest.raises(PrimocapError, match=r"\(2, 5, 3\).*\(2, 4, 3\)"):
+        vertex_error(a, torch.zeros(2, 4, 3))
+    with pytest.raises(PrimocapError, match=r"\(T, J, 3\)"):
+        mpjpe(a[..., :2], a[..., :2])
+    with pytest.raises(PrimocapError, match="joint indices"):
+        mpjpe(a, a, joints=[0, 5])
+    with pytest.raises(PrimocapError, match="mask"):
+        mpjpe(a, a, joints=torch.ones(4, dtype=torch.bool))
