@@ -89,6 +89,12 @@ def _build_anny(topology: str, skinning: str):
         import anny.paths
     except ImportError as e:  # pragma: no cover - anny is a core dependency
         raise PrimocapError("the Anny body model is not installed", hint="pip install anny") from e
+    try:  # Anny skins with NVIDIA warp, whose start-up banner would pollute our stdout
+        import warp
+
+        warp.config.quiet = True
+    except ImportError:  # pragma: no cover
+        pass
     if "ANNY_CACHE_DIR" not in os.environ:
         anny.paths.set_anny_cache_path(anny_cache_dir())
     return anny.Anny(rig=RIG, topology=topology, skinning_method=skinning)

@@ -192,15 +192,27 @@ def _sparse_to_dense(obj: _SparseStandIn) -> np.ndarray:
     shape = st.get("_shape", st.get("shape"))
     if shape is None:
         raise PrimocapError(f"pickled {obj._sparse_class} has no shape")
+    try:
+        return _sparse_state_to_dense(obj._sparse_class, st, shape)
+    except (KeyError, ValueError, IndexError, TypeError) as e:
+        raise PrimocapError(f"cannot read pickled {obj._sparse_class}: {type(e).__name__}: {e}") from e
+
+
+def _sparse_state_to_dense(cls_name: str, st: dict, shape) -> np.ndarray:
     rows, cols = (int(s) for s in shape)
+    cls_name = cls_name.rsplit(".", 1)[-1]
     data = np.asarray(st.get("data"))
     out = np.zeros((rows, cols), dtype=np.float64)
-    if "coo" in obj._sparse_class:
-        np.add.at(out, (np.asarray(st["row"]), np.asarray(st["col"])), data)
+    if "coo" in cls_name:
+        if "coords" in st:  # scipy >= 1.13
+            r, c = (np.asarray(x) for x in st["coords"])
+        else:
+            r, c = np.asarray(st["row"]), np.asarray(st["col"])
+        np.add.at(out, (r, c), data)
         return out
     indices, indptr = np.asarray(st["indices"]), np.asarray(st["indptr"])
     major = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
-    if "csc" in obj._sparse_class:
+    if "csc" in cls_name:
         np.add.at(out, (indices, major), data)
     else:
         np.add.at(out, (major, indices), data)
@@ -339,13 +351,19 @@ class SMPLBody(BodyModel):
         path: the source file, for messages.
     """
 
-    def __init__(self, arrays: Mapping[str, np.ndarray], kind: str = "auto", num_betas: int = 10,
-                 body_id: str | None = None, path: str | Path | None = None):  # fmt: skip
+    def __init__(
+        self,
+        arrays: Mapping[str, np.ndarray],
+        kind: str = "auto",
+        num_betas: int = 10,
+        body_id: str | None = None,
+        path: str | Path | None = None,
+    ):
         super().__init__()
         missing = [k for k in REQUIRED_KEYS if k not in arrays]
         if missing:
             raise PrimocapError(f"not an SMPL-family model: missing keys {missing}", path=path)
-        a = {k: np.asarray(arrays[k]) for k in REQUIRED_KEYS}
+        a = {k: arrays[k] if hasattr(arrays[k], "toarray") else np.asarray(arrays[k]) for k in REQUIRED_KEYS}
         v_template = a["v_template"].astype(np.float64)
         if v_template.ndim != 2 or v_template.shape[1] != 3:
             raise PrimocapError(f"v_template must be (V, 3), got {v_template.shape}", path=path)
@@ -393,14 +411,16 @@ class SMPLBody(BodyModel):
         else:
             available = total
         if not (0 < num_betas <= available):
-            raise PrimocapError(f"num_betas={num_betas}, but this {kind} model has {available} shape directions",
-                                path=path)  # fmt: skip
+            raise PrimocapError(
+                f"num_betas={num_betas}, but this {kind} model has {available} shape directions", path=path
+            )
         posedirs = a["posedirs"].astype(np.float64)
         P = 9 * (J - 1)
         if posedirs.shape != (V, 3, P):
             raise PrimocapError(f"posedirs must be ({V}, 3, {P}), got {posedirs.shape}", path=path)
-        for k, arr in (("v_template", v_template), ("weights", weights), ("shapedirs", shapedirs),
-                       ("posedirs", posedirs), ("J_regressor", reg)):  # fmt: skip
+        checked = {"v_template": v_template, "weights": weights, "shapedirs": shapedirs,
+                   "posedirs": posedirs, "J_regressor": reg}  # fmt: skip
+        for k, arr in checked.items():
             if not np.isfinite(arr).all():
                 raise PrimocapError(f"{k} contains NaN or infinite values", path=path)
 
@@ -419,11 +439,11 @@ class SMPLBody(BodyModel):
 
         f32 = torch.float32
         sd = shapedirs[:, :, :num_betas]
+        sd_flat = sd.reshape(V * 3, num_betas).T.copy()  # (S, 3V)
+        pd_flat = posedirs.reshape(V * 3, P).T.copy()  # (P, 3V), P index = 9 (j - 1) + 3 row + col
         self.register_buffer("v_template", torch.tensor(v_template, dtype=f32), persistent=False)
-        self.register_buffer("shapedirs_flat", torch.tensor(sd.reshape(V * 3, num_betas).T.copy(), dtype=f32),
-                             persistent=False)  # fmt: skip  (S, 3V)
-        self.register_buffer("posedirs_flat", torch.tensor(posedirs.reshape(V * 3, P).T.copy(), dtype=f32),
-                             persistent=False)  # fmt: skip  (P, 3V)
+        self.register_buffer("shapedirs_flat", torch.tensor(sd_flat, dtype=f32), persistent=False)
+        self.register_buffer("posedirs_flat", torch.tensor(pd_flat, dtype=f32), persistent=False)
         self.register_buffer("J_regressor", torch.tensor(reg, dtype=f32), persistent=False)
         self.register_buffer("weights", torch.tensor(weights, dtype=f32), persistent=False)
         self.register_buffer("_faces", torch.tensor(faces, dtype=torch.long), persistent=False)

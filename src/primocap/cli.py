@@ -1,0 +1,230 @@
+"""The ``primocap`` command line: a thin layer over typed dataclass configs (tyro).
+
+``primocap COMMAND [SUBCOMMAND] ARGS``; ``primocap COMMAND --help`` lists each option with
+its documentation. Errors in what the user gave are printed as one line (``--debug`` shows
+the traceback) and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from primocap.errors import PrimocapError
+
+Pos = tyro.conf.Positional
+
+
+@dataclass
+class BodyArgs:
+    body: Literal["anny", "smpl", "smplh", "smplx", "synthetic"] = "anny"
+    """Body model: Anny (embedded default) or an SMPL-family model file you supply."""
+    body_path: Path | None = None
+    """Model file for --body smpl/smplh/smplx (.npz preferred, .pkl accepted)."""
+
+    def load(self, resolution: str):
+        from primocap.body.registry import load_body
+
+        return load_body(self.body, resolution=resolution, path=self.body_path)
+
+
+def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto"):
+    """A Motion from a BVH (retargeted onto ``body``), an AMASS npz or a primocap motion/result npz."""
+    from primocap.data.motion import Motion, load_npz
+
+    path = Path(path)
+    if not path.exists():
+        raise PrimocapError("file not found", path)
+    if path.suffix.lower() == ".bvh":
+        from primocap.data.bvh import read_bvh
+        from primocap.data.prepare import licence_for
+        from primocap.data.retarget import retarget_bvh
+
+        return retarget_bvh(read_bvh(path), body, joint_map=joint_map, units=units, up=up, licence=licence_for(path.name))
+    if path.suffix.lower() == ".npz":
+        with load_npz(path) as d:
+            if "rotations" in d and "body_model" in d:
+                return Motion.from_npz(d, str(path))
+            if "poses" in d and "trans" in d:
+                from primocap.data.amass import amass_to_motion
+
+                return amass_to_motion(path, body)
+        raise PrimocapError("npz is neither a primocap motion nor an AMASS file (no rotations/poses)", path)
+    raise PrimocapError("unsupported motion file (expected .bvh or .npz)", path)
+
+
+@dataclass
+class SynthCmd:
+    """Synthesize an untracked point-cloud sequence (and its ground truth) from a motion."""
+
+    motion: Pos[Path]
+    """A BVH file (any skeleton the importer maps), an AMASS npz or a primocap motion npz."""
+    out: Path
+    """Output folder: per-frame PLY + timestamps.txt + ground_truth.npz."""
+    points: int = 1000
+    """Points per frame (uniform by area on the full-resolution body)."""
+    fps: float = 10.0
+    """Input frame rate of the synthesized clouds."""
+    start: float = 0.0
+    """Window start, seconds from the motion's first frame."""
+    duration: float | None = None
+    """Window length in seconds (default: to the end of the motion)."""
+    noise_mm: float = 0.0
+    """Gaussian noise (standard deviation, mm) added to every point."""
+    outliers: float = 0.0
+    """Fraction of points replaced by uniform outliers around the body."""
+    views: int = 0
+    """Keep only the points visible from this many virtual cameras around the subject (0: all)."""
+    seed: int = 0
+    joint_map: str | None = None
+    """Built-in map name (cmu, cmu-daz, bandai, boxing, mixamo) or a JSON map file."""
+    units: str = "auto"
+    """Length unit of a BVH file: auto, m, cm, mm, inch, cmu."""
+    body: BodyArgs = field(default_factory=BodyArgs)
+    force: bool = False
+    """Overwrite --out if it exists."""
+
+    def run(self):
+        from primocap.data.synth import SynthSettings, synthesize, write_synth
+        from primocap.io.atomic import check_output_path
+
+        check_output_path(self.out, self.force)
+        body = self.body.load("full")
+        motion = load_motion_any(self.motion, body, self.joint_map, self.units)
+        s = SynthSettings(self.points, self.fps, self.start, self.duration, self.noise_mm, self.outliers, self.views, self.seed)
+        seq, gt = synthesize(motion, body, s)
+        write_synth(self.out, seq, gt, force=self.force)
+        print(f"wrote {seq.num_frames} frames ({int(seq.lengths.mean())} points/frame on average) and ground truth to {self.out}")
+
+
+@dataclass
+class EvaluateCmd:
+    """Score a capture result (or any motion npz) against a ground_truth.npz."""
+
+    result: Pos[Path]
+    """A capture result npz (or a ground_truth.npz: its error to itself is 0)."""
+    gt: Path
+    """ground_truth.npz written by `primocap synth`."""
+    json: bool = False
+    """Print the metrics as one JSON object."""
+
+    def run(self):
+        from primocap.evaluate.evaluate import evaluate
+
+        out = evaluate(self.result, self.gt)
+        if self.json:
+            print(json.dumps(out))
+        else:
+            for k, v in out.items():
+                print(f"{k:>16}: {v if v is None or isinstance(v, int) else f'{v:.2f}'}")
+
+
+@dataclass
+class DataPrepareCmd:
+    """Import a motion corpus (BVH files, folders, .tar.xz archives) into a compact cache."""
+
+    sources: Pos[list[Path]]
+    out: Path
+    """Cache folder to write."""
+    workers: int = 2
+    limit: int | None = None
+    """Import only the first N files (for quick tests)."""
+    force: bool = False
+
+    def run(self):
+        from primocap.data.prepare import MotionCache, prepare_cache
+
+        t = time.time()
+        prepare_cache(self.sources, self.out, workers=self.workers, force=self.force, limit=self.limit)
+        c = MotionCache.load(self.out)
+        splits = {}
+        for clip in c.clips:
+            splits[clip["split"]] = splits.get(clip["split"], 0) + 1
+        print(f"cache {self.out}: {len(c.clips)} clips, {len(c.trans)} frames, splits {splits}, {time.time() - t:.0f} s")
+
+
+@dataclass
+class DataImportCmd:
+    """Import one motion file (BVH of any mapped skeleton, AMASS npz) onto the body model."""
+
+    motion: Pos[Path]
+    out: Path
+    """Motion npz to write."""
+    joint_map: str | None = None
+    """Built-in map name or a JSON map file (default: choose, or match automatically)."""
+    units: str = "auto"
+    up: str = "auto"
+    """Up axis of the BVH file, e.g. +Y (default: detected)."""
+    body: BodyArgs = field(default_factory=BodyArgs)
+    force: bool = False
+
+    def run(self):
+        from primocap.io.atomic import check_output_path
+
+        check_output_path(self.out, self.force)
+        body = self.body.load("decimated")
+        m = load_motion_any(self.motion, body, self.joint_map, self.units, self.up)
+        rep = m.meta.get("retarget")
+        if rep is not None:
+            print(f"joint map: {rep.map_name}; units: {rep.units}; up: {rep.up_axis}; estimated height {rep.height_m:.2f} m")
+            for line in rep.log:
+                print("  matched", line)
+        m.save(self.out, force=self.force)
+        print(f"wrote {m.num_frames} frames ({m.duration:.2f} s) to {self.out}")
+
+
+COMMANDS = {
+    "synth": SynthCmd,
+    "evaluate": EvaluateCmd,
+    "data prepare": DataPrepareCmd,
+    "data import": DataImportCmd,
+}
+
+
+def _usage() -> str:
+    lines = ["usage: primocap COMMAND [--help]", "", "commands:"]
+    for name, cls in COMMANDS.items():
+        lines.append(f"  {name:<16} {(cls.__doc__ or '').strip().splitlines()[0]}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name = None
+    for k in sorted(COMMANDS, key=len, reverse=True):
+        words = k.split()
+        if argv[: len(words)] == words:
+            name, rest = k, argv[len(words) :]
+            break
+    if name is None:
+        print(f"primocap: unknown command {' '.join(argv[:2])!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    try:
+        cfg = tyro.cli(COMMANDS[name], args=rest, prog=f"primocap {name}")
+        cfg.run()
+    except PrimocapError as e:
+        if debug:
+            raise
+        print(f"primocap {name}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"primocap {name}: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,187 @@
+"""Synthesize untracked point-cloud sequences from a motion, with their ground truth.
+
+The motion is decoded on the full-resolution body, ``N`` points per frame are sampled
+uniformly by area at ``fps`` frames per second; optional Gaussian noise, outliers and
+multi-view visibility (only points seen by ``K`` virtual cameras around the subject, which
+removes self-occluded surface). The ground truth (the motion and its full-resolution mesh
+vertices at 30 fps over the same window) is written beside the clouds. Deterministic for a
+given seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from primocap.body.base import BodyModel
+from primocap.data.motion import Motion
+from primocap.errors import PrimocapError
+from primocap.geometry.sampling import sample_surface
+from primocap.io.atomic import atomic_path, check_output_path
+from primocap.io.pointclouds import PointCloudSequence, sequence_from_arrays, write_sequence
+
+GT_FPS = 30.0
+
+
+@dataclass
+class SynthSettings:
+    points: int = 1000
+    fps: float = 10.0
+    start: float = 0.0
+    duration: float | None = None
+    noise_mm: float = 0.0
+    outliers: float = 0.0
+    views: int = 0
+    seed: int = 0
+
+
+def window_timestamps(motion: Motion, fps: float, start: float, duration: float | None) -> np.ndarray:
+    """Regular timestamps at ``fps`` inside [t0 + start, t0 + start + duration] (motion time)."""
+    if not (fps > 0 and math.isfinite(fps)):
+        raise PrimocapError(f"--fps must be positive, got {fps}")
+    if start < 0:
+        raise PrimocapError(f"--start must be >= 0, got {start}")
+    t0 = motion.timestamps[0] + start
+    end = motion.timestamps[-1] if duration is None else min(motion.timestamps[-1], t0 + duration)
+    if duration is not None and duration <= 0:
+        raise PrimocapError(f"--duration must be positive, got {duration}")
+    if end <= t0:
+        raise PrimocapError(f"the window starts at {start} s but the motion lasts {motion.duration:.3f} s", motion.source)
+    n = int(math.floor((end - t0) * fps + 1e-6)) + 1
+    return t0 + np.arange(n) / fps
+
+
+def decode_vertices(body: BodyModel, motion: Motion, chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+    """(T, V, 3) vertices and (T, J, 3) joints of ``motion`` on ``body`` (no grad, chunked)."""
+    R, tr, sh = motion.torch()
+    vs, js = [], []
+    with torch.no_grad():
+        for a in range(0, motion.num_frames, chunk):
+            o = body(sh[None], R[a : a + chunk], tr[a : a + chunk])
+            vs.append(o.vertices.float())
+            js.append(o.joints.float())
+    return torch.cat(vs), torch.cat(js)
+
+
+def camera_positions(views: int, center: np.ndarray, radius: float = 3.0, height: float = 1.2) -> np.ndarray:
+    """(K, 3) cameras evenly spaced on a circle around ``center`` at ``height`` metres."""
+    ang = 2 * np.pi * np.arange(views) / views + np.pi / 2
+    return np.stack([center[0] + radius * np.cos(ang), center[1] + radius * np.sin(ang), np.full(views, height)], -1)
+
+
+def visible_mask(points: np.ndarray, surface: np.ndarray, cams: np.ndarray, res: int = 160, tol: float = 0.03) -> np.ndarray:
+    """(N,) bool: which points are seen by at least one camera (z-buffer of ``surface`` samples).
+
+    Each camera looks at the points' centroid with a pinhole projection at ``res`` x ``res``;
+    a point is visible when its depth is within ``tol`` metres of the nearest surface sample
+    that projects to the same pixel.
+    """
+    seen = np.zeros(len(points), bool)
+    center = surface.mean(0)
+    for c in cams:
+        fwd = center - c
+        fwd /= np.linalg.norm(fwd)
+        right = np.cross(fwd, [0, 0, 1.0])
+        right /= np.linalg.norm(right) + 1e-12
+        up = np.cross(right, fwd)
+        M = np.stack([right, up, fwd])
+
+        def project(x):
+            q = (x - c) @ M.T
+            z = np.maximum(q[:, 2], 1e-6)
+            u = q[:, 0] / z
+            v = q[:, 1] / z
+            return u, v, z
+
+        us, vs, zs = project(surface)
+        scale = 0.5 * res / max(np.abs(us).max(), np.abs(vs).max(), 1e-6)
+        iu = np.clip((us * scale + res / 2).astype(int), 0, res - 1)
+        iv = np.clip((vs * scale + res / 2).astype(int), 0, res - 1)
+        depth = np.full(res * res, np.inf)
+        np.minimum.at(depth, iv * res + iu, zs)
+        up_, vp, zp = project(points)
+        pu = np.clip((up_ * scale + res / 2).astype(int), 0, res - 1)
+        pv = np.clip((vp * scale + res / 2).astype(int), 0, res - 1)
+        seen |= zp <= depth[pv * res + pu] + tol
+    return seen
+
+
+def synthesize(motion: Motion, body: BodyModel, s: SynthSettings) -> tuple[PointCloudSequence, dict]:
+    """Point clouds at ``s.fps`` and the 30-fps ground truth of the same window.
+
+    Returns:
+        (sequence, ground_truth dict of arrays ready for ``np.savez``).
+    """
+    if s.points < 1:
+        raise PrimocapError(f"--points must be >= 1, got {s.points}")
+    if not 0 <= s.outliers < 1:
+        raise PrimocapError(f"--outliers is a fraction in [0, 1), got {s.outliers}")
+    if s.noise_mm < 0 or s.views < 0:
+        raise PrimocapError("--noise-mm and --views must be >= 0")
+    t_in = window_timestamps(motion, s.fps, s.start, s.duration)
+    if len(t_in) < 2:
+        raise PrimocapError(f"the window holds {len(t_in)} frame at {s.fps} fps; make it longer or raise --fps")
+    m_in = motion.interpolate(t_in)
+    verts, _ = decode_vertices(body, m_in)
+    faces = body.faces()
+    g = torch.Generator().manual_seed(int(s.seed))
+    rng = np.random.default_rng(int(s.seed))
+    clouds = []
+    over = 4 if s.views else 1
+    for t in range(len(t_in)):
+        pts = sample_surface(verts[t : t + 1], faces, s.points * over, generator=g)[0].numpy()
+        if s.views:
+            dense = sample_surface(verts[t : t + 1], faces, 20000, generator=g)[0].numpy()
+            center = dense.mean(0)
+            cams = camera_positions(s.views, center)
+            vis = visible_mask(pts, dense, cams)
+            pts = pts[vis][: s.points]
+        if s.noise_mm > 0:
+            pts = pts + rng.normal(0, s.noise_mm / 1000.0, pts.shape)
+        if s.outliers > 0 and len(pts):
+            k = int(round(s.outliers * len(pts)))
+            lo, hi = pts.min(0) - 0.3, pts.max(0) + 0.3
+            idx = rng.choice(len(pts), k, replace=False)
+            pts[idx] = rng.uniform(lo, hi, (k, 3))
+        clouds.append(pts.astype(np.float32))
+    seq = sequence_from_arrays(clouds, t_in, source=f"synth:{motion.source}")
+    t_gt = window_timestamps(motion, GT_FPS, s.start, s.duration)
+    m_gt = motion.interpolate(t_gt)
+    v_gt, j_gt = decode_vertices(body, m_gt)
+    gt = ground_truth_arrays(m_gt, v_gt.numpy(), j_gt.numpy(), body)
+    gt["input_timestamps"] = t_in
+    gt["synth_settings"] = np.array(str(vars(s)))
+    return seq, gt
+
+
+def ground_truth_arrays(m: Motion, vertices: np.ndarray, joints: np.ndarray, body: BodyModel) -> dict:
+    return dict(
+        timestamps=m.timestamps,
+        mocap_framerate=np.array(GT_FPS),
+        rotations=m.rotations,
+        trans=m.trans,
+        shape=m.shape,
+        poses=m.axis_angle(),
+        body_model=np.array(m.body_id),
+        joint_names=np.array(m.joint_names),
+        vertices=vertices.astype(np.float32),
+        joints=joints.astype(np.float32),
+        faces=body.faces().numpy().astype(np.int32),
+        source=np.array(m.source),
+        licence=np.array(m.licence),
+    )
+
+
+def write_synth(out: str | Path, seq: PointCloudSequence, gt: dict, force: bool = False) -> Path:
+    """Write DIR in the input format (per-frame PLY + timestamps.txt) plus ``ground_truth.npz``, atomically."""
+    out = check_output_path(out, force)
+    with atomic_path(out, force=True) as tmp:
+        write_sequence(tmp, seq, format="ply")
+        with open(tmp / "ground_truth.npz", "wb") as f:
+            np.savez_compressed(f, **gt)
+        (tmp / "LICENCE.txt").write_text(f"Derived from {gt['source']}\nLicence: {gt['licence']}\n")
+    return out

@@ -1,0 +1,100 @@
+"""Score a result (capture result or any motion file) against a ``ground_truth.npz``.
+
+Metrics (definitions in :mod:`primocap.evaluate.metrics`), all in millimetres, at the
+ground-truth timestamps (the result is resampled there: SLERP / linear):
+
+- ``chamfer_mm``: Chamfer distance between the result's body surface and the ground-truth
+  surface, each represented by ``SURFACE_SAMPLES`` area-uniform samples per frame (the same
+  barycentric samples on both meshes when the topology is the same, so a result scored
+  against itself gives 0);
+- ``vertex_error_mm``: mean per-vertex Euclidean error (same body model only, else null);
+- ``mpjpe_mm``: mean per-joint position error over the joints both bodies share by name.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from primocap.data.motion import Motion, load_npz
+from primocap.errors import PrimocapError
+from primocap.evaluate.metrics import chamfer_mm, mpjpe_mm, vertex_error_mm
+from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
+
+SURFACE_SAMPLES = 10000
+
+
+def load_ground_truth(path: str | Path) -> dict:
+    with load_npz(path) as d:
+        need = ["timestamps", "vertices", "joints", "faces", "body_model", "joint_names"]
+        missing = [k for k in need if k not in d]
+        if missing:
+            raise PrimocapError(f"not a ground_truth.npz: missing {', '.join(missing)}", path)
+        gt = {k: d[k] for k in d.files if k != "synth_settings"}
+    if gt["vertices"].ndim != 3 or gt["vertices"].shape[0] != len(gt["timestamps"]):
+        raise PrimocapError(f"vertices {gt['vertices'].shape} do not match {len(gt['timestamps'])} timestamps", path)
+    return gt
+
+
+def load_result_motion(path: str | Path) -> Motion:
+    """A capture result or a ground-truth file as a :class:`Motion`."""
+    with load_npz(path) as d:
+        return Motion.from_npz(d, str(path))
+
+
+def surface_chamfer_mm(pred_v: torch.Tensor, gt_v: torch.Tensor, pred_faces, gt_faces, samples: int = SURFACE_SAMPLES, seed: int = 0, per_frame=False):
+    """Chamfer (mm) between two mesh sequences (T, V, 3) through area-uniform surface samples."""
+    g = torch.Generator().manual_seed(seed)
+    gt_faces = torch.as_tensor(gt_faces, dtype=torch.long)
+    pred_faces = torch.as_tensor(pred_faces, dtype=torch.long)
+    fi, bw = sample_surface_barycentric(gt_v, gt_faces, samples, g)
+    gt_s = interpolate_barycentric(gt_v, gt_faces, torch.stack(fi), torch.stack(bw))
+    if pred_v.shape[1:] == gt_v.shape[1:] and torch.equal(pred_faces, gt_faces):
+        pr_s = interpolate_barycentric(pred_v, pred_faces, torch.stack(fi), torch.stack(bw))
+    else:
+        fi2, bw2 = sample_surface_barycentric(pred_v, pred_faces, samples, g)
+        pr_s = interpolate_barycentric(pred_v, pred_faces, torch.stack(fi2), torch.stack(bw2))
+    return chamfer_mm(pr_s, gt_s, per_frame=per_frame)
+
+
+def evaluate(result_path: str | Path, gt_path: str | Path, body=None) -> dict:
+    """Metrics of ``result_path`` against ``gt_path`` (see module doc). ``body``: the result's
+    full-resolution body model (default: built from the result's ``body_model`` id)."""
+    from primocap.data.synth import decode_vertices
+
+    gt = load_ground_truth(gt_path)
+    res = load_result_motion(result_path)
+    if body is None:
+        body = body_for_id(res.body_id)
+    if res.joint_names != body.joint_names:
+        raise PrimocapError(f"result joints do not match body model {body.body_id}", result_path)
+    m = res.interpolate(gt["timestamps"])
+    v, j = decode_vertices(body, m)
+    gt_v = torch.as_tensor(gt["vertices"], dtype=torch.float32)
+    same_body = str(gt["body_model"]) == res.body_id and v.shape == gt_v.shape
+    out = {
+        "chamfer_mm": surface_chamfer_mm(v, gt_v, body.faces(), gt["faces"]),
+        "vertex_error_mm": vertex_error_mm(v, gt_v) if same_body else None,
+    }
+    gt_names = [str(n) for n in gt["joint_names"]]
+    common = [n for n in body.joint_names if n in gt_names]
+    if common:
+        pi = [body.joint_names.index(n) for n in common]
+        gi = [gt_names.index(n) for n in common]
+        out["mpjpe_mm"] = mpjpe_mm(j[:, pi], torch.as_tensor(gt["joints"][:, gi]))
+    else:
+        out["mpjpe_mm"] = None
+    out["frames"] = int(len(gt["timestamps"]))
+    return out
+
+
+def body_for_id(body_id: str, resolution: str = "full"):
+    from primocap.body.registry import load_body
+
+    if body_id.startswith("anny"):
+        return load_body("anny", resolution=resolution)
+    if body_id.startswith("synthetic"):
+        return load_body("synthetic")
+    raise PrimocapError(f"body model {body_id!r} needs its model file", hint="pass --body and --body-path")
