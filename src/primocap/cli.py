@@ -53,11 +53,29 @@ def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto"):
             if "rotations" in d and "body_model" in d:
                 return Motion.from_npz(d, str(path))
             if "poses" in d and "trans" in d:
-                from primocap.data.amass import amass_to_motion
-
-                return amass_to_motion(path, body)
+                return amass_motion(path, body)
         raise PrimocapError("npz is neither a primocap motion nor an AMASS file (no rotations/poses)", path)
     raise PrimocapError("unsupported motion file (expected .bvh or .npz)", path)
+
+
+def amass_motion(path: Path, body):
+    """An AMASS npz as a Motion on the SMPL-family ``body`` it was fitted with."""
+    from primocap.data.amass import read_amass_npz
+    from primocap.data.motion import Motion
+
+    if not body.body_id.startswith("smpl"):
+        raise PrimocapError(
+            "AMASS files hold SMPL-family parameters: pass --body smplh (or smpl/smplx) --body-path MODEL", path
+        )
+    clip = read_amass_npz(path)
+    if clip.num_joints != body.num_joints:
+        raise PrimocapError(f"{clip.num_joints} joints in the file but {body.num_joints} in {body.body_id}", path)
+    shape = clip.betas[: body.shape_dim]
+    if len(shape) < body.shape_dim:
+        import numpy as np
+
+        shape = np.pad(shape, (0, body.shape_dim - len(shape)))
+    return Motion(clip.timestamps, clip.rotations, clip.trans, shape, body.body_id, body.joint_names, str(path), "AMASS (see its licence)")
 
 
 @dataclass

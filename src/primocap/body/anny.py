@@ -33,7 +33,18 @@ import os
 from pathlib import Path
 
 import torch
-from anny.models.rigged_model import RiggedModelWithLinearBlendShapes
+
+import contextlib
+import io
+
+# Anny skins with NVIDIA warp, whose start-up banner would pollute our stdout (and --json).
+with contextlib.redirect_stdout(io.StringIO()):
+    import anny.skinning.warp_skinning  # noqa: F401
+    import anny.utils.warp_mesh_utils  # noqa: F401
+    import warp
+
+    warp.config.quiet = True
+from anny.models.rigged_model import RiggedModelWithLinearBlendShapes  # noqa: E402
 
 from primocap.body.base import BodyModel, BodyOutput
 from primocap.errors import PrimocapError
@@ -89,12 +100,6 @@ def _build_anny(topology: str, skinning: str):
         import anny.paths
     except ImportError as e:  # pragma: no cover - anny is a core dependency
         raise PrimocapError("the Anny body model is not installed", hint="pip install anny") from e
-    try:  # Anny skins with NVIDIA warp, whose start-up banner would pollute our stdout
-        import warp
-
-        warp.config.quiet = True
-    except ImportError:  # pragma: no cover
-        pass
     if "ANNY_CACHE_DIR" not in os.environ:
         anny.paths.set_anny_cache_path(anny_cache_dir())
     return anny.Anny(rig=RIG, topology=topology, skinning_method=skinning)

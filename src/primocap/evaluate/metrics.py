@@ -308,9 +308,9 @@ def _nn_dense(
             if ragged_q:
                 D.masked_fill_(~mq[s:e, None, :], float("inf"))
             if need_pq:
-                out_pq.append(D.argmin(dim=2))
+                out_pq.append(D.min(dim=2).indices)  # min is faster than argmin on CPU
             if need_qp:
-                out_qp.append(D.argmin(dim=1))
+                out_qp.append(D.min(dim=1).indices)
             del D
     return (torch.cat(out_pq) if need_pq else None, torch.cat(out_qp) if need_qp else None)
 
