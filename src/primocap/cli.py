@@ -198,17 +198,26 @@ class DataImportCmd:
         print(f"wrote {m.num_frames} frames ({m.duration:.2f} s) to {self.out}")
 
 
+def _train_prior_cmd():
+    from primocap.train.prior import TrainPriorConfig
+
+    return TrainPriorConfig
+
+
 COMMANDS = {
     "synth": SynthCmd,
     "evaluate": EvaluateCmd,
     "data prepare": DataPrepareCmd,
     "data import": DataImportCmd,
+    "train prior": _train_prior_cmd,
 }
+LAZY = {"train prior"}
 
 
 def _usage() -> str:
     lines = ["usage: primocap COMMAND [--help]", "", "commands:"]
     for name, cls in COMMANDS.items():
+        cls = cls() if name in LAZY else cls
         lines.append(f"  {name:<16} {(cls.__doc__ or '').strip().splitlines()[0]}")
     return "\n".join(lines)
 
@@ -231,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
-        cfg = tyro.cli(COMMANDS[name], args=rest, prog=f"primocap {name}")
+        cls = COMMANDS[name]() if name in LAZY else COMMANDS[name]
+        cfg = tyro.cli(cls, args=rest, prog=f"primocap {name}")
         cfg.run()
     except PrimocapError as e:
         if debug:

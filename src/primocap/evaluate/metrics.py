@@ -55,7 +55,8 @@ __all__ = [
     "mpjpe_mm",
 ]
 
-_DENSE_MAX_ELEMENTS = 2**26  # distance-matrix entries per chunk of frames in the dense path
+# distance-matrix entries per chunk of frames in the dense path (CPU prefers cache-sized chunks)
+_DENSE_MAX_ELEMENTS = {"cuda": 2**26, "cpu": 2**22}
 
 
 def _safe_norm(diff: torch.Tensor) -> torch.Tensor:
@@ -153,9 +154,7 @@ def _as_padded(
             dtype = torch.promote_types(dtype, f.dtype)
         frames = [f.to(dtype) for f in frames]
         lens = [int(f.shape[0]) for f in frames]
-        padded = torch.nn.utils.rnn.pad_sequence(frames, batch_first=True)
-        if padded.ndim != 3:  # all frames empty: pad_sequence gives (T, 0, 3) anyway, but be sure
-            padded = padded.reshape(len(frames), 0, 3)
+        padded = torch.nn.utils.rnn.pad_sequence(frames, batch_first=True)  # (T, Nmax, 3)
     else:
         padded = _to_tensor(x, name)
         if padded.ndim != 3 or padded.shape[-1] != 3:
@@ -290,7 +289,8 @@ def _nn_dense(
     T, N, _ = P.shape
     M = Q.shape[1]
     if chunk_frames is None:
-        chunk_frames = max(1, _DENSE_MAX_ELEMENTS // max(1, N * M))
+        budget = _DENSE_MAX_ELEMENTS["cuda" if P.device.type == "cuda" else "cpu"]
+        chunk_frames = max(1, budget // max(1, N * M))
     if chunk_frames < 1:
         raise PrimocapError(f"dense_chunk_frames must be >= 1, got {chunk_frames}")
     dev = P.device
@@ -343,9 +343,11 @@ def chamfer_distance(
         surface_lengths: ``(T,)`` valid samples per frame of a padded ``surface``.
         method: ``"kdtree"`` (scipy cKDTree on detached CPU copies, one tree per frame and
             direction), ``"dense"`` (``torch.cdist`` on padded tensors, chunked over frames to
-            about ``2**26`` matrix entries per chunk; for GPU) or ``"auto"`` (dense when the
-            tensors are on CUDA, else kdtree). Both give the same value and gradients (up to
-            exact ties between neighbours).
+            about ``2**26`` matrix entries per chunk on CUDA, ``2**22`` on CPU; for GPU) or
+            ``"auto"`` (dense when the tensors are on CUDA, else kdtree). Both give the same
+            value and gradients, up to ties between neighbours (in float32 the dense argmin
+            can pick a neighbour within round-off of the nearest; distances are always
+            recomputed exactly on the chosen pairs).
         reduction: ``"mean"`` -> scalar mean over frames; ``"none"`` -> ``(T,)`` per frame.
         directions: ``"both"`` (the symmetric CD, halved sum), ``"points_to_surface"`` or
             ``"surface_to_points"`` (one mean, not halved).

@@ -1,0 +1,1 @@
+"""The motion prior of latent primitives: encoders, implicit-in-time decoder, checkpoints."""

@@ -1,0 +1,88 @@
+"""Self-describing checkpoints in safetensors (no pickle): weights + JSON metadata.
+
+Metadata: ``kind`` (``motion-prior``), ``config`` (the PriorConfig fields), ``normalisation``,
+``body_model``, ``joint_names`` (all joints of the body) and ``modelled_joints``, ``licence``
+(of the training data), ``step``, plus free ``extra``. Loading is strict: every weight must
+match the architecture the config describes.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from primocap.errors import PrimocapError
+from primocap.io.atomic import atomic_path
+from primocap.model.config import Normalisation, PriorConfig
+
+
+def save_checkpoint(path, module: torch.nn.Module, meta: dict, force: bool = True) -> Path:
+    path = Path(path)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
+    with atomic_path(path, force=force) as tmp:
+        save_file(tensors, str(tmp), metadata={"primocap": json.dumps(meta)})
+    return path
+
+
+def read_checkpoint(path) -> tuple[dict, dict]:
+    """-> (metadata dict, state dict)."""
+    path = Path(path)
+    if not path.exists():
+        raise PrimocapError("checkpoint not found", path)
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            raw = (f.metadata() or {}).get("primocap")
+        state = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise PrimocapError(f"not a readable safetensors checkpoint ({e})", path) from None
+    if raw is None:
+        raise PrimocapError("not a primocap checkpoint (no metadata)", path)
+    return json.loads(raw), state
+
+
+def prior_meta(cfg: PriorConfig, norm: Normalisation, body, licence, step: int, extra: dict | None = None) -> dict:
+    return {
+        "kind": "motion-prior",
+        "config": asdict(cfg),
+        "normalisation": asdict(norm),
+        "body_model": body.body_id,
+        "joint_names": body.joint_names,
+        "modelled_joints": [body.joint_names[i] for i in body.modelled_indices],
+        "licence": licence,
+        "step": step,
+        "extra": extra or {},
+    }
+
+
+def load_prior(path, body=None, map_location="cpu"):
+    """-> (MotionPrior in eval mode, metadata). Checks the body model and joint set if ``body`` is given."""
+    from primocap.model.prior import MotionPrior
+
+    meta, state = read_checkpoint(path)
+    if meta.get("kind") != "motion-prior":
+        raise PrimocapError(f"checkpoint holds a {meta.get('kind')!r}, not a motion prior", path)
+    check_body(meta, body, path)
+    cfg = PriorConfig(**meta["config"])
+    model = MotionPrior(cfg)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise PrimocapError(f"checkpoint weights do not match its config ({str(e).splitlines()[0]})", path) from None
+    return model.to(map_location).eval(), meta
+
+
+def check_body(meta: dict, body, path) -> None:
+    if body is None:
+        return
+    if meta["body_model"] != body.body_id:
+        raise PrimocapError(f"checkpoint was trained for body model {meta['body_model']!r}, not {body.body_id!r}", path)
+    modelled = [body.joint_names[i] for i in body.modelled_indices]
+    if meta["modelled_joints"] != modelled:
+        raise PrimocapError("checkpoint models a different joint set than the body model", path)

@@ -1,0 +1,84 @@
+"""Typed configuration of the motion prior, with named presets."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+
+@dataclass(frozen=True)
+class PriorConfig:
+    """Sizes of the motion prior (paper section 4 / 5.1)."""
+
+    num_primitives: int = 8
+    """m: number of latent primitives per sequence."""
+    latent_dim: int = 256
+    """D: dimension of each latent primitive z_i."""
+    d_model: int = 256
+    """Width of the transformer encoder/decoder."""
+    num_heads: int = 4
+    encoder_layers: int = 3
+    """Transformer encoder layers over the input frames."""
+    decoder_layers: int = 3
+    """Transformer decoder layers producing the m primitive tokens."""
+    ff_dim: int = 512
+    dropout: float = 0.0
+    primitive_hidden: int = 512
+    """Hidden width of the primitive MLP (z_i, beta, t - tau_i) -> pose, translation."""
+    primitive_layers: int = 3
+    segment_hidden: int = 256
+    """Hidden width of the segment MLP (z_i, beta) -> duration d_i, rigid transform R_i."""
+    time_frequencies: int = 8
+    """Sinusoidal encoding of time with frequencies 2^k * pi, k < this."""
+    fixed_segments: bool = False
+    """Ablation: fixed durations d_i = 1/m instead of learned ones."""
+    num_joints: int = 21
+    """Modelled joints (set from the body model)."""
+    shape_dim: int = 6
+    """Body-shape vector length (set from the body model)."""
+
+    @property
+    def frame_dim(self) -> int:
+        return self.num_joints * 6 + 3
+
+
+PRESETS: dict[str, PriorConfig] = {
+    # the paper's sizes: m = 8 primitives of D = 256
+    "paper": PriorConfig(),
+    # trains on two CPU cores in about an hour
+    "cpu": PriorConfig(latent_dim=64, d_model=128, num_heads=4, encoder_layers=2, decoder_layers=2, ff_dim=256,
+                       primitive_hidden=256, primitive_layers=3, segment_hidden=128),
+    # tiny, for tests
+    "tiny": PriorConfig(num_primitives=4, latent_dim=8, d_model=32, num_heads=2, encoder_layers=1, decoder_layers=1,
+                        ff_dim=32, primitive_hidden=32, primitive_layers=2, segment_hidden=16, time_frequencies=4),
+    # Fig. 5 ablations (at CPU scale): one code of 4x the size vs 4 primitives, learned vs fixed segments
+    "ablation-m1": PriorConfig(num_primitives=1, latent_dim=256, d_model=128, encoder_layers=2, decoder_layers=2,
+                               ff_dim=256, primitive_hidden=256, segment_hidden=128),
+    "ablation-m4": PriorConfig(num_primitives=4, latent_dim=64, d_model=128, encoder_layers=2, decoder_layers=2,
+                               ff_dim=256, primitive_hidden=256, segment_hidden=128),
+    "ablation-m4-fixed": PriorConfig(num_primitives=4, latent_dim=64, d_model=128, encoder_layers=2, decoder_layers=2,
+                                     ff_dim=256, primitive_hidden=256, segment_hidden=128, fixed_segments=True),
+}  # fmt: skip
+
+
+def preset(name: str, **overrides) -> PriorConfig:
+    from primocap.errors import PrimocapError
+
+    if name not in PRESETS:
+        raise PrimocapError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **overrides)
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """How motions are normalised for the prior (stored in checkpoints).
+
+    Time: each window is mapped to [0, 1] (``t_norm = (t - t0) / duration``).
+    Translation: the window's mean horizontal root position is subtracted, then everything is
+    divided by ``trans_scale`` metres (heights keep their absolute value, scaled).
+    """
+
+    trans_scale: float = 2.0
+    window_min_s: float = 3.0
+    window_max_s: float = 5.0
+    frames: int = 100
+    extra: dict = field(default_factory=dict)

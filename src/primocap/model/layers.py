@@ -1,0 +1,71 @@
+"""Building blocks: time encoding, the transformer set-to-m-tokens encoder, MLPs."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def time_encoding(t: torch.Tensor, num_freq: int) -> torch.Tensor:
+    """Sinusoidal encoding of normalised time: (...,) -> (..., 1 + 2 * num_freq).
+
+    Frequencies 2^k * pi for k < num_freq; the raw time is kept as the first feature.
+    """
+    freqs = (2.0 ** torch.arange(num_freq, device=t.device, dtype=t.dtype)) * math.pi
+    a = t[..., None] * freqs
+    return torch.cat([t[..., None], torch.sin(a), torch.cos(a)], dim=-1)
+
+
+def mlp(dims: list[int], out_init_scale: float | None = None) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            layers.append(nn.GELU())
+    if out_init_scale is not None:
+        with torch.no_grad():
+            layers[-1].weight.mul_(out_init_scale)
+            layers[-1].bias.zero_()
+    return nn.Sequential(*layers)
+
+
+class SequenceToPrimitives(nn.Module):
+    """Transformer seq2seq: n per-frame embeddings (with time) -> m Gaussian tokens.
+
+    A transformer encoder runs over the frames (a padding mask handles ragged batches); a
+    transformer decoder with m learned queries cross-attends to them; each output token is read
+    as (mu_i, log sigma_i^2) of a D-dimensional Gaussian.
+    """
+
+    def __init__(self, d_in: int, d_model: int, heads: int, enc_layers: int, dec_layers: int, ff: int,
+                 dropout: float, m: int, latent_dim: int, num_freq: int):  # fmt: skip
+        super().__init__()
+        self.num_freq = num_freq
+        tdim = 1 + 2 * num_freq
+        self.embed = nn.Linear(d_in + tdim, d_model)
+        enc = nn.TransformerEncoderLayer(d_model, heads, ff, dropout, batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(enc, enc_layers, enable_nested_tensor=False)
+        dec = nn.TransformerDecoderLayer(d_model, heads, ff, dropout, batch_first=True, norm_first=True)
+        self.decoder = nn.TransformerDecoder(dec, dec_layers)
+        self.queries = nn.Parameter(torch.randn(m, d_model) * 0.02)
+        self.norm = nn.LayerNorm(d_model)
+        self.head = nn.Linear(d_model, 2 * latent_dim)
+
+    def forward(self, feats: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None):
+        """
+        Args:
+            feats: (B, n, d_in) per-frame features (already embedded by a perceptron or PointNet).
+            t: (B, n) normalised timestamps in [0, 1].
+            mask: (B, n) bool, True for valid frames (None: all valid).
+        Returns:
+            mu, logvar: (B, m, D).
+        """
+        x = self.embed(torch.cat([feats, time_encoding(t, self.num_freq)], dim=-1))
+        pad = None if mask is None else ~mask
+        mem = self.encoder(x, src_key_padding_mask=pad)
+        q = self.queries.expand(x.shape[0], -1, -1)
+        y = self.norm(self.decoder(q, mem, memory_key_padding_mask=pad))
+        mu, logvar = self.head(y).chunk(2, dim=-1)
+        return mu, logvar.clamp(-12, 6)

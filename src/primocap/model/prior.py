@@ -1,0 +1,158 @@
+"""The motion prior: parametric encoder + implicit-in-time decoder of latent primitives.
+
+Shapes: B sequences, n frames, m primitives, D latent dims, J modelled joints, S shape dims.
+Time is normalised to [0, 1] per window; translations are normalised (see
+:class:`primocap.model.config.Normalisation`). Rotations are 6D (first two columns, see
+:mod:`primocap.geometry.rotations`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from primocap.geometry.rotations import sixd_to_rotmat
+from primocap.model.config import PriorConfig
+from primocap.model.layers import SequenceToPrimitives, mlp, time_encoding
+
+IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+
+
+@dataclass
+class Decoded:
+    """Decoder output.
+
+    Attributes:
+        pose6d: (B, n, J, 6) blended local rotations (6D, not yet orthonormalised).
+        rotations: (B, n, J, 3, 3) orthonormalised rotations.
+        trans: (B, n, 3) normalised root translation.
+        seg_pose6d: (B, m, n, J, 6) per-segment poses after R_i.
+        seg_trans: (B, m, n, 3) per-segment translations after R_i.
+        masks: (B, m, n) Gaussian temporal masks G_i(t).
+        durations: (B, m) d_i; starts: (B, m) tau_i (normalised time).
+    """
+
+    pose6d: torch.Tensor
+    rotations: torch.Tensor
+    trans: torch.Tensor
+    seg_pose6d: torch.Tensor
+    seg_trans: torch.Tensor
+    masks: torch.Tensor
+    durations: torch.Tensor
+    starts: torch.Tensor
+
+
+class ParametricEncoder(nn.Module):
+    """Per-frame (6D rotations of the modelled joints, normalised translation) through one shared
+    perceptron, then the transformer to m Gaussians."""
+
+    def __init__(self, cfg: PriorConfig):
+        super().__init__()
+        self.frame = nn.Sequential(nn.Linear(cfg.frame_dim, cfg.d_model), nn.GELU())
+        self.seq = SequenceToPrimitives(cfg.d_model, cfg.d_model, cfg.num_heads, cfg.encoder_layers, cfg.decoder_layers,
+                                        cfg.ff_dim, cfg.dropout, cfg.num_primitives, cfg.latent_dim, cfg.time_frequencies)  # fmt: skip
+
+    def forward(self, pose6d: torch.Tensor, trans: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None):
+        """pose6d (B, n, J, 6), trans (B, n, 3) normalised, t (B, n) in [0, 1] -> mu, logvar (B, m, D)."""
+        B, n = pose6d.shape[:2]
+        x = torch.cat([pose6d.reshape(B, n, -1), trans], dim=-1)
+        return self.seq(self.frame(x), t, mask)
+
+
+class ImplicitDecoder(nn.Module):
+    """(z_1..z_m, beta, t) -> pose and translation at any normalised times t (paper eq. 1)."""
+
+    def __init__(self, cfg: PriorConfig):
+        super().__init__()
+        self.cfg = cfg
+        tdim = 1 + 2 * cfg.time_frequencies
+        out = cfg.num_joints * 6 + 3
+        self.primitive = mlp([cfg.latent_dim + cfg.shape_dim + tdim] + [cfg.primitive_hidden] * (cfg.primitive_layers - 1) + [out], 0.1)
+        # segment MLP -> duration (1), yaw (cos, sin) (2), translation (3)
+        self.segment = mlp([cfg.latent_dim + cfg.shape_dim, cfg.segment_hidden, cfg.segment_hidden, 6], 0.1)
+        m = cfg.num_primitives
+        with torch.no_grad():  # start at d_i = 1/m, R_i = identity
+            self.segment[-1].bias.copy_(torch.tensor([math.log(math.expm1(1.0 / m)), 1.0, 0.0, 0.0, 0.0, 0.0]))
+        self.register_buffer("identity6d", torch.tensor(IDENTITY_6D), persistent=False)
+
+    def segments(self, z: torch.Tensor, beta: torch.Tensor):
+        """-> durations (B, m), starts (B, m), yaw rotations (B, m, 3, 3), translations (B, m, 3)."""
+        B, m, _ = z.shape
+        s = self.segment(torch.cat([z, beta[:, None].expand(-1, m, -1)], dim=-1))
+        if self.cfg.fixed_segments:
+            d = torch.full((B, m), 1.0 / m, dtype=z.dtype, device=z.device)
+        else:
+            d = F.softplus(s[..., 0]) + 1e-3
+        tau = torch.cumsum(d, dim=-1) - d
+        cs = F.normalize(s[..., 1:3], dim=-1, eps=1e-6)
+        c, si = cs[..., 0], cs[..., 1]
+        zero, one = torch.zeros_like(c), torch.ones_like(c)
+        R = torch.stack([c, -si, zero, si, c, zero, zero, zero, one], -1).reshape(B, m, 3, 3)
+        return d, tau, R, s[..., 3:6]
+
+    def forward(self, z: torch.Tensor, beta: torch.Tensor, t: torch.Tensor) -> Decoded:
+        """
+        Args:
+            z: (B, m, D) latent primitives; beta: (B, S) body shape; t: (B, n) normalised times.
+        """
+        B, m, _ = z.shape
+        n = t.shape[1]
+        J = self.cfg.num_joints
+        d, tau, R, offs = self.segments(z, beta)
+        local_t = t[:, None, :] - tau[:, :, None]  # (B, m, n)
+        inp = torch.cat(
+            [z[:, :, None].expand(-1, -1, n, -1), beta[:, None, None].expand(-1, m, n, -1), time_encoding(local_t, self.cfg.time_frequencies)],
+            dim=-1,
+        )
+        out = self.primitive(inp)  # (B, m, n, 6J + 3)
+        pose = out[..., : 6 * J].reshape(B, m, n, J, 6) + self.identity6d
+        tr = out[..., 6 * J :]
+        # R_i: segment space -> input space, on the root orientation and the translation
+        Rb = R[:, :, None]  # (B, m, 1, 3, 3)
+        root = pose[..., 0, :].reshape(B, m, n, 2, 3)
+        root = (Rb[:, :, :, None] @ root[..., None]).squeeze(-1).reshape(B, m, n, 6)
+        pose = torch.cat([root[..., None, :], pose[..., 1:, :]], dim=-2)
+        tr = (Rb @ tr[..., None]).squeeze(-1) + offs[:, :, None]
+        center = tau + d / 2
+        logits = -(((t[:, None, :] - center[:, :, None]) / (d[:, :, None] / 2)) ** 2)  # (B, m, n)
+        w = torch.softmax(logits, dim=1)
+        pose6d = (w[..., None, None] * pose).sum(1)
+        trans = (w[..., None] * tr).sum(1)
+        return Decoded(pose6d, sixd_to_rotmat(pose6d), trans, pose, tr, logits.exp(), d, tau)
+
+
+class MotionPrior(nn.Module):
+    """Parametric encoder + implicit decoder (the stage-1 VAE)."""
+
+    def __init__(self, cfg: PriorConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = ParametricEncoder(cfg)
+        self.decoder = ImplicitDecoder(cfg)
+
+    @staticmethod
+    def sample(mu: torch.Tensor, logvar: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Reparametrisation: z = mu + eps * sigma."""
+        eps = torch.randn(mu.shape, dtype=mu.dtype, device=mu.device, generator=generator)
+        return mu + eps * torch.exp(0.5 * logvar)
+
+    def forward(self, pose6d, trans, t, beta, mask=None, t_out=None, sample: bool = True):
+        """Encode and decode: -> (Decoded at ``t_out`` (default ``t``), mu, logvar)."""
+        mu, logvar = self.encoder(pose6d, trans, t, mask)
+        z = self.sample(mu, logvar) if sample else mu
+        return self.decoder(z, beta, t if t_out is None else t_out), mu, logvar
+
+
+def kl_standard_normal(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu, sigma) || N(0, I)) summed over D, averaged over primitives and batch."""
+    return (0.5 * (mu.pow(2) + logvar.exp() - 1 - logvar).sum(-1)).mean()
+
+
+def kl_gaussians(mu_p, logvar_p, mu_q, logvar_q) -> torch.Tensor:
+    """KL(N(mu_p, sigma_p) || N(mu_q, sigma_q)) summed over D, averaged over the rest (eq. 5)."""
+    vp, vq = logvar_p.exp(), logvar_q.exp()
+    return (0.5 * (logvar_q - logvar_p + (vp + (mu_p - mu_q) ** 2) / vq - 1).sum(-1)).mean()

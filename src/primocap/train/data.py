@@ -1,0 +1,99 @@
+"""Training windows drawn from a :class:`primocap.data.prepare.MotionCache`.
+
+Each sample is a random window of 3-5 s (configurable) of one clip, ``n`` frames drawn at
+random (sorted, irregular timestamps), with random yaw, optional left/right mirroring,
+horizontal centring, translation and time normalisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from primocap.geometry.rotations import rotmat_to_6d, sixd_to_rotmat
+from primocap.model.config import Normalisation
+
+
+@dataclass
+class Batch:
+    """A training batch. Shapes: B windows, n frames, J modelled joints, Ja all joints."""
+
+    pose6d: torch.Tensor  # (B, n, J, 6)
+    trans: torch.Tensor  # (B, n, 3) normalised
+    t: torch.Tensor  # (B, n) in [0, 1]
+    beta: torch.Tensor  # (B, S)
+    center: torch.Tensor  # (B, 3) subtracted before scaling (metres)
+    duration: torch.Tensor  # (B,) seconds
+
+
+def mirror_permutation(joint_names: list[str]) -> list[int]:
+    """Index of each joint's left/right twin (itself for central joints)."""
+    out = []
+    for n in joint_names:
+        twin = n
+        for a, b in (("Left", "Right"), ("Right", "Left"), ("LHip", "RHip"), ("RHip", "LHip"), ("LThumb", "RThumb"), ("RThumb", "LThumb")):
+            if n.startswith(a):
+                twin = b + n[len(a):]
+                break
+        out.append(joint_names.index(twin) if twin in joint_names else joint_names.index(n))
+    return out
+
+
+class WindowSampler:
+    """Random windows from the clips of one split, reproducible from (seed, step)."""
+
+    def __init__(self, cache, split: str, modelled: list[int], norm: Normalisation, mirror: bool = True, seed: int = 0):
+        self.cache = cache
+        self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
+        if not self.clips:
+            from primocap.errors import PrimocapError
+
+            raise PrimocapError(f"the cache has no clips in split {split!r}", cache.root)
+        self.modelled = torch.as_tensor(modelled)
+        self.norm = norm
+        self.mirror = mirror
+        self.seed = seed
+        frames = np.array([cache.clips[c]["frames"] for c in self.clips], dtype=np.float64)
+        self.p = frames / frames.sum()
+        names = cache.meta["joint_names"]
+        perm = mirror_permutation(names)
+        self.mirror_perm = torch.as_tensor(perm)[self.modelled]
+        # map full joint indices of the mirrored twins back into the modelled subset
+        mod = list(modelled)
+        self.mirror_mod = torch.as_tensor([mod.index(perm[j]) if perm[j] in mod else i for i, j in enumerate(mod)])
+
+    def batch(self, step: int, batch_size: int) -> Batch:
+        rng = np.random.default_rng([self.seed, step])
+        out = [self.window(rng) for _ in range(batch_size)]
+        return Batch(*(torch.stack(x) for x in zip(*out)))
+
+    def window(self, rng, duration: float | None = None, clip: int | None = None, frames: int | None = None):
+        norm = self.norm
+        c = self.clips[rng.choice(len(self.clips), p=self.p)] if clip is None else clip
+        a, b = int(self.cache.offsets[c]), int(self.cache.offsets[c + 1])
+        times = np.asarray(self.cache.times[a:b], dtype=np.float64)
+        dur = rng.uniform(norm.window_min_s, norm.window_max_s) if duration is None else duration
+        dur = min(dur, times[-1] - times[0])
+        start_max = times[-1] - dur
+        t0 = rng.uniform(times[0], start_max) if start_max > times[0] else times[0]
+        idx = np.nonzero((times >= t0) & (times <= t0 + dur + 1e-6))[0]
+        n = norm.frames if frames is None else frames
+        pick = np.sort(rng.choice(idx, size=n, replace=len(idx) < n)) if len(idx) != n else idx
+        r6 = torch.from_numpy(np.asarray(self.cache.rot6d[a + pick], dtype=np.float32))[:, self.modelled]  # (n, J, 6)
+        tr = torch.from_numpy(np.asarray(self.cache.trans[a + pick], dtype=np.float32))
+        t = torch.from_numpy(((times[pick] - times[idx[0]]) / max(dur, 1e-6)).astype(np.float32))
+        beta = torch.from_numpy(np.asarray(self.cache.shapes[c], dtype=np.float32))
+        R = sixd_to_rotmat(r6)
+        if self.mirror and rng.random() < 0.5:
+            M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
+            R = (M @ R @ M)[:, self.mirror_mod]
+            tr = tr * torch.tensor([-1.0, 1.0, 1.0])
+        yaw = rng.uniform(-np.pi, np.pi)
+        Ry = torch.tensor([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]], dtype=torch.float32)
+        R[:, 0] = Ry @ R[:, 0]
+        tr = tr @ Ry.T
+        center = torch.cat([tr[:, :2].mean(0), torch.zeros(1)])
+        trn = (tr - center) / norm.trans_scale
+        return rotmat_to_6d(R), trn, t, beta, center, torch.tensor(float(dur))

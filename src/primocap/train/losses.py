@@ -1,0 +1,50 @@
+"""Stage-1 losses, paper eqs. (2)-(4)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from primocap.model.prior import Decoded, kl_standard_normal
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of L = L_global + L_segment + lambda_KL L_KL + lambda_reg L_reg."""
+
+    trans: float = 1.0
+    """Weight of the translation part of the parametric reconstruction."""
+    vertex: float = 10.0
+    """lambda_3D: per-vertex squared error (m^2) on the decimated mesh."""
+    segment: float = 1.0
+    kl: float = 1e-4
+    """lambda_KL (after annealing)."""
+    kl_anneal_steps: int = 2000
+    """Linear KL warm-up from 0 over this many steps (0: none)."""
+    reg: float = 1.0
+    """lambda_reg on sum_i (d_i - 1/m)^2."""
+
+
+def prior_losses(dec: Decoded, mu, logvar, pose6d, trans, w: LossWeights, step: int, vertex_term=None) -> dict[str, torch.Tensor]:
+    """All terms (each a scalar) and their weighted ``total``.
+
+    Args:
+        dec: decoder output at the input timestamps; pose6d (B, n, J, 6), trans (B, n, 3) ground truth.
+        vertex_term: optional precomputed per-vertex squared error (scalar, m^2).
+    """
+    m = dec.seg_pose6d.shape[1]
+    rec_pose = (dec.pose6d - pose6d).pow(2).mean()
+    rec_trans = (dec.trans - trans).pow(2).mean()
+    seg_err = (dec.seg_pose6d - pose6d[:, None]).pow(2).mean((-1, -2)) + w.trans * (dec.seg_trans - trans[:, None]).pow(2).mean(-1)
+    segment = (dec.masks * seg_err).mean()
+    kl = kl_standard_normal(mu, logvar)
+    reg = (dec.durations - 1.0 / m).pow(2).sum(-1).mean()
+    anneal = min(1.0, step / w.kl_anneal_steps) if w.kl_anneal_steps > 0 else 1.0
+    out = {"rec_pose": rec_pose, "rec_trans": rec_trans, "segment": segment, "kl": kl, "reg": reg}
+    total = rec_pose + w.trans * rec_trans + w.segment * segment + anneal * w.kl * kl + w.reg * reg
+    if vertex_term is not None:
+        out["vertex"] = vertex_term
+        total = total + w.vertex * vertex_term
+    out["total"] = total
+    return out

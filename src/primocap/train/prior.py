@@ -1,0 +1,272 @@
+"""Stage 1: train the motion prior on a prepared motion cache.
+
+``primocap train prior --data CACHE --preset cpu --out RUN``. The run folder holds
+``last.safetensors`` / ``best.safetensors`` (self-describing checkpoints), ``optim.pt``
+(optimiser state, loaded with ``weights_only=True``), ``state.json``, ``metrics.jsonl`` (one
+line per logged step, no gaps or duplicates across resumes) and ``loss.png``. The data order is
+a function of (seed, step), so ``--resume`` continues exactly where the last checkpoint was.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from primocap.errors import PrimocapError
+from primocap.geometry.rotations import sixd_to_rotmat
+from primocap.io.atomic import atomic_path, write_text_atomic
+from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
+from primocap.model.config import Normalisation, PriorConfig, preset
+from primocap.model.prior import MotionPrior
+from primocap.train.data import Batch, WindowSampler
+from primocap.train.losses import LossWeights, prior_losses
+
+
+@dataclass
+class TrainPriorConfig:
+    data: Path
+    """Motion cache written by `primocap data prepare`."""
+    out: Path
+    """Run folder (checkpoints, metrics.jsonl, loss.png)."""
+    preset: str = "cpu"
+    """Model preset: paper, cpu, tiny, ablation-m1, ablation-m4, ablation-m4-fixed."""
+    steps: int = 20000
+    batch_size: int = 24
+    frames: int = 64
+    """n: frames drawn per training window (the paper uses 100)."""
+    lr: float = 3e-4
+    weight_decay: float = 0.0
+    warmup_steps: int = 200
+    vertex_frames: int = 64
+    """Frames per batch on which the per-vertex loss is computed (0: no vertex loss)."""
+    val_every: int = 500
+    val_batches: int = 4
+    ckpt_every: int = 250
+    log_every: int = 25
+    seed: int = 0
+    max_minutes: float | None = None
+    """Stop (with a checkpoint) after this much wall time."""
+    bf16: bool = True
+    """bf16 autocast on CPU (about 2x faster here)."""
+    resume: bool = False
+    """Continue the run in --out from its last checkpoint."""
+    force: bool = False
+    """Start afresh in an existing --out."""
+    threads: int | None = None
+    weights: LossWeights = field(default_factory=LossWeights)
+
+    def run(self):
+        train_prior(self)
+
+
+def _lr(step, cfg: TrainPriorConfig):
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    p = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def full_rotations(pose6d: torch.Tensor, modelled: list[int], num_joints: int) -> torch.Tensor:
+    """(..., J_mod, 6) -> (..., J_all, 3, 3) with the unmodelled joints at identity."""
+    R = sixd_to_rotmat(pose6d)
+    out = torch.eye(3, dtype=R.dtype, device=R.device).expand(*R.shape[:-3], num_joints, 3, 3).clone()
+    out[..., modelled, :, :] = R
+    return out
+
+
+def vertex_loss(body, dec, batch: Batch, modelled, norm: Normalisation, k: int, gen: torch.Generator):
+    """Mean squared per-vertex error (m^2) on k random frames of the batch."""
+    B, n = batch.t.shape
+    idx = torch.randperm(B * n, generator=gen)[:k]
+    bi = idx // n
+
+    def verts(p6, tr):
+        R = full_rotations(p6.reshape(B * n, *p6.shape[2:])[idx].float(), modelled, body.num_joints)
+        T = (tr.reshape(B * n, 3)[idx].float() * norm.trans_scale + batch.center[bi])
+        return body(batch.beta[bi], R, T).vertices
+
+    with torch.no_grad():
+        gt = verts(batch.pose6d, batch.trans)
+    pr = verts(dec.pose6d, dec.trans)
+    return (pr - gt).pow(2).sum(-1).mean()
+
+
+def train_prior(cfg: TrainPriorConfig) -> Path:
+    from primocap.body.registry import load_body
+    from primocap.data.prepare import MotionCache
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    if cfg.steps < 1 or cfg.batch_size < 1 or cfg.frames < 2:
+        raise PrimocapError("--steps and --batch-size must be >= 1 and --frames >= 2")
+    if out.exists() and not (cfg.resume or cfg.force):
+        raise PrimocapError("run folder exists; pass --resume to continue it or --force to start afresh", out)
+    cache = MotionCache.load(cfg.data)
+    body = load_body("anny", resolution="decimated")
+    if cache.meta["body_model"] != body.body_id:
+        raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
+    modelled = body.modelled_indices
+    mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim)
+    norm = Normalisation(frames=cfg.frames)
+    licence = "; ".join(cache.meta["licence"])
+    torch.manual_seed(cfg.seed)
+    model = MotionPrior(mcfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step, best = 0, float("inf")
+    metrics_path = out / "metrics.jsonl"
+    if cfg.resume and (out / "last.safetensors").exists():
+        meta, state = read_checkpoint(out / "last.safetensors")
+        if meta["config"] != asdict(mcfg):
+            raise PrimocapError("the run was started with another model config; use the same --preset", out)
+        model.load_state_dict(state, strict=True)
+        opt.load_state_dict(torch.load(out / "optim.pt", weights_only=True))
+        st = json.loads((out / "state.json").read_text())
+        step, best = st["step"], st["best"]
+        _truncate_metrics(metrics_path, step)
+        print(f"resuming {out} at step {step}")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        for f in ("metrics.jsonl", "last.safetensors", "best.safetensors", "optim.pt", "state.json"):
+            (out / f).unlink(missing_ok=True)
+        write_text_atomic(out / "config.json", json.dumps(_jsonable(asdict(cfg)), indent=1))
+    train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
+    val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None
+    t_start = time.time()
+    bar = tqdm(total=cfg.steps, initial=step, desc="train prior", unit="step")
+    model.train()
+    last_log = None
+
+    def checkpoint(kind):
+        meta = prior_meta(mcfg, norm, body, licence, step, {"train": _jsonable(asdict(cfg))})
+        save_checkpoint(out / f"{kind}.safetensors", model, meta)
+
+    while step < cfg.steps:
+        batch = train.batch(step, cfg.batch_size)
+        for g in opt.param_groups:
+            g["lr"] = _lr(step, cfg)
+        gen = torch.Generator().manual_seed(cfg.seed * 1000003 + step)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            dec, mu, logvar = model(batch.pose6d, batch.trans, batch.t, batch.beta)
+        dec = _float(dec)
+        vt = vertex_loss(body, dec, batch, modelled, norm, cfg.vertex_frames, gen) if cfg.vertex_frames else None
+        losses = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, cfg.weights, step, vt)
+        opt.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        bar.update()
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            rec = {"step": step, "lr": opt.param_groups[0]["lr"], "time_s": round(time.time() - t_start, 1)}
+            rec.update({k: float(v) for k, v in losses.items()})
+            if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+                rec.update(validate(model, val, body, modelled, norm, cfg))
+                if rec["val_mpjpe_mm"] < best:
+                    best = rec["val_mpjpe_mm"]
+                    checkpoint("best")
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            last_log = rec
+            bar.set_postfix(loss=f"{rec['total']:.4f}", rec=f"{rec['rec_pose']:.4f}", kl=f"{rec['kl']:.1f}")
+        stop = cfg.max_minutes is not None and (time.time() - t_start) / 60 > cfg.max_minutes
+        if step % cfg.ckpt_every == 0 or step == cfg.steps or stop:
+            checkpoint("last")
+            with atomic_path(out / "optim.pt") as tmp:
+                torch.save(opt.state_dict(), tmp)
+            write_text_atomic(out / "state.json", json.dumps({"step": step, "best": best}))
+        if stop:
+            print(f"stopping after {cfg.max_minutes} minutes at step {step}")
+            break
+    bar.close()
+    if not (out / "best.safetensors").exists():
+        checkpoint("best")
+    plot_metrics(metrics_path, out / "loss.png")
+    if last_log:
+        print(json.dumps(last_log))
+    return out
+
+
+def _float(dec):
+    from dataclasses import fields, replace
+
+    return replace(dec, **{f.name: getattr(dec, f.name).float() for f in fields(dec)})
+
+
+@torch.no_grad()
+def validate(model, sampler: WindowSampler, body, modelled, norm, cfg) -> dict:
+    model.eval()
+    errs, recs = [], []
+    for i in range(cfg.val_batches):
+        b = sampler.batch(10_000_000 + i, cfg.batch_size)
+        dec, mu, lv = model(b.pose6d, b.trans, b.t, b.beta, sample=False)
+        recs.append(float((dec.pose6d - b.pose6d).pow(2).mean()))
+        errs.append(mpjpe_batch(body, dec, b, modelled, norm))
+    model.train()
+    return {"val_rec_pose": float(np.mean(recs)), "val_mpjpe_mm": float(np.mean(errs))}
+
+
+def mpjpe_batch(body, dec, b: Batch, modelled, norm) -> float:
+    """MPJPE (mm) of the decoded batch against its ground truth, over all body joints."""
+    B, n = b.t.shape
+
+    def joints(p6, tr):
+        R = full_rotations(p6.reshape(B * n, *p6.shape[2:]).float(), modelled, body.num_joints)
+        T = tr.reshape(B, n, 3).float() * norm.trans_scale + b.center[:, None]
+        bb = b.beta[:, None].expand(B, n, -1).reshape(B * n, -1)
+        return body(bb, R, T.reshape(B * n, 3)).joints
+
+    return float((joints(dec.pose6d, dec.trans) - joints(b.pose6d, b.trans)).norm(dim=-1).mean() * 1000)
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop logged lines past ``step`` (written after the last checkpoint of a killed run)."""
+    if not path.exists():
+        return
+    keep = [l for l in path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= step]
+    write_text_atomic(path, "".join(l + "\n" for l in keep))
+
+
+def _jsonable(d):
+    return json.loads(json.dumps(d, default=str))
+
+
+def plot_metrics(metrics_path: Path, png: Path) -> None:
+    """Loss curves (log scale) to a PNG; silently skipped if matplotlib is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    if not metrics_path.exists():
+        return
+    rows = [json.loads(l) for l in metrics_path.read_text().splitlines() if l.strip()]
+    if not rows:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for k in ("total", "rec_pose", "segment", "vertex", "rec_trans"):
+        pts = [(r["step"], r[k]) for r in rows if k in r]
+        if pts:
+            axes[0].plot(*zip(*pts), label=k)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].legend()
+    pts = [(r["step"], r["val_mpjpe_mm"]) for r in rows if "val_mpjpe_mm" in r]
+    if pts:
+        axes[1].plot(*zip(*pts), "o-")
+    axes[1].set_title("validation MPJPE (mm)")
+    axes[1].set_xlabel("step")
+    fig.tight_layout()
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
