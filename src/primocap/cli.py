@@ -145,6 +145,63 @@ class EvaluateCmd:
 
 
 @dataclass
+class EvaluatePriorCmd:
+    """Auto-encode held-out motions with the prior: MPJPE (mm) per sequence duration (paper Fig. 4)."""
+
+    motions: list[str] = field(default_factory=lambda: ["test"])
+    """BVH files (any mapped skeleton), primocap motion npz files, or a split name of --data (train/val/test)."""
+    checkpoint: Path | None = None
+    """Motion-prior checkpoint (default: the shipped prior)."""
+    data: Path | None = None
+    """Motion cache holding the split named in --motions."""
+    durations: str = "0.2,0.5,1,2,3,4,5,6,8"
+    """Comma-separated window durations in seconds."""
+    max_windows: int = 8
+    """Windows per motion and duration."""
+    json: bool = False
+    plot: Path | None = None
+    """Write the MPJPE-vs-duration curve to this PNG."""
+
+    def run(self):
+        from primocap.body.registry import load_body
+        from primocap.evaluate.prior_eval import evaluate_prior, plot_curve
+        from primocap.model.checkpoint import load_prior
+        from primocap.model.shipped import shipped_prior_path
+
+        body = load_body("anny", resolution="decimated")
+        ckpt = self.checkpoint or shipped_prior_path()
+        model, meta = load_prior(ckpt, body)
+        try:
+            durations = [float(x) for x in self.durations.split(",") if x.strip()]
+        except ValueError:
+            raise PrimocapError(f"--durations must be comma-separated seconds, got {self.durations!r}") from None
+        if not durations or min(durations) <= 0:
+            raise PrimocapError("--durations must be positive")
+        motions = []
+        for item in self.motions:
+            if item in ("train", "val", "test"):
+                if self.data is None:
+                    raise PrimocapError(f"--motions {item} names a split: pass --data CACHE")
+                from primocap.data.prepare import MotionCache
+
+                cache = MotionCache.load(self.data)
+                motions += [cache.motion(c) for c in cache.clip_indices(item)]
+            else:
+                motions.append(load_motion_any(Path(item), body))
+        if not motions:
+            raise PrimocapError("no motions to evaluate")
+        res = evaluate_prior(model, meta, motions, body, durations, self.max_windows)
+        if self.plot:
+            plot_curve(res, self.plot)
+        if self.json:
+            print(json.dumps(res))
+        else:
+            print("duration_s  mpjpe_mm  windows")
+            for d, e, n in zip(res["durations"], res["mpjpe_mm"], res["windows"]):
+                print(f"{d:>10.1f}  {e:>8.1f}  {n:>7d}")
+
+
+@dataclass
 class DataPrepareCmd:
     """Import a motion corpus (BVH files, folders, .tar.xz archives) into a compact cache."""
 
@@ -207,6 +264,7 @@ def _train_prior_cmd():
 COMMANDS = {
     "synth": SynthCmd,
     "evaluate": EvaluateCmd,
+    "evaluate prior": EvaluatePriorCmd,
     "data prepare": DataPrepareCmd,
     "data import": DataImportCmd,
     "train prior": _train_prior_cmd,

@@ -44,6 +44,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     import warp
 
     warp.config.quiet = True
+    warp.config.log_level = getattr(warp, "LOG_WARNING", 30)
 from anny.models.rigged_model import RiggedModelWithLinearBlendShapes  # noqa: E402
 
 from primocap.body.base import BodyModel, BodyOutput

@@ -1,0 +1,26 @@
+"""The weights that ship inside the package (``primocap/assets``), with their licence notes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from primocap.errors import PrimocapError
+
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+PRIOR = "prior_anny.safetensors"
+ENCODER = "pointcloud_encoder_anny.safetensors"
+
+
+def asset_path(name: str) -> Path:
+    p = ASSETS / name
+    if not p.exists():
+        raise PrimocapError(f"the shipped file {name} is missing from the installation", p, hint="reinstall primocap or pass --checkpoint")
+    return p
+
+
+def shipped_prior_path() -> Path:
+    return asset_path(PRIOR)
+
+
+def shipped_encoder_path() -> Path:
+    return asset_path(ENCODER)
