@@ -261,6 +261,12 @@ def _train_prior_cmd():
     return TrainPriorConfig
 
 
+def _train_mapping_cmd():
+    from primocap.train.mapping import TrainMappingConfig
+
+    return TrainMappingConfig
+
+
 COMMANDS = {
     "synth": SynthCmd,
     "evaluate": EvaluateCmd,
@@ -268,8 +274,9 @@ COMMANDS = {
     "data prepare": DataPrepareCmd,
     "data import": DataImportCmd,
     "train prior": _train_prior_cmd,
+    "train mapping": _train_mapping_cmd,
 }
-LAZY = {"train prior"}
+LAZY = {"train prior", "train mapping"}
 
 
 def _usage() -> str:

@@ -1,0 +1,84 @@
+"""Shared fixtures: Anny bodies (built once per session), the shared data folder, Bandai BVH files.
+
+Anny's model data is cached (``$ANNY_CACHE_DIR`` or ``~/.cache/primocap/anny``); the first
+construction on a fresh machine builds it (about a minute), later ones load it in seconds.
+"""
+
+from __future__ import annotations
+
+import tarfile
+from pathlib import Path
+
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+BANDAI_TAR = "bandai-namco/bandai-namco-bvh.tar.xz"
+
+#: Bandai Namco members extracted for the tests: three styles of dataset 1 (train, val and
+#: test splits) and the first file of dataset 2. Dataset 1's 174 members come first in the
+#: archive, so streaming stops after member 175 (well under a second of xz decoding).
+BANDAI_MEMBERS = {
+    "dataset-1_kick_normal_001.bvh": "Bandai-Namco-Research-Motiondataset-1/data/dataset-1_kick_normal_001.bvh",
+    "dataset-1_run_chimpira_001.bvh": "Bandai-Namco-Research-Motiondataset-1/data/dataset-1_run_chimpira_001.bvh",
+    "dataset-1_walk_happy_001.bvh": "Bandai-Namco-Research-Motiondataset-1/data/dataset-1_walk_happy_001.bvh",
+    "dataset-2_raise-up-both-hands_active_001.bvh": (
+        "Bandai-Namco-Research-Motiondataset-2/data/dataset-2_raise-up-both-hands_active_001.bvh"
+    ),
+}
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The project's shared data folder (``../shared/data`` beside the repository)."""
+    path = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    if not path.is_dir():
+        pytest.skip(f"shared data folder not found: {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def cmu_dev(shared_data) -> Path:
+    """Folder with the development BVH clips 01_01.bvh, 01_03.bvh and Boxing_Toes.bvh."""
+    path = shared_data / "cmu-dev"
+    if not path.is_dir():
+        pytest.skip(f"cmu-dev clips not found: {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def anny_decimated():
+    from primocap.body.anny import AnnyBody
+
+    return AnnyBody("decimated")
+
+
+@pytest.fixture(scope="session")
+def anny_full():
+    from primocap.body.anny import AnnyBody
+
+    return AnnyBody("full")
+
+
+@pytest.fixture(scope="session")
+def bandai_files(shared_data, tmp_path_factory) -> dict[str, Path]:
+    """{file name: extracted path} for :data:`BANDAI_MEMBERS` (streamed from the archive)."""
+    tar = shared_data / BANDAI_TAR
+    if not tar.is_file():
+        pytest.skip(f"Bandai Namco archive not found: {tar}")
+    out = tmp_path_factory.mktemp("bandai")
+    wanted = {member: name for name, member in BANDAI_MEMBERS.items()}
+    found: dict[str, Path] = {}
+    with tarfile.open(tar, mode="r|xz") as tf:  # a stream: members in archive order, stop early
+        for member in tf:
+            if member.name in wanted and member.isfile():
+                dest = out / wanted[member.name]
+                dest.write_bytes(tf.extractfile(member).read())
+                found[wanted[member.name]] = dest
+                if len(found) == len(wanted):
+                    break
+    missing = sorted(set(BANDAI_MEMBERS) - set(found))
+    assert not missing, f"members missing from {tar}: {missing}"
+    return dict(sorted(found.items()))
