@@ -202,6 +202,107 @@ class EvaluatePriorCmd:
 
 
 @dataclass
+class CaptureCmd:
+    """Capture a body motion from an untracked point-cloud sequence (folder of frames or .npz)."""
+
+    input: Pos[Path]
+    """Point-cloud sequence: a folder of per-frame .ply/.xyz/.npy/.obj with timestamps.txt or frames.csv, or one .npz."""
+    out: Path
+    """Result .npz (timestamps, shape, rotations, poses, trans, latents, Chamfer before/after)."""
+    fps: float | None = 30.0
+    """Output frame rate."""
+    timestamps: Path | None = None
+    """Text file of output timestamps (seconds, one per line) instead of --fps."""
+    iters: int = 120
+    """Adam iterations per window (0: point-cloud encoder only)."""
+    input_fps: float | None = None
+    """Frame rate of a folder without an index file (t_i = i / fps)."""
+    units: str = "m"
+    """Units of the input points: m, cm or mm."""
+    robust: Literal["none", "trim", "huber"] = "none"
+    """Robust Chamfer for noisy or partial clouds."""
+    checkpoint: Path | None = None
+    """Motion-prior checkpoint (default: the shipped one)."""
+    encoder: Path | None = None
+    """Point-cloud encoder checkpoint (default: the shipped one)."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    meshes: Path | None = None
+    """Write per-frame PLY meshes (full resolution) to this folder."""
+    json: bool = False
+    """Print a JSON summary."""
+    seed: int = 0
+    force: bool = False
+
+    def run(self):
+        import numpy as np
+
+        from primocap.body.registry import load_body
+        from primocap.capture.capture import CaptureSettings, capture, output_timestamps, result_arrays
+        from primocap.io.atomic import check_output_path, save_npz_atomic
+        from primocap.io.pointclouds import read_sequence
+        from primocap.model.checkpoint import load_prior
+        from primocap.model.config import Normalisation
+        from primocap.model.shipped import shipped_encoder_path, shipped_prior_path
+        from primocap.train.mapping import load_encoder
+
+        check_output_path(self.out, self.force)
+        if self.meshes is not None:
+            check_output_path(self.meshes, self.force)
+        if self.iters < 0:
+            raise PrimocapError(f"--iters must be >= 0, got {self.iters}")
+        if self.device == "cuda":
+            import torch
+
+            if not torch.cuda.is_available():
+                raise PrimocapError("--device cuda: no CUDA device is available")
+        seq = read_sequence(self.input, input_fps=self.input_fps, units=self.units)
+        t_file = None
+        if self.timestamps is not None:
+            try:
+                t_file = np.loadtxt(self.timestamps, ndmin=1)
+            except (OSError, ValueError) as e:
+                raise PrimocapError(f"cannot read timestamps ({e})", self.timestamps) from None
+        t_out = output_timestamps(seq, self.fps, t_file)
+        body = load_body("anny", "decimated")
+        prior, meta = load_prior(self.checkpoint or shipped_prior_path(), body)
+        enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
+        norm = Normalisation(**meta["normalisation"])
+        body_full = load_body("anny", "full")
+        s = CaptureSettings(iters=self.iters, robust=None if self.robust == "none" else self.robust, seed=self.seed)
+        res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
+        arrays = result_arrays(res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None)
+        save_npz_atomic(self.out, force=self.force, **arrays)
+        if self.meshes is not None:
+            write_meshes(self.meshes, body_full, res, self.force)
+        summary = {"chamfer_mm_init": res.chamfer_mm_init, "chamfer_mm": res.chamfer_mm, "seconds": res.seconds,
+                   "frames_in": res.frames_in, "frames_out": len(res.timestamps)}  # fmt: skip
+        if self.json:
+            print(json.dumps(summary))
+        else:
+            print(f"captured {res.frames_in} input frames -> {len(res.timestamps)} output frames in {res.seconds:.1f} s; "
+                  f"Chamfer {res.chamfer_mm_init:.1f} mm (encoder) -> {res.chamfer_mm:.1f} mm (optimised); wrote {self.out}")  # fmt: skip
+
+
+def write_meshes(folder: Path, body_full, res, force: bool):
+    import torch
+
+    from primocap.io.atomic import atomic_path
+    from primocap.io.ply import write_ply
+
+    faces = body_full.faces().numpy()
+    with atomic_path(folder, force=force) as tmp:
+        tmp.mkdir()
+        R = torch.as_tensor(res.rotations)
+        T = torch.as_tensor(res.trans)
+        sh = torch.as_tensor(res.shape)[None]
+        with torch.no_grad():
+            for a in range(0, len(R), 32):
+                V = body_full(sh, R[a : a + 32], T[a : a + 32]).vertices.numpy()
+                for k, v in enumerate(V):
+                    write_ply(tmp / f"frame_{a + k:05d}.ply", v, faces)
+
+
+@dataclass
 class DataPrepareCmd:
     """Import a motion corpus (BVH files, folders, .tar.xz archives) into a compact cache."""
 
@@ -271,6 +372,7 @@ COMMANDS = {
     "synth": SynthCmd,
     "evaluate": EvaluateCmd,
     "evaluate prior": EvaluatePriorCmd,
+    "capture": CaptureCmd,
     "data prepare": DataPrepareCmd,
     "data import": DataImportCmd,
     "train prior": _train_prior_cmd,

@@ -1,0 +1,263 @@
+"""Markerless capture from an untracked point-cloud sequence (paper section 4.5).
+
+Per window of the input (sequences longer than ``window_s`` are cut into overlapping windows
+whose results are cross-faded, so the cost is linear in the length):
+
+1. normalise time to [0, 1] and centre the clouds horizontally;
+2. initialise the latent primitives z from the point-cloud encoder (posterior mean) and the
+   shape beta = 0 (the mean body);
+3. optimise z, beta and a small global offset with Adam to minimise the Chamfer distance
+   (:mod:`primocap.evaluate.metrics`) between the decoded decimated meshes (area-uniform
+   surface samples) at the input timestamps and the input clouds (eq. 6);
+4. decode at any output timestamps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from primocap.errors import PrimocapError
+from primocap.evaluate.metrics import chamfer_distance
+from primocap.geometry.rotations import rotmat_to_6d, sixd_to_rotmat
+from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
+from primocap.io.pointclouds import PointCloudSequence
+from primocap.model.config import Normalisation
+from primocap.train.prior import full_rotations
+
+
+@dataclass
+class CaptureSettings:
+    """Options of :func:`capture`."""
+
+    iters: int = 120
+    """Adam iterations per window (0: encoder initialisation only)."""
+    lr: float = 0.03
+    """Learning rate for the latent primitives."""
+    lr_shape: float = 0.02
+    lr_offset: float = 0.005
+    window_s: float = 4.0
+    """Window length for long inputs, seconds."""
+    overlap_s: float = 1.0
+    """Overlap between consecutive windows, seconds (cross-faded)."""
+    encoder_points: int = 256
+    """Points per frame given to the point-cloud encoder (random subset)."""
+    fit_points: int = 1000
+    """Points per frame used in the Chamfer fit (random subset of larger clouds)."""
+    surface_samples: int = 2000
+    """Area-uniform samples on the decimated body per frame."""
+    robust: str | None = None
+    """None, 'trim' (keep the 90% closest pairs per direction) or 'huber' (2 cm)."""
+    latent_weight: float = 1e-3
+    """Weight of ||z - z_init||^2 / (m D) keeping the fit near the prior's manifold."""
+    seed: int = 0
+
+
+@dataclass
+class CaptureResult:
+    timestamps: np.ndarray  # (T,) output seconds
+    rotations: np.ndarray  # (T, J, 3, 3)
+    trans: np.ndarray  # (T, 3)
+    shape: np.ndarray  # (S,)
+    latents: np.ndarray  # (W, m, D)
+    window_starts: np.ndarray  # (W,) seconds
+    window_ends: np.ndarray
+    chamfer_mm_init: float
+    chamfer_mm: float
+    seconds: float
+    frames_in: int
+    history: list = field(default_factory=list)
+
+
+def plan_windows(t: np.ndarray, window_s: float, overlap_s: float) -> list[tuple[float, float]]:
+    """Windows [a, b] covering [t0, t_end] with the given overlap; one window if it fits."""
+    t0, t1 = float(t[0]), float(t[-1])
+    if t1 - t0 <= window_s * 1.25:
+        return [(t0, t1)]
+    if overlap_s >= window_s:
+        raise PrimocapError("--overlap must be shorter than the window")
+    step = window_s - overlap_s
+    k = math.ceil((t1 - t0 - window_s) / step) + 1
+    step = (t1 - t0 - window_s) / (k - 1)
+    return [(t0 + i * step, t0 + i * step + window_s) for i in range(k)]
+
+
+def _subsample(points: list[np.ndarray], k: int, rng) -> list[np.ndarray]:
+    return [p if len(p) <= k else p[rng.choice(len(p), k, replace=False)] for p in points]
+
+
+class WindowFit:
+    """Latent fit of one window (holds its variables; the models stay stateless)."""
+
+    def __init__(self, prior, encoder, body, norm: Normalisation, seq: PointCloudSequence, idx, t_a, t_b, s: CaptureSettings):
+        self.prior, self.body, self.norm, self.s = prior, body, norm, s
+        rng = np.random.default_rng([s.seed, int(t_a * 1000)])
+        self.t_a, self.dur = t_a, max(t_b - t_a, 1e-3)
+        self.t_in = torch.as_tensor((seq.timestamps[idx] - t_a) / self.dur, dtype=torch.float32)
+        pts = [seq.points[i] for i in idx]
+        allp = np.concatenate(pts)
+        cents = np.stack([p.mean(0) for p in pts])
+        self.center = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
+        enc_pts = _subsample(pts, s.encoder_points, rng)
+        P = max(len(p) for p in enc_pts)
+        n = len(idx)
+        buf = torch.zeros(1, n, P, 3)
+        mask = torch.zeros(1, n, P, dtype=torch.bool)
+        for i, p in enumerate(enc_pts):
+            buf[0, i, : len(p)] = (torch.as_tensor(p) - self.center) / norm.trans_scale
+            mask[0, i, : len(p)] = True
+        with torch.no_grad():
+            mu, _ = encoder(buf, mask, self.t_in[None])
+        self.z0 = mu[0].detach()
+        self.z = self.z0.clone().requires_grad_(True)
+        self.beta = torch.zeros(body.shape_dim, requires_grad=True)
+        self.offset = torch.zeros(3, requires_grad=True)
+        self.fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
+        self.all_pts = [torch.as_tensor(p) for p in pts]
+        del allp
+
+    def decode(self, t_norm: torch.Tensor, beta: torch.Tensor | None = None):
+        """Rotations (T, J, 3, 3) of all joints and translations (T, 3) metres at normalised times."""
+        beta = self.beta if beta is None else beta
+        dec = self.prior.decoder(self.z[None], beta[None], t_norm[None])
+        R = full_rotations(dec.pose6d[0], self.body.modelled_indices, self.body.num_joints)
+        T = dec.trans[0] * self.norm.trans_scale + self.center + self.offset
+        return R, T
+
+    def surface(self, body, t_norm, gen, samples):
+        R, T = self.decode(t_norm)
+        V = body(self.beta[None], R, T).vertices
+        fi, bw = sample_surface_barycentric(V, body.faces(), samples, gen)
+        return interpolate_barycentric(V, body.faces(), torch.stack(fi), torch.stack(bw))
+
+    def loss(self, gen):
+        S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
+        robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust) if self.s.robust else None
+        cd = chamfer_distance(self.fit_pts, S, robust=robust)
+        reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
+        return cd, cd + reg
+
+    @torch.no_grad()
+    def chamfer_mm(self, body_full, gen) -> float:
+        S = self.surface(body_full, self.t_in, gen, 10000)
+        return float(chamfer_distance(self.all_pts, S)) * 1000
+
+    def optimise(self, iters: int, bar=None):
+        opt = torch.optim.Adam([
+            {"params": [self.z], "lr": self.s.lr},
+            {"params": [self.beta], "lr": self.s.lr_shape},
+            {"params": [self.offset], "lr": self.s.lr_offset},
+        ])  # fmt: skip
+        gen = torch.Generator().manual_seed(self.s.seed)
+        hist = []
+        for i in range(iters):
+            cd, total = self.loss(gen)
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+            hist.append(float(cd) * 1000)
+            if bar is not None:
+                bar.update()
+                bar.set_postfix(chamfer_mm=f"{hist[-1]:.1f}")
+        return hist
+
+
+def blend_weights(t: np.ndarray, windows: list[tuple[float, float]], overlap_s: float) -> np.ndarray:
+    """(W, T) cross-fade weights: ramps of width ``overlap_s`` at inner window borders, zero outside."""
+    W = np.zeros((len(windows), len(t)))
+    for k, (a, b) in enumerate(windows):
+        w = np.ones_like(t)
+        if k > 0:
+            w = np.minimum(w, np.clip((t - a) / max(overlap_s, 1e-6), 0, 1))
+        if k < len(windows) - 1:
+            w = np.minimum(w, np.clip((b - t) / max(overlap_s, 1e-6), 0, 1))
+        inside = (t >= a - 1e-9) & (t <= b + 1e-9)
+        W[k] = np.where(inside, np.maximum(w, 1e-6), 0)
+    return W / W.sum(0, keepdims=True).clip(1e-12)
+
+
+def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, body_full, s: CaptureSettings,
+            out_timestamps: np.ndarray, progress: bool = True) -> CaptureResult:  # fmt: skip
+    """Capture ``seq`` and decode at ``out_timestamps`` (seconds, inside the input span)."""
+    t_start = time.time()
+    if s.iters < 0:
+        raise PrimocapError(f"--iters must be >= 0, got {s.iters}")
+    torch.manual_seed(s.seed)
+    for p in list(prior.parameters()) + list(encoder.parameters()):
+        p.requires_grad_(False)
+    windows = plan_windows(seq.timestamps, s.window_s, s.overlap_s)
+    fits = []
+    bar = tqdm(total=len(windows) * s.iters, desc="capture", unit="it", disable=not progress or s.iters == 0)
+    for a, b in windows:
+        idx = np.nonzero((seq.timestamps >= a - 1e-9) & (seq.timestamps <= b + 1e-9))[0]
+        if len(idx) < 2:
+            raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds {len(idx)} frame(s); the input is too sparse in time")
+        f = WindowFit(prior, encoder, body, norm, seq, idx, a, b, s)
+        f.idx = idx
+        fits.append(f)
+    gen = torch.Generator().manual_seed(s.seed)
+    init = [f.chamfer_mm(body_full, gen) for f in fits]
+    hist = []
+    for f in fits:
+        hist.append(f.optimise(s.iters, bar))
+    bar.close()
+    final = [f.chamfer_mm(body_full, gen) for f in fits] if s.iters else init
+    nfr = np.array([len(f.idx) for f in fits], dtype=np.float64)
+    shape = torch.stack([f.beta.detach() for f in fits]).mul(torch.as_tensor(nfr / nfr.sum(), dtype=torch.float32)[:, None]).sum(0)
+    # decode every window at the output times it covers, cross-fade in 6D
+    t_out = np.asarray(out_timestamps, dtype=np.float64)
+    Wt = blend_weights(t_out, windows, s.overlap_s)
+    J = body.num_joints
+    acc6 = torch.zeros(len(t_out), J, 6)
+    acct = torch.zeros(len(t_out), 3)
+    with torch.no_grad():
+        for k, f in enumerate(fits):
+            sel = np.nonzero(Wt[k] > 0)[0]
+            if len(sel) == 0:
+                continue
+            tn = torch.as_tensor((t_out[sel] - f.t_a) / f.dur, dtype=torch.float32)
+            R, T = f.decode(tn, beta=shape)
+            w = torch.as_tensor(Wt[k, sel], dtype=torch.float32)
+            acc6[sel] += w[:, None, None] * rotmat_to_6d(R)
+            acct[sel] += w[:, None] * T
+    rot = sixd_to_rotmat(acc6)
+    return CaptureResult(
+        timestamps=t_out, rotations=rot.numpy(), trans=acct.numpy(), shape=shape.numpy(),
+        latents=torch.stack([f.z.detach() for f in fits]).numpy(),
+        window_starts=np.array([a for a, _ in windows]), window_ends=np.array([b for _, b in windows]),
+        chamfer_mm_init=float(np.average(init, weights=nfr)), chamfer_mm=float(np.average(final, weights=nfr)),
+        seconds=time.time() - t_start, frames_in=seq.num_frames, history=hist,
+    )  # fmt: skip
+
+
+def output_timestamps(seq: PointCloudSequence, fps: float | None, timestamps: np.ndarray | None) -> np.ndarray:
+    if timestamps is not None:
+        t = np.asarray(timestamps, dtype=np.float64)
+        if t.ndim != 1 or len(t) == 0 or not np.all(np.isfinite(t)):
+            raise PrimocapError("output timestamps must be a non-empty list of finite seconds")
+        return np.clip(t, seq.timestamps[0], seq.timestamps[-1])
+    if fps is None or not (fps > 0 and math.isfinite(fps)):
+        raise PrimocapError(f"--fps must be positive, got {fps}")
+    n = int(math.floor((seq.timestamps[-1] - seq.timestamps[0]) * fps + 1e-6)) + 1
+    return seq.timestamps[0] + np.arange(n) / fps
+
+
+def result_arrays(res: CaptureResult, body, settings: CaptureSettings, source: str, licence: str, fps: float | None) -> dict:
+    from primocap.geometry.rotations import rotmat_to_axis_angle
+
+    poses = rotmat_to_axis_angle(torch.as_tensor(res.rotations, dtype=torch.float64)).reshape(len(res.timestamps), -1)
+    return dict(
+        timestamps=res.timestamps, mocap_framerate=np.array(float(fps) if fps else float("nan")),
+        body_model=np.array(body.body_id), joint_names=np.array(body.joint_names), shape=res.shape,
+        rotations=res.rotations.astype(np.float32), poses=poses.numpy().astype(np.float32), trans=res.trans.astype(np.float32),
+        latents=res.latents, window_starts=res.window_starts, window_ends=res.window_ends,
+        chamfer_mm_init=np.array(res.chamfer_mm_init), chamfer_mm=np.array(res.chamfer_mm),
+        settings=np.array(json.dumps(asdict(settings))), source=np.array(source), licence=np.array(licence),
+        frames_in=np.array(res.frames_in), seconds=np.array(res.seconds),
+    )  # fmt: skip
