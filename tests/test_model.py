@@ -1,0 +1,372 @@
+"""The motion prior (parametric encoder, implicit decoder), the KL terms and the point-cloud encoder."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from primocap.geometry.rotations import rotmat_to_6d
+from primocap.model.config import PRESETS, PriorConfig, preset
+from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
+from primocap.model.prior import ImplicitDecoder, MotionPrior, kl_gaussians, kl_standard_normal
+from primocap.errors import PrimocapError
+
+J, S = 21, 6
+
+
+def _cfg(**kw) -> PriorConfig:
+    return preset("tiny", **{"num_joints": J, "shape_dim": S, **kw})
+
+
+def _inputs(B: int, n: int, seed: int = 0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    R = torch.linalg.qr(torch.randn(B, n, J, 3, 3, generator=g, dtype=dtype))[0]
+    pose6d = rotmat_to_6d(R)
+    trans = torch.randn(B, n, 3, generator=g, dtype=dtype) * 0.3
+    t = torch.sort(torch.rand(B, n, generator=g, dtype=dtype), dim=-1).values
+    beta = torch.randn(B, S, generator=g, dtype=dtype) * 0.5
+    return pose6d, trans, t, beta
+
+
+@pytest.fixture(scope="module")
+def prior() -> MotionPrior:
+    torch.manual_seed(0)
+    return MotionPrior(_cfg()).eval()
+
+
+def _z(B: int, cfg: PriorConfig, seed: int = 1, dtype=torch.float32) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(B, cfg.num_primitives, cfg.latent_dim, generator=g, dtype=dtype)
+
+
+# -- config ----------------------------------------------------------------------------------
+
+
+def test_presets_and_unknown_preset():
+    for name in PRESETS:
+        cfg = preset(name, num_joints=J, shape_dim=S)
+        assert cfg.frame_dim == J * 6 + 3
+        assert cfg.d_model % cfg.num_heads == 0
+    with pytest.raises(PrimocapError):
+        preset("huge")
+
+
+# -- shapes ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 7, 50])
+def test_encoder_decoder_shapes(prior, n):
+    cfg = prior.cfg
+    B = 2
+    pose6d, trans, t, beta = _inputs(B, n)
+    with torch.no_grad():
+        mu, logvar = prior.encoder(pose6d, trans, t)
+        assert mu.shape == logvar.shape == (B, cfg.num_primitives, cfg.latent_dim)
+        assert torch.isfinite(mu).all() and torch.isfinite(logvar).all()
+        dec = prior.decoder(mu, beta, t)
+    m = cfg.num_primitives
+    assert dec.pose6d.shape == (B, n, J, 6)
+    assert dec.rotations.shape == (B, n, J, 3, 3)
+    assert dec.trans.shape == (B, n, 3)
+    assert dec.seg_pose6d.shape == (B, m, n, J, 6)
+    assert dec.seg_trans.shape == (B, m, n, 3)
+    assert dec.masks.shape == (B, m, n)
+    assert dec.durations.shape == dec.starts.shape == (B, m)
+
+
+def test_forward_decodes_at_other_timestamps(prior):
+    pose6d, trans, t, beta = _inputs(2, 7)
+    t_out = torch.linspace(0, 1, 13).expand(2, 13)
+    with torch.no_grad():
+        dec, mu, logvar = prior(pose6d, trans, t, beta, t_out=t_out, sample=False)
+        dec_mu = prior.decoder(mu, beta, t_out)
+    assert dec.pose6d.shape == (2, 13, J, 6)
+    torch.testing.assert_close(dec.pose6d, dec_mu.pose6d)
+
+
+def test_sample_reparametrisation():
+    mu = torch.randn(3, 4, 8)
+    logvar = torch.full((3, 4, 8), -200.0)  # sigma ~ 0
+    torch.testing.assert_close(MotionPrior.sample(mu, logvar), mu)
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    lv = torch.zeros(3, 4, 8)
+    torch.testing.assert_close(MotionPrior.sample(mu, lv, g1), MotionPrior.sample(mu, lv, g2))
+
+
+def test_padding_mask_invariance(prior):
+    B, n, extra = 2, 7, 5
+    pose6d, trans, t, beta = _inputs(B, n)
+    p2, tr2, t2, _ = _inputs(B, extra, seed=3)
+    with torch.no_grad():
+        mu, lv = prior.encoder(pose6d, trans, t, torch.ones(B, n, dtype=torch.bool))
+        mu0, lv0 = prior.encoder(pose6d, trans, t)  # mask None == all valid
+        mask = torch.cat([torch.ones(B, n, dtype=torch.bool), torch.zeros(B, extra, dtype=torch.bool)], 1)
+        mu_p, lv_p = prior.encoder(torch.cat([pose6d, p2 * 10], 1), torch.cat([trans, tr2 * 10], 1), torch.cat([t, t2], 1), mask)
+    torch.testing.assert_close(mu, mu0, atol=1e-6, rtol=0)
+    torch.testing.assert_close(mu_p, mu, atol=1e-5, rtol=0)
+    torch.testing.assert_close(lv_p, lv, atol=1e-5, rtol=0)
+
+
+def test_ragged_batch_matches_single(prior):
+    """A short sequence padded inside a batch encodes as it does alone."""
+    pose6d, trans, t, beta = _inputs(2, 9)
+    mask = torch.ones(2, 9, dtype=torch.bool)
+    mask[1, 4:] = False
+    with torch.no_grad():
+        mu_b, _ = prior.encoder(pose6d, trans, t, mask)
+        mu_1, _ = prior.encoder(pose6d[1:, :4], trans[1:, :4], t[1:, :4])
+    torch.testing.assert_close(mu_b[1:], mu_1, atol=1e-5, rtol=0)
+
+
+# -- decoder ---------------------------------------------------------------------------------
+
+
+def test_decoder_arbitrary_and_independent_timestamps(prior):
+    cfg = prior.cfg
+    z = _z(2, cfg)
+    beta = torch.randn(2, S)
+    a, b = 0.123, 0.871
+    with torch.no_grad():
+        both = prior.decoder(z, beta, torch.tensor([[a, b], [a, b]]))
+        only_a = prior.decoder(z, beta, torch.tensor([[a], [a]]))
+        only_b = prior.decoder(z, beta, torch.tensor([[b], [b]]))
+        # outside [0, 1] too (extrapolation is defined)
+        out = prior.decoder(z, beta, torch.tensor([[-0.2, 1.3], [0.5, 2.0]]))
+    torch.testing.assert_close(both.pose6d[:, :1], only_a.pose6d, atol=1e-6, rtol=0)
+    torch.testing.assert_close(both.pose6d[:, 1:], only_b.pose6d, atol=1e-6, rtol=0)
+    torch.testing.assert_close(both.trans[:, :1], only_a.trans, atol=1e-6, rtol=0)
+    torch.testing.assert_close(both.trans[:, 1:], only_b.trans, atol=1e-6, rtol=0)
+    assert torch.isfinite(out.pose6d).all() and torch.isfinite(out.trans).all()
+
+
+def test_decoder_batch_independent(prior):
+    cfg = prior.cfg
+    z = _z(3, cfg)
+    beta = torch.randn(3, S)
+    t = torch.rand(3, 6)
+    with torch.no_grad():
+        full = prior.decoder(z, beta, t)
+        one = prior.decoder(z[1:2], beta[1:2], t[1:2])
+    torch.testing.assert_close(full.pose6d[1:2], one.pose6d, atol=1e-6, rtol=0)
+
+
+def test_blending_weights_formula(prior):
+    dec_mod = prior.decoder
+    cfg = prior.cfg
+    m = cfg.num_primitives
+    z = _z(2, cfg, seed=4) * 3
+    beta = torch.randn(2, S)
+    t = torch.linspace(-0.1, 1.1, 25).expand(2, 25)
+    with torch.no_grad():
+        d, tau, R, offs = dec_mod.segments(z, beta)
+        dec = dec_mod(z, beta, t)
+    # starts are the cumulative sum of the previous durations
+    torch.testing.assert_close(tau[:, 0], torch.zeros(2))
+    torch.testing.assert_close(tau[:, 1:], torch.cumsum(d, -1)[:, :-1], atol=1e-6, rtol=0)
+    assert (d > 0).all()
+    torch.testing.assert_close(dec.durations, d)
+    torch.testing.assert_close(dec.starts, tau)
+    # yaw-only segment rotations
+    torch.testing.assert_close(R @ R.transpose(-1, -2), torch.eye(3).expand(2, m, 3, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(R[..., 2, :], torch.tensor([0.0, 0.0, 1.0]).expand(2, m, 3))
+    # naive Gaussian masks
+    G = torch.empty(2, m, 25)
+    for bi in range(2):
+        for i in range(m):
+            for k in range(25):
+                half = float(d[bi, i]) / 2
+                c = float(tau[bi, i]) + half
+                G[bi, i, k] = math.exp(-(((float(t[bi, k]) - c) / half) ** 2))
+    torch.testing.assert_close(dec.masks, G, atol=1e-5, rtol=1e-4)
+    # the blend is the mask-normalised sum of the segments
+    w = G / G.sum(1, keepdim=True)
+    torch.testing.assert_close(dec.pose6d, (w[..., None, None] * dec.seg_pose6d).sum(1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(dec.trans, (w[..., None] * dec.seg_trans).sum(1), atol=1e-5, rtol=0)
+
+
+def test_fixed_segments():
+    torch.manual_seed(0)
+    cfg = _cfg(fixed_segments=True)
+    dec_mod = ImplicitDecoder(cfg)
+    m = cfg.num_primitives
+    z = _z(2, cfg) * 5
+    with torch.no_grad():
+        d, tau, _, _ = dec_mod.segments(z, torch.randn(2, S))
+    torch.testing.assert_close(d, torch.full((2, m), 1.0 / m))
+    torch.testing.assert_close(tau, (torch.arange(m) / m).expand(2, m), atol=1e-6, rtol=0)
+
+
+def test_initial_durations_near_uniform():
+    torch.manual_seed(0)
+    cfg = _cfg()
+    dec_mod = ImplicitDecoder(cfg)
+    m = cfg.num_primitives
+    with torch.no_grad():
+        d, _, R, _ = dec_mod.segments(torch.zeros(1, m, cfg.latent_dim), torch.zeros(1, S))
+    assert ((d - 1.0 / m).abs() < 0.1 / m).all(), d
+    torch.testing.assert_close(R, torch.eye(3).expand(1, m, 3, 3), atol=0.1, rtol=0)
+
+
+def test_rotation_output_orthonormal(prior):
+    z = _z(2, prior.cfg) * 2
+    with torch.no_grad():
+        dec = prior.decoder(z, torch.randn(2, S), torch.rand(2, 11))
+    R = dec.rotations
+    torch.testing.assert_close(R @ R.transpose(-1, -2), torch.eye(3).expand_as(R), atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(R), torch.ones(R.shape[:-2]), atol=1e-5, rtol=0)
+
+
+def test_single_primitive_blend_is_the_segment():
+    torch.manual_seed(0)
+    cfg = _cfg(num_primitives=1)
+    model = MotionPrior(cfg).eval()
+    z = _z(2, cfg)
+    with torch.no_grad():
+        dec = model.decoder(z, torch.randn(2, S), torch.linspace(-0.5, 1.5, 9).expand(2, 9))
+    torch.testing.assert_close(dec.pose6d, dec.seg_pose6d[:, 0])
+    torch.testing.assert_close(dec.trans, dec.seg_trans[:, 0])
+
+
+@pytest.mark.parametrize("small", [True, False], ids=["micro", "tiny"])
+def test_decoder_gradcheck_float64(small):
+    torch.manual_seed(0)
+    if small:
+        cfg = _cfg(num_primitives=2, latent_dim=3, primitive_hidden=8, segment_hidden=8, time_frequencies=2, num_joints=2, shape_dim=2)
+    else:
+        cfg = _cfg()
+    dec_mod = MotionPrior(cfg).double().decoder
+    beta = torch.randn(1, cfg.shape_dim, dtype=torch.float64)
+    t = torch.tensor([[0.1, 0.45, 0.9]], dtype=torch.float64)
+    z = torch.randn(1, cfg.num_primitives, cfg.latent_dim, dtype=torch.float64, requires_grad=True)
+
+    def f(z):
+        out = dec_mod(z, beta, t)
+        return out.pose6d, out.trans, out.rotations
+
+    assert torch.autograd.gradcheck(f, (z,), eps=1e-6, atol=1e-5)
+
+
+def test_gradients_reach_all_parameters(prior):
+    model = MotionPrior(prior.cfg).train()
+    pose6d, trans, t, beta = _inputs(2, 7)
+    dec, mu, logvar = model(pose6d, trans, t, beta)
+    loss = dec.pose6d.pow(2).mean() + dec.trans.pow(2).mean() + kl_standard_normal(mu, logvar)
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not missing, missing
+
+
+# -- KL --------------------------------------------------------------------------------------
+
+
+def test_kl_standard_normal():
+    assert float(kl_standard_normal(torch.zeros(2, 4, 8), torch.zeros(2, 4, 8))) == 0.0
+    g = torch.Generator().manual_seed(0)
+    mu = torch.randn(2, 4, 8, generator=g, dtype=torch.float64)
+    lv = torch.randn(2, 4, 8, generator=g, dtype=torch.float64)
+    kl = float(kl_standard_normal(mu, lv))
+    assert kl > 0
+    # naive: per (b, i), sum over D of 0.5 (mu^2 + sigma^2 - 1 - log sigma^2), then the mean
+    tot = 0.0
+    for b in range(2):
+        for i in range(4):
+            tot += sum(0.5 * (mu[b, i, k] ** 2 + math.exp(lv[b, i, k]) - 1 - lv[b, i, k]) for k in range(8))
+    assert kl == pytest.approx(float(tot) / 8, rel=1e-10)
+
+
+def test_kl_gaussians():
+    g = torch.Generator().manual_seed(1)
+    mp = torch.randn(2, 3, 5, generator=g, dtype=torch.float64)
+    lp = torch.randn(2, 3, 5, generator=g, dtype=torch.float64)
+    mq = torch.randn(2, 3, 5, generator=g, dtype=torch.float64)
+    lq = torch.randn(2, 3, 5, generator=g, dtype=torch.float64)
+    assert abs(float(kl_gaussians(mp, lp, mp, lp))) < 1e-12
+    kl = float(kl_gaussians(mp, lp, mq, lq))
+    assert kl > 0
+    sp, sq = (0.5 * lp).exp(), (0.5 * lq).exp()
+    naive = (torch.log(sq / sp) + (sp**2 + (mp - mq) ** 2) / (2 * sq**2) - 0.5).sum(-1).mean()
+    assert kl == pytest.approx(float(naive), rel=1e-10)
+    # against the standard normal
+    torch.testing.assert_close(kl_gaussians(mp, lp, torch.zeros_like(mp), torch.zeros_like(lp)), kl_standard_normal(mp, lp))
+    # against torch.distributions
+    ref = torch.distributions.kl_divergence(torch.distributions.Normal(mp, sp), torch.distributions.Normal(mq, sq)).sum(-1).mean()
+    assert kl == pytest.approx(float(ref), rel=1e-10)
+
+
+# -- point-cloud encoder ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def pc_encoder() -> PointCloudEncoder:
+    torch.manual_seed(0)
+    return PointCloudEncoder(_cfg(), PointEncoderConfig(widths=(16, 32))).eval()
+
+
+def _clouds(B, n, P, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pts = torch.randn(B, n, P, 3, generator=g) * 0.3
+    t = torch.sort(torch.rand(B, n, generator=g), -1).values
+    return pts, torch.ones(B, n, P, dtype=torch.bool), t
+
+
+def test_pointcloud_encoder_shapes(pc_encoder):
+    cfg = pc_encoder.cfg
+    pts, mask, t = _clouds(2, 5, 40)
+    with torch.no_grad():
+        mu, lv = pc_encoder(pts, mask, t)
+    assert mu.shape == lv.shape == (2, cfg.num_primitives, cfg.latent_dim)
+
+
+def test_pointcloud_encoder_permutation_invariance(pc_encoder):
+    pts, mask, t = _clouds(2, 5, 40)
+    g = torch.Generator().manual_seed(1)
+    perm = torch.stack([torch.stack([torch.randperm(40, generator=g) for _ in range(5)]) for _ in range(2)])
+    shuffled = torch.gather(pts, 2, perm[..., None].expand(-1, -1, -1, 3))
+    with torch.no_grad():
+        mu, lv = pc_encoder(pts, mask, t)
+        mu2, lv2 = pc_encoder(shuffled, mask, t)
+    torch.testing.assert_close(mu2, mu, atol=1e-5, rtol=0)
+    torch.testing.assert_close(lv2, lv, atol=1e-5, rtol=0)
+
+
+def test_pointcloud_encoder_padded_points(pc_encoder):
+    pts, mask, t = _clouds(2, 5, 30)
+    junk = torch.randn(2, 5, 12, 3) * 50
+    pmask = torch.cat([mask, torch.zeros(2, 5, 12, dtype=torch.bool)], 2)
+    with torch.no_grad():
+        mu, _ = pc_encoder(pts, mask, t)
+        mu2, _ = pc_encoder(torch.cat([pts, junk], 2), pmask, t)
+    torch.testing.assert_close(mu2, mu, atol=1e-5, rtol=0)
+
+
+def test_pointcloud_encoder_padded_frames(pc_encoder):
+    pts, mask, t = _clouds(1, 5, 30)
+    extra, emask, et = _clouds(1, 3, 30, seed=2)
+    fmask = torch.tensor([[True] * 5 + [False] * 3])
+    with torch.no_grad():
+        mu, _ = pc_encoder(pts, mask, t)
+        mu2, _ = pc_encoder(torch.cat([pts, extra], 1), torch.cat([mask, emask], 1), torch.cat([t, et], 1), fmask)
+    torch.testing.assert_close(mu2, mu, atol=1e-5, rtol=0)
+
+
+def test_pointcloud_encoder_empty_frames_finite(pc_encoder):
+    pts, mask, t = _clouds(2, 5, 20)
+    mask[0, 2] = False  # a frame with no points
+    mask[1] = False  # a sequence with no points at all
+    with torch.no_grad():
+        mu, lv = pc_encoder(pts, mask, t)
+        feats = pc_encoder.pointnet(pts, mask)
+    assert torch.isfinite(mu).all() and torch.isfinite(lv).all()
+    assert (feats[0, 2] == 0).all() and (feats[1] == 0).all()
+
+
+def test_pointcloud_encoder_gradients_with_empty_frame(pc_encoder):
+    enc = PointCloudEncoder(pc_encoder.cfg, pc_encoder.pcfg).train()
+    pts, mask, t = _clouds(1, 4, 10)
+    mask[0, 1] = False
+    mu, lv = enc(pts, mask, t)
+    (mu.sum() + lv.sum()).backward()
+    for n, p in enc.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), n
