@@ -33,7 +33,7 @@ BANDAI_MEMBERS = {
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The project's shared data folder (``../shared/data`` beside the repository)."""
-    path = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    path = SHARED_DATA
     if not path.is_dir():
         pytest.skip(f"shared data folder not found: {path}")
     return path

@@ -303,6 +303,116 @@ def write_meshes(folder: Path, body_full, res, force: bool):
 
 
 @dataclass
+class BenchmarkCmd:
+    """The paper's comparative protocol (Table 1): every method on the same synthesized inputs."""
+
+    out: Path
+    """Output folder: results.json, records.jsonl, table.md."""
+    motions: list[str] = field(default_factory=lambda: ["test"])
+    """BVH / motion npz files, or a split name of --data."""
+    data: Path | None = None
+    points: str = "100,1000"
+    fps: str = "5,10"
+    duration: float = 4.0
+    max_windows: int = 1
+    """4 s windows per motion."""
+    methods: str = "primocap,encoder-only,perframe-slerp"
+    iters: int = 120
+    noise_mm: float = 0.0
+    views: int = 0
+    seed: int = 0
+    shard: str = "0/1"
+    """i/n: run every n-th job starting at i (merge shards with `primocap benchmark merge`)."""
+    checkpoint: Path | None = None
+    encoder: Path | None = None
+    pose_vae: Path | None = None
+    """Per-frame pose VAE for perframe-slerp (default: the shipped one)."""
+    force: bool = False
+
+    def run(self):
+        from primocap.body.registry import load_body
+        from primocap.evaluate.benchmark import Models, benchmark, summarise, table_md
+        from primocap.io.atomic import atomic_path, check_output_path
+        from primocap.model.checkpoint import load_prior
+        from primocap.model.config import Normalisation
+        from primocap.model.shipped import asset_path, shipped_encoder_path, shipped_prior_path
+        from primocap.train.mapping import load_encoder
+        from primocap.train.pose_vae import load_pose_vae
+
+        check_output_path(self.out, self.force)
+        try:
+            i, n = (int(x) for x in self.shard.split("/"))
+            points = [int(x) for x in self.points.split(",")]
+            fps = [float(x) for x in self.fps.split(",")]
+        except ValueError:
+            raise PrimocapError("--shard is i/n, --points and --fps comma-separated numbers") from None
+        if not 0 <= i < n or min(points) < 1 or min(fps) <= 0:
+            raise PrimocapError("invalid --shard, --points or --fps")
+        methods = [m for m in self.methods.split(",") if m]
+        body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
+        prior, meta = load_prior(self.checkpoint or shipped_prior_path(), body)
+        enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
+        pv = None
+        if "perframe-slerp" in methods:
+            pv, _ = load_pose_vae(self.pose_vae or asset_path("pose_vae_anny.safetensors"), body)
+        models = Models(prior, enc, Normalisation(**meta["normalisation"]), pv, body, body_full)
+        motions = _motions(self.motions, self.data, body_full)
+        recs = benchmark(motions, models, points, fps, self.duration, methods, self.iters, self.noise_mm, self.views, self.seed, self.max_windows, (i, n))
+        summ = summarise(recs)
+        with atomic_path(self.out, force=self.force) as tmp:
+            tmp.mkdir()
+            (tmp / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+            (tmp / "results.json").write_text(json.dumps(summ, indent=1))
+            (tmp / "table.md").write_text(table_md(summ))
+        print(table_md(summ))
+
+
+@dataclass
+class BenchmarkMergeCmd:
+    """Join benchmark shards into one results.json and table.md."""
+
+    shards: Pos[list[Path]]
+    out: Path
+    force: bool = False
+
+    def run(self):
+        from primocap.evaluate.benchmark import summarise, table_md
+        from primocap.io.atomic import atomic_path, check_output_path
+
+        check_output_path(self.out, self.force)
+        recs = []
+        for d in self.shards:
+            f = Path(d) / "records.jsonl"
+            if not f.exists():
+                raise PrimocapError("not a benchmark folder (no records.jsonl)", d)
+            recs += [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+        summ = summarise(recs)
+        with atomic_path(self.out, force=self.force) as tmp:
+            tmp.mkdir()
+            (tmp / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+            (tmp / "results.json").write_text(json.dumps(summ, indent=1))
+            (tmp / "table.md").write_text(table_md(summ))
+        print(table_md(summ))
+
+
+def _motions(items, data, body):
+    motions = []
+    for item in items:
+        if item in ("train", "val", "test"):
+            if data is None:
+                raise PrimocapError(f"--motions {item} names a split: pass --data CACHE")
+            from primocap.data.prepare import MotionCache
+
+            cache = MotionCache.load(data)
+            motions += [cache.motion(c) for c in cache.clip_indices(item)]
+        else:
+            motions.append(load_motion_any(Path(item), body))
+    if not motions:
+        raise PrimocapError("no motions given")
+    return motions
+
+
+@dataclass
 class DataPrepareCmd:
     """Import a motion corpus (BVH files, folders, .tar.xz archives) into a compact cache."""
 
@@ -373,6 +483,8 @@ COMMANDS = {
     "evaluate": EvaluateCmd,
     "evaluate prior": EvaluatePriorCmd,
     "capture": CaptureCmd,
+    "benchmark": BenchmarkCmd,
+    "benchmark merge": BenchmarkMergeCmd,
     "data prepare": DataPrepareCmd,
     "data import": DataImportCmd,
     "train prior": _train_prior_cmd,

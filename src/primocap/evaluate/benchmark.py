@@ -1,0 +1,132 @@
+"""The paper's comparative protocol (Table 1), every method on the same inputs and metric.
+
+For every motion, 4 s windows are cut; for each (points, fps) cell an input sequence is
+synthesized (optionally with noise / partial views), every method captures it, the result is
+decoded at 30 fps and scored against the ground-truth surface with the project's Chamfer (mm)
+and per-vertex error (mm). Work can be split with ``--shard i/n`` and joined with
+``primocap benchmark merge``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from primocap.errors import PrimocapError
+
+#: the paper's Table 1 (Chamfer, mm): {method: {(points, fps): value}}
+PAPER_TABLE1 = {
+    "VPoser+SLERP": {(100, 5): 27, (100, 10): 25, (1000, 5): 24, (1000, 10): 20, (10000, 5): 24, (10000, 10): 20},
+    "Xu et al.": {(100, 5): 28, (100, 10): 26, (1000, 5): 26, (1000, 10): 24, (10000, 5): 26, (10000, 10): 24},
+    "Li et al.": {(100, 5): 83, (100, 10): 79, (1000, 5): 52, (1000, 10): 48, (10000, 5): 42, (10000, 10): 40},
+    "Ours (paper)": {(100, 5): 21, (100, 10): 17, (1000, 5): 17, (1000, 10): 13, (10000, 5): 17, (10000, 10): 13},
+}
+METHODS = ("primocap", "encoder-only", "perframe-slerp")
+
+
+@dataclass
+class Models:
+    prior: object
+    encoder: object
+    norm: object
+    pose_vae: object | None
+    body: object
+    body_full: object
+
+
+def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, seed: int) -> dict:
+    from primocap.capture.capture import CaptureSettings, capture
+    from primocap.capture.perframe import fit_perframe
+
+    if method in ("primocap", "encoder-only"):
+        s = CaptureSettings(iters=iters if method == "primocap" else 0, seed=seed)
+        r = capture(seq, models.prior, models.encoder, models.norm, models.body, models.body_full, s, t_out, progress=False)
+        return {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
+    if method == "perframe-slerp":
+        if models.pose_vae is None:
+            raise PrimocapError("perframe-slerp needs a pose VAE (--pose-vae)")
+        r = fit_perframe(seq, models.pose_vae, models.body, models.body_full, t_out, iters=iters, seed=seed)
+        return r
+    raise PrimocapError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+
+
+def score(result: dict, gt: dict, body_full) -> dict:
+    from primocap.evaluate.evaluate import surface_chamfer_mm
+    from primocap.evaluate.metrics import vertex_error_mm
+
+    R = torch.as_tensor(result["rotations"])
+    T = torch.as_tensor(result["trans"])
+    sh = torch.as_tensor(result["shape"])[None]
+    with torch.no_grad():
+        V = torch.cat([body_full(sh, R[a : a + 64], T[a : a + 64]).vertices for a in range(0, len(R), 64)])
+    gt_v = torch.as_tensor(gt["vertices"])
+    return {"chamfer_mm": surface_chamfer_mm(V, gt_v, body_full.faces(), gt["faces"]), "vertex_error_mm": vertex_error_mm(V, gt_v)}
+
+
+def benchmark(motions: list, models: Models, points: list[int], fps: list[float], duration: float, methods: list[str],
+              iters: int, noise_mm: float, views: int, seed: int, max_windows: int, shard: tuple[int, int]) -> list[dict]:  # fmt: skip
+    """-> one record per (motion window, cell, method)."""
+    from primocap.data.synth import SynthSettings, synthesize
+
+    jobs = []
+    for mi, m in enumerate(motions):
+        starts = np.arange(0, m.duration - duration + 1e-6, duration)[:max_windows]
+        for s0 in starts:
+            for p in points:
+                for f in fps:
+                    jobs.append((mi, float(s0), p, f))
+    i, n = shard
+    jobs = jobs[i::n]
+    recs = []
+    bar = tqdm(total=len(jobs) * len(methods), desc="benchmark", unit="run")
+    for mi, s0, p, f in jobs:
+        m = motions[mi]
+        seq, gt = synthesize(m, models.body_full, SynthSettings(points=p, fps=f, start=s0, duration=duration, noise_mm=noise_mm, views=views, seed=seed))
+        for meth in methods:
+            res = run_method(meth, seq, models, gt["timestamps"], iters, seed)
+            sc = score(res, gt, models.body_full)
+            recs.append({"motion": m.source, "start": s0, "points": p, "fps": f, "method": meth, "seconds": res["seconds"], **sc})
+            bar.update()
+            bar.set_postfix(method=meth, chamfer=f"{sc['chamfer_mm']:.1f}")
+    bar.close()
+    return recs
+
+
+def summarise(recs: list[dict]) -> dict:
+    cells = {}
+    for r in recs:
+        key = f"{r['method']}|{r['points']}|{r['fps']:g}"
+        cells.setdefault(key, []).append(r)
+    out = {}
+    for key, rs in sorted(cells.items()):
+        meth, p, f = key.split("|")
+        out[key] = {"method": meth, "points": int(p), "fps": float(f), "sequences": len(rs),
+                    "chamfer_mm": float(np.mean([r["chamfer_mm"] for r in rs])),
+                    "vertex_error_mm": float(np.mean([r["vertex_error_mm"] for r in rs])),
+                    "seconds": float(np.mean([r["seconds"] for r in rs]))}  # fmt: skip
+    return out
+
+
+def table_md(summary: dict, title: str = "") -> str:
+    pts = sorted({v["points"] for v in summary.values()})
+    fps = sorted({v["fps"] for v in summary.values()})
+    cols = [(p, f) for p in pts for f in fps]
+    head = "| method | " + " | ".join(f"{p} pts / {f:g} fps" for p, f in cols) + " |"
+    lines = [f"Chamfer distance (mm, lower is better){': ' + title if title else ''}", "", head, "|---|" + "---:|" * len(cols)]
+    methods = sorted({v["method"] for v in summary.values()}, key=lambda m: METHODS.index(m) if m in METHODS else 99)
+    for meth in methods:
+        row = []
+        for p, f in cols:
+            v = summary.get(f"{meth}|{p}|{f:g}")
+            row.append(f"{v['chamfer_mm']:.1f} ({v['vertex_error_mm']:.0f})" if v else "–")
+        lines.append(f"| {meth} | " + " | ".join(row) + " |")
+    for meth, vals in PAPER_TABLE1.items():
+        lines.append(f"| *{meth}* (paper, other data) | " + " | ".join(str(vals.get((p, int(f)), "–")) for p, f in cols) + " |")
+    lines += ["", "Ours: Chamfer mm (per-vertex error mm in brackets), same inputs for every method. Paper rows: Table 1 of",
+              "Marsot et al. 2022 on their multi-view test set, printed for reference only (different data)."]  # fmt: skip
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,463 @@
+"""Stage-1 and stage-2 training on a tiny motion cache: run folders, checkpoints, resume, data.
+
+The cache is built once per module from the shared CMU development clips (skipped when
+absent). Those clips are all split "train" by the Bandai split function; one copy of the cache
+marks 01_03 as "val" so that validation and best-checkpoint selection run too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from primocap.errors import PrimocapError
+from primocap.model.checkpoint import load_prior, read_checkpoint, save_checkpoint
+from primocap.model.config import Normalisation
+from primocap.train.data import WindowSampler, mirror_permutation
+
+CMU_DEV = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "cmu-dev"
+CLIPS = ("01_01.bvh", "01_03.bvh", "Boxing_Toes.bvh")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _tiny_prior_cfg(cache, out, **kw):
+    from primocap.train.prior import TrainPriorConfig
+
+    base = dict(data=Path(cache), out=Path(out), preset="tiny", steps=2, batch_size=2, frames=16, vertex_frames=8,
+                log_every=1, ckpt_every=1, val_every=1000, val_batches=1, warmup_steps=2, bf16=False, threads=1)  # fmt: skip
+    base.update(kw)
+    return TrainPriorConfig(**base)
+
+
+def _tiny_mapping_cfg(prior, cache, out, **kw):
+    from primocap.train.mapping import TrainMappingConfig
+
+    base = dict(prior=Path(prior), data=Path(cache), out=Path(out), steps=2, batch_size=2, max_frames=8,
+                points_range=(16, 32), log_every=1, ckpt_every=1, val_every=1000, warmup_steps=2, bf16=False, threads=1)  # fmt: skip
+    base.update(kw)
+    return TrainMappingConfig(**base)
+
+
+def _steps(run: Path) -> list[int]:
+    return [json.loads(l)["step"] for l in (run / "metrics.jsonl").read_text().splitlines() if l.strip()]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    """Tiny cache, all clips in the train split (no validation split)."""
+    if not all((CMU_DEV / c).is_file() for c in CLIPS):
+        pytest.skip(f"shared cmu-dev clips not found in {CMU_DEV}")
+    from primocap.data.prepare import prepare_cache
+
+    root = tmp_path_factory.mktemp("train-cache")
+    return prepare_cache([CMU_DEV / c for c in CLIPS], root / "cache", workers=1)
+
+
+@pytest.fixture(scope="module")
+def cache_val(cache, tmp_path_factory) -> Path:
+    """The same cache with 01_03 in the validation split."""
+    out = tmp_path_factory.mktemp("train-cache-val") / "cache"
+    shutil.copytree(cache, out)
+    meta = json.loads((out / "meta.json").read_text())
+    for c in meta["clips"]:
+        if c["name"] == "01_03.bvh":
+            c["split"] = "val"
+    (out / "meta.json").write_text(json.dumps(meta))
+    return out
+
+
+@pytest.fixture(scope="module")
+def prior_run(cache_val, tmp_path_factory) -> Path:
+    """A 2-step tiny prior run with validation."""
+    from primocap.train.prior import train_prior
+
+    out = tmp_path_factory.mktemp("prior-run") / "run"
+    train_prior(_tiny_prior_cfg(cache_val, out))
+    return out
+
+
+@pytest.fixture(scope="module")
+def body():
+    from primocap.body.anny import AnnyBody
+
+    return AnnyBody("decimated")
+
+
+# -- the cache -------------------------------------------------------------------------------
+
+
+def test_cache_layout(cache):
+    from primocap.data.prepare import MotionCache
+
+    c = MotionCache.load(cache)
+    assert [x["name"] for x in c.clips] == list(CLIPS)
+    assert all(x["split"] == "train" for x in c.clips)
+    assert c.offsets[-1] == len(c.rot6d) == len(c.trans) == len(c.times)
+    assert c.rot6d.shape[1:] == (len(c.meta["joint_names"]), 6)
+    assert c.shapes.shape[0] == len(CLIPS)
+    assert c.clip_indices("val") == []
+
+
+# -- stage 1 ---------------------------------------------------------------------------------
+
+
+def test_train_prior_smoke(prior_run):
+    for f in ("last.safetensors", "best.safetensors", "metrics.jsonl", "state.json", "loss.png", "optim.pt", "config.json"):
+        assert (prior_run / f).is_file(), f
+    rows = [json.loads(l) for l in (prior_run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    for k in ("total", "rec_pose", "rec_trans", "segment", "kl", "reg", "vertex", "lr"):
+        assert all(np.isfinite(r[k]) for r in rows), k
+    # validation runs at the last step (01_03 is "val")
+    assert "val_mpjpe_mm" in rows[-1] and np.isfinite(rows[-1]["val_mpjpe_mm"])
+    st = json.loads((prior_run / "state.json").read_text())
+    assert st["step"] == 2 and st["best"] == pytest.approx(rows[-1]["val_mpjpe_mm"])
+    assert (prior_run / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(prior_run.glob(".*.tmp")), "temporary files left behind"
+
+
+def test_train_prior_without_val_split(cache, tmp_path):
+    from primocap.train.prior import train_prior
+
+    out = tmp_path / "run"
+    train_prior(_tiny_prior_cfg(cache, out, vertex_frames=0))
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    assert "val_mpjpe_mm" not in rows[-1] and "vertex" not in rows[-1]
+    assert (out / "best.safetensors").is_file() and (out / "last.safetensors").is_file()
+
+
+def test_load_prior_strict(prior_run, body):
+    model, meta = load_prior(prior_run / "last.safetensors", body)
+    assert not model.training
+    assert meta["kind"] == "motion-prior" and meta["step"] == 2
+    assert meta["body_model"] == body.body_id
+    assert meta["modelled_joints"] == [body.joint_names[i] for i in body.modelled_indices]
+    assert meta["config"]["num_joints"] == len(body.modelled_indices) == 21
+    assert meta["config"]["latent_dim"] == 8  # tiny
+    assert Normalisation(**meta["normalisation"]).frames == 16
+    _, state = read_checkpoint(prior_run / "last.safetensors")
+    ref = model.state_dict()
+    assert set(state) == set(ref)
+    for k in ref:
+        torch.testing.assert_close(state[k], ref[k])
+    best, _ = load_prior(prior_run / "best.safetensors", body)
+
+
+def test_corrupt_checkpoints_refused(prior_run, tmp_path, body):
+    data = (prior_run / "last.safetensors").read_bytes()
+    cut = tmp_path / "truncated.safetensors"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(PrimocapError):
+        load_prior(cut, body)
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"not a checkpoint at all" * 10)
+    with pytest.raises(PrimocapError):
+        load_prior(junk)
+    empty = tmp_path / "empty.safetensors"
+    empty.write_bytes(b"")
+    with pytest.raises(PrimocapError):
+        load_prior(empty)
+    with pytest.raises(PrimocapError):
+        load_prior(tmp_path / "missing.safetensors")
+
+
+def test_checkpoint_without_metadata_refused(tmp_path):
+    from safetensors.torch import save_file
+
+    p = tmp_path / "plain.safetensors"
+    save_file({"w": torch.zeros(2)}, str(p))
+    with pytest.raises(PrimocapError, match="metadata"):
+        read_checkpoint(p)
+
+
+def test_checkpoint_for_other_body_refused(prior_run, tmp_path, body):
+    model, meta = load_prior(prior_run / "last.safetensors")
+    other = dict(meta, body_model="smplh")
+    save_checkpoint(tmp_path / "other.safetensors", model, other)
+    with pytest.raises(PrimocapError, match="body model"):
+        load_prior(tmp_path / "other.safetensors", body)
+    load_prior(tmp_path / "other.safetensors")  # without a body: no check
+    joints = dict(meta, modelled_joints=meta["modelled_joints"][:-1])
+    save_checkpoint(tmp_path / "joints.safetensors", model, joints)
+    with pytest.raises(PrimocapError, match="joint set"):
+        load_prior(tmp_path / "joints.safetensors", body)
+
+
+def test_checkpoint_config_mismatch_refused(prior_run, tmp_path):
+    model, meta = load_prior(prior_run / "last.safetensors")
+    bad = dict(meta, config=dict(meta["config"], latent_dim=16))
+    save_checkpoint(tmp_path / "bad.safetensors", model, bad)
+    with pytest.raises(PrimocapError, match="do not match"):
+        load_prior(tmp_path / "bad.safetensors")
+    wrong_kind = dict(meta, kind="pointcloud-encoder")
+    save_checkpoint(tmp_path / "kind.safetensors", model, wrong_kind)
+    with pytest.raises(PrimocapError, match="not a motion prior"):
+        load_prior(tmp_path / "kind.safetensors")
+
+
+def test_existing_run_folder_refused(prior_run, cache_val):
+    from primocap.train.prior import train_prior
+
+    with pytest.raises(PrimocapError, match="--resume"):
+        train_prior(_tiny_prior_cfg(cache_val, prior_run))
+
+
+def test_bad_train_arguments(cache, tmp_path):
+    from primocap.train.prior import train_prior
+
+    with pytest.raises(PrimocapError):
+        train_prior(_tiny_prior_cfg(cache, tmp_path / "a", steps=0))
+    with pytest.raises(PrimocapError):
+        train_prior(_tiny_prior_cfg(cache, tmp_path / "b", frames=1))
+    with pytest.raises(PrimocapError):
+        train_prior(_tiny_prior_cfg(tmp_path / "no-cache", tmp_path / "c"))
+
+
+def test_resume_continues(cache, tmp_path):
+    from primocap.train.prior import train_prior
+
+    out = tmp_path / "run"
+    train_prior(_tiny_prior_cfg(cache, out, steps=4, ckpt_every=2, vertex_frames=0))
+    assert json.loads((out / "state.json").read_text())["step"] == 4
+    train_prior(_tiny_prior_cfg(cache, out, steps=6, ckpt_every=2, vertex_frames=0, resume=True))
+    assert _steps(out) == [1, 2, 3, 4, 5, 6]
+    assert json.loads((out / "state.json").read_text())["step"] == 6
+    meta, _ = read_checkpoint(out / "last.safetensors")
+    assert meta["step"] == 6
+    # resuming a finished run does nothing and keeps the log
+    train_prior(_tiny_prior_cfg(cache, out, steps=6, ckpt_every=2, vertex_frames=0, resume=True))
+    assert _steps(out) == [1, 2, 3, 4, 5, 6]
+
+
+class _Killed(BaseException):
+    pass
+
+
+def test_resume_after_interruption_drops_unsaved_steps(cache, tmp_path, monkeypatch):
+    """Interrupted after step 3 (last checkpoint at 2): the resumed log has no gap or duplicate."""
+    from primocap.train import prior as tp
+
+    out = tmp_path / "run"
+    real = WindowSampler.batch
+
+    def batch(self, step, batch_size):
+        if step == 3:  # steps 1..3 are done and logged, the checkpoint is at step 2
+            raise _Killed()
+        return real(self, step, batch_size)
+
+    monkeypatch.setattr(WindowSampler, "batch", batch)
+    with pytest.raises(_Killed):
+        tp.train_prior(_tiny_prior_cfg(cache, out, steps=6, ckpt_every=2, vertex_frames=0))
+    assert _steps(out) == [1, 2, 3]
+    assert json.loads((out / "state.json").read_text())["step"] == 2
+    monkeypatch.setattr(WindowSampler, "batch", real)
+    tp.train_prior(_tiny_prior_cfg(cache, out, steps=6, ckpt_every=2, vertex_frames=0, resume=True))
+    assert _steps(out) == [1, 2, 3, 4, 5, 6]
+    assert json.loads((out / "state.json").read_text())["step"] == 6
+
+
+def test_resume_with_other_preset_refused(cache, tmp_path):
+    from primocap.train.prior import train_prior
+
+    out = tmp_path / "run"
+    train_prior(_tiny_prior_cfg(cache, out, steps=1, vertex_frames=0))
+    with pytest.raises(PrimocapError, match="preset"):
+        train_prior(_tiny_prior_cfg(cache, out, steps=2, vertex_frames=0, preset="ablation-m4", resume=True))
+
+
+def test_force_starts_afresh(cache, tmp_path):
+    from primocap.train.prior import train_prior
+
+    out = tmp_path / "run"
+    train_prior(_tiny_prior_cfg(cache, out, steps=2, vertex_frames=0))
+    train_prior(_tiny_prior_cfg(cache, out, steps=1, vertex_frames=0, force=True))
+    assert _steps(out) == [1]
+    assert json.loads((out / "state.json").read_text())["step"] == 1
+
+
+@pytest.mark.slow
+def test_sigkill_and_resume_cli(cache, tmp_path):
+    out = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    base = [sys.executable, "-m", "primocap.cli", "train", "prior", "--data", str(cache), "--out", str(out),
+            "--preset", "tiny", "--batch-size", "2", "--frames", "16", "--vertex-frames", "0",
+            "--ckpt-every", "5", "--log-every", "5", "--val-every", "1000000", "--no-bf16", "--threads", "1"]  # fmt: skip
+    log = open(tmp_path / "first.log", "wb")
+    proc = subprocess.Popen(base + ["--steps", "400"], env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    state = out / "state.json"
+    killed_at = None
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None:
+            try:
+                st = json.loads(state.read_text())
+            except (OSError, ValueError):
+                st = None
+            if st is not None and st["step"] >= 10:
+                proc.send_signal(signal.SIGKILL)
+                killed_at = st["step"]
+                break
+            time.sleep(0.02)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        log.close()
+    assert killed_at is not None, (tmp_path / "first.log").read_text()[-2000:]
+    assert proc.returncode == -signal.SIGKILL
+    target = max(30, (killed_at // 5 + 3) * 5)  # normally 30; later if the poll was slow
+    res = subprocess.run(base + ["--resume", "--steps", str(target)], env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "resuming" in res.stdout
+    steps = _steps(out)
+    assert steps == list(range(5, target + 1, 5)), steps
+    assert json.loads(state.read_text())["step"] == target
+    meta, _ = read_checkpoint(out / "last.safetensors")
+    assert meta["step"] == target
+
+
+# -- stage 2 ---------------------------------------------------------------------------------
+
+
+def test_train_mapping_smoke(prior_run, cache_val, tmp_path, body):
+    from primocap.train.mapping import load_encoder, train_mapping
+
+    out = tmp_path / "map"
+    train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, out))
+    for f in ("last.safetensors", "best.safetensors", "metrics.jsonl", "state.json", "optim.pt"):
+        assert (out / f).is_file(), f
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    assert all(np.isfinite(r["total"]) and r["total"] >= 0 for r in rows)
+    assert "val_kl" in rows[-1]
+    enc, meta = load_encoder(out / "last.safetensors", body)
+    assert not enc.training and meta["kind"] == "pointcloud-encoder"
+    prior, _ = load_prior(prior_run / "last.safetensors")
+    assert enc.cfg == prior.cfg
+    # the two kinds of checkpoint are not interchangeable
+    with pytest.raises(PrimocapError):
+        load_prior(out / "last.safetensors")
+    with pytest.raises(PrimocapError):
+        load_encoder(prior_run / "last.safetensors")
+    # resume to step 3
+    train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, out, steps=3, resume=True))
+    assert _steps(out) == [1, 2, 3]
+
+
+def test_train_mapping_refuses_other_body_prior(prior_run, cache, tmp_path):
+    from primocap.train.mapping import train_mapping
+
+    model, meta = load_prior(prior_run / "last.safetensors")
+    save_checkpoint(tmp_path / "other.safetensors", model, dict(meta, body_model="smpl"))
+    with pytest.raises(PrimocapError, match="body model"):
+        train_mapping(_tiny_mapping_cfg(tmp_path / "other.safetensors", cache, tmp_path / "map"))
+
+
+def test_sample_clouds_shapes(cache, body):
+    from primocap.data.prepare import MotionCache
+    from primocap.train.mapping import make_batch
+
+    c = MotionCache.load(cache)
+    norm = Normalisation(frames=16)
+    sampler = WindowSampler(c, "train", body.modelled_indices, norm, seed=0)
+    cfg = _tiny_mapping_cfg("unused", cache, "unused", partial_prob=1.0)
+    batch, pts, mask = make_batch(sampler, body, body.faces(), norm, body.modelled_indices, cfg, 0)
+    B, n = batch.t.shape
+    assert B == 2 and 8 <= n <= 8
+    assert pts.shape[:2] == (B, n) and pts.shape[-1] == 3 and mask.shape == pts.shape[:-1]
+    assert 16 <= pts.shape[2] <= 32
+    assert mask.any(-1).all()  # partial clouds still see something in every frame
+    assert torch.isfinite(pts).all()
+    # normalised: centred horizontally, within a few body sizes
+    assert pts[mask].abs().max() < 3.0
+    b2, p2, m2 = make_batch(sampler, body, body.faces(), norm, body.modelled_indices, cfg, 0)
+    torch.testing.assert_close(p2, pts)
+
+
+# -- data ------------------------------------------------------------------------------------
+
+
+def test_mirror_permutation(body):
+    names = body.joint_names
+    perm = mirror_permutation(names)
+    assert len(perm) == len(names)
+    idx = names.index
+    assert perm[idx("LeftArm")] == idx("RightArm") and perm[idx("RightArm")] == idx("LeftArm")
+    assert perm[idx("LHipJoint")] == idx("RHipJoint") and perm[idx("RHipJoint")] == idx("LHipJoint")
+    assert perm[idx("LThumb")] == idx("RThumb")
+    assert perm[idx("LeftHandFinger1")] == idx("RightHandFinger1")
+    for central in ("Hips", "LowerBack", "Spine", "Spine1", "Neck", "Neck1", "Head"):
+        assert perm[idx(central)] == idx(central)
+    # an involution
+    assert [perm[p] for p in perm] == list(range(len(names)))
+    # every twin is found (no left joint maps to itself)
+    for n, p in zip(names, perm):
+        if n.startswith(("Left", "Right", "LHip", "RHip", "LThumb", "RThumb")):
+            assert names[p] != n
+
+
+def test_mirror_permutation_unknown_names():
+    assert mirror_permutation(["Hips", "LeftFoo", "Other"]) == [0, 1, 2]
+
+
+def test_window_sampler_deterministic(cache, body):
+    from primocap.data.prepare import MotionCache
+
+    c = MotionCache.load(cache)
+    norm = Normalisation(frames=16)
+    s1 = WindowSampler(c, "train", body.modelled_indices, norm, seed=3)
+    s2 = WindowSampler(c, "train", body.modelled_indices, norm, seed=3)
+    a, b = s1.batch(7, 4), s2.batch(7, 4)
+    for f in ("pose6d", "trans", "t", "beta", "center", "duration"):
+        torch.testing.assert_close(getattr(a, f), getattr(b, f))
+    # order independent: step 7 after step 2 is the same batch
+    s2.batch(2, 4)
+    torch.testing.assert_close(s2.batch(7, 4).pose6d, a.pose6d)
+    assert not torch.allclose(s1.batch(8, 4).pose6d, a.pose6d)
+    s3 = WindowSampler(c, "train", body.modelled_indices, norm, seed=4)
+    assert not torch.allclose(s3.batch(7, 4).pose6d, a.pose6d)
+    # shapes and ranges
+    J = len(body.modelled_indices)
+    assert a.pose6d.shape == (4, 16, J, 6) and a.trans.shape == (4, 16, 3) and a.t.shape == (4, 16)
+    assert a.beta.shape == (4, body.shape_dim)
+    assert (a.t >= 0).all() and (a.t <= 1 + 1e-5).all()
+    assert (a.t[:, 1:] >= a.t[:, :-1]).all()
+    assert ((a.duration >= norm.window_min_s - 1e-5) & (a.duration <= norm.window_max_s + 1e-5)).all()
+    # horizontally centred (mean of the window's root positions)
+    torch.testing.assert_close(a.trans[..., :2].mean(1), torch.zeros(4, 2), atol=0.05, rtol=0)
+
+
+def test_window_sampler_mirror_is_a_valid_pose(cache, body):
+    """Mirrored windows are rotations with left and right joints swapped."""
+    from primocap.data.prepare import MotionCache
+    from primocap.geometry.rotations import sixd_to_rotmat
+
+    c = MotionCache.load(cache)
+    norm = Normalisation(frames=8)
+    s = WindowSampler(c, "train", body.modelled_indices, norm, mirror=True, seed=0)
+    names = [body.joint_names[i] for i in body.modelled_indices]
+    mm = s.mirror_mod.tolist()
+    assert names[mm[names.index("LeftArm")]] == "RightArm"
+    assert names[mm[names.index("Hips")]] == "Hips"
+    b = s.batch(0, 6)
+    R = sixd_to_rotmat(b.pose6d)
+    torch.testing.assert_close(R @ R.transpose(-1, -2), torch.eye(3).expand_as(R), atol=2e-3, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(R), torch.ones(R.shape[:-2]), atol=2e-3, rtol=0)
+
+
+def test_window_sampler_empty_split(cache, body):
+    from primocap.data.prepare import MotionCache
+
+    with pytest.raises(PrimocapError, match="no clips"):
+        WindowSampler(MotionCache.load(cache), "test", body.modelled_indices, Normalisation())
