@@ -180,10 +180,6 @@ def test_load_corrupt_member_crc(tmp_path):
         Motion.load(p)
 
 
-@pytest.mark.xfail(
-    reason="bug: load_npz/_SafeNpz (data/motion.py) do not catch zlib.error from a corrupt deflate stream",
-    strict=False,
-)
 def test_load_corrupt_member_deflate(tmp_path):
     good = make_motion().save(tmp_path / "good.npz")
     for i, frac in enumerate((0.05, 0.1, 0.2, 0.3)):

@@ -139,11 +139,6 @@ def test_synth_views(clip, synth_dir, tmp_path):
     assert facing_fraction(seq, gt, 2) > 0.9
 
 
-@pytest.mark.xfail(
-    reason="bug: synth.visible_mask's z-buffer of 20k point samples has empty pixels (depth=inf) through "
-    "which occluded points leak; with one camera ~20% of the kept points face away from it",
-    strict=False,
-)
 def test_synth_single_view_keeps_the_camera_side(clip, synth_dir, tmp_path):
     seq = read_sequence(synth(clip, tmp_path / "views1", "--views", "1", "--seed", "0"))
     full = read_sequence(synth_dir)
@@ -317,6 +312,7 @@ def test_subprocess_debug_shows_traceback(tmp_path):
     assert "Traceback" in r.stderr and "PrimocapError" in r.stderr and str(missing) in r.stderr
 
 
+@pytest.mark.slow
 def test_subprocess_evaluate_json_stdout_is_pure_json(synth_dir):
     gt = synth_dir / "ground_truth.npz"
     r = run_cli("evaluate", gt, "--gt", gt, "--json")

@@ -317,6 +317,7 @@ def test_sigkill_and_resume_cli(cache, tmp_path):
     assert killed_at is not None, (tmp_path / "first.log").read_text()[-2000:]
     assert proc.returncode == -signal.SIGKILL
     target = max(30, (killed_at // 5 + 3) * 5)  # normally 30; later if the poll was slow
+    print(f"killed at step {killed_at}, resuming to {target}")
     res = subprocess.run(base + ["--resume", "--steps", str(target)], env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "resuming" in res.stdout
@@ -374,7 +375,7 @@ def test_sample_clouds_shapes(cache, body):
     cfg = _tiny_mapping_cfg("unused", cache, "unused", partial_prob=1.0)
     batch, pts, mask = make_batch(sampler, body, body.faces(), norm, body.modelled_indices, cfg, 0)
     B, n = batch.t.shape
-    assert B == 2 and 8 <= n <= 8
+    assert B == 2 and n == 8  # clip(round(fps * duration), 8, max_frames=8)
     assert pts.shape[:2] == (B, n) and pts.shape[-1] == 3 and mask.shape == pts.shape[:-1]
     assert 16 <= pts.shape[2] <= 32
     assert mask.any(-1).all()  # partial clouds still see something in every frame

@@ -114,6 +114,8 @@ class SynthCmd:
         from primocap.io.atomic import check_output_path
 
         check_output_path(self.out, self.force)
+        if not self.motion.exists():
+            raise PrimocapError("file not found", self.motion)
         body = self.body.load("full")
         motion = load_motion_any(self.motion, body, self.joint_map, self.units)
         s = SynthSettings(self.points, self.fps, self.start, self.duration, self.noise_mm, self.outliers, self.views, self.seed)
@@ -455,6 +457,8 @@ class DataImportCmd:
         from primocap.io.atomic import check_output_path
 
         check_output_path(self.out, self.force)
+        if not self.motion.exists():
+            raise PrimocapError("file not found", self.motion)
         body = self.body.load("decimated")
         m = load_motion_any(self.motion, body, self.joint_map, self.units, self.up)
         rep = m.meta.get("retarget")

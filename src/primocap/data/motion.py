@@ -9,6 +9,7 @@ convention, see :mod:`primocap.body.base`), ``trans (T, 3)`` metres, ``shape (S,
 from __future__ import annotations
 
 import zipfile
+import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -83,7 +84,7 @@ class Motion:
         keep = (t >= start - 1e-9) & (t < start + duration - 1e-9)
         if not keep.any():
             raise PrimocapError(
-                f"no frames in [{start}, {start + duration}) s; the motion lasts {self.duration:.3f} s", self.source
+                f"no frames in [{start}, {start + duration}) s; the motion lasts {self.duration:.3f} s", self.source or None
             )
         return self.subset(np.nonzero(keep)[0])
 
@@ -144,7 +145,7 @@ class load_npz:
             raise PrimocapError("file not found", self.path)
         try:
             self.data = np.load(self.path, allow_pickle=False)
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as e:
             raise PrimocapError(f"not a readable .npz file ({e})", self.path) from None
         if not hasattr(self.data, "files"):
             raise PrimocapError("expected an .npz archive, found a single array", self.path)
@@ -173,7 +174,7 @@ class _SafeNpz:
             return self._data[key]
         except KeyError:
             raise PrimocapError(f"missing array {key!r}", self._path) from None
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as e:
             raise PrimocapError(f"array {key!r} is corrupt ({e})", self._path) from None
 
 

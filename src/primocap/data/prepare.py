@@ -121,7 +121,7 @@ class MotionCache:
         """(rotations (T,J,3,3) float32 torch, trans (T,3), times (T,), shape (S,)) of clip ``c``."""
         a, b = int(self.offsets[c]), int(self.offsets[c + 1])
         rot = sixd_to_rotmat(torch.from_numpy(np.asarray(self.rot6d[a:b], dtype=np.float32)))
-        return rot, torch.from_numpy(np.asarray(self.trans[a:b])), torch.from_numpy(np.asarray(self.times[a:b])), torch.from_numpy(np.asarray(self.shapes[c]))
+        return rot, torch.from_numpy(np.array(self.trans[a:b])), torch.from_numpy(np.array(self.times[a:b])), torch.from_numpy(np.array(self.shapes[c]))
 
     def motion(self, c: int):
         from primocap.data.motion import Motion

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.ndimage import minimum_filter
 
 from primocap.body.base import BodyModel
 from primocap.data.motion import Motion
@@ -103,6 +104,8 @@ def visible_mask(points: np.ndarray, surface: np.ndarray, cams: np.ndarray, res:
         iv = np.clip((vs * scale + res / 2).astype(int), 0, res - 1)
         depth = np.full(res * res, np.inf)
         np.minimum.at(depth, iv * res + iu, zs)
+        # close the holes between splatted samples so hidden points cannot leak through
+        depth = minimum_filter(depth.reshape(res, res), size=3).ravel()
         up_, vp, zp = project(points)
         pu = np.clip((up_ * scale + res / 2).astype(int), 0, res - 1)
         pv = np.clip((vp * scale + res / 2).astype(int), 0, res - 1)

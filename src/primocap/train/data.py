@@ -84,7 +84,7 @@ class WindowSampler:
         r6 = torch.from_numpy(np.asarray(self.cache.rot6d[a + pick], dtype=np.float32))[:, self.modelled]  # (n, J, 6)
         tr = torch.from_numpy(np.asarray(self.cache.trans[a + pick], dtype=np.float32))
         t = torch.from_numpy(((times[pick] - times[idx[0]]) / max(dur, 1e-6)).astype(np.float32))
-        beta = torch.from_numpy(np.asarray(self.cache.shapes[c], dtype=np.float32))
+        beta = torch.from_numpy(np.array(self.cache.shapes[c], dtype=np.float32))
         R = sixd_to_rotmat(r6)
         if self.mirror and rng.random() < 0.5:
             M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))

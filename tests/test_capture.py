@@ -1,0 +1,290 @@
+"""Capture from untracked clouds with a tiny prior and encoder, windowing, blending, validation."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from primocap.capture.capture import (
+    CaptureSettings,
+    blend_weights,
+    capture,
+    output_timestamps,
+    plan_windows,
+    result_arrays,
+)
+from primocap.errors import PrimocapError
+from primocap.io.pointclouds import PointCloudSequence, sequence_from_arrays
+from primocap.model.config import Normalisation
+
+CMU_DEV = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "cmu-dev"
+CLIPS = ("01_01.bvh", "01_03.bvh", "Boxing_Toes.bvh")
+
+RESULT_KEYS = {
+    "timestamps", "mocap_framerate", "body_model", "joint_names", "shape", "rotations", "poses", "trans",
+    "latents", "window_starts", "window_ends", "chamfer_mm_init", "chamfer_mm", "settings", "source",
+    "licence", "frames_in", "seconds",
+}  # fmt: skip
+
+
+def _need_data():
+    if not all((CMU_DEV / c).is_file() for c in CLIPS):
+        pytest.skip(f"shared cmu-dev clips not found in {CMU_DEV}")
+
+
+@pytest.fixture(scope="module")
+def _dec():
+    from primocap.body.anny import AnnyBody
+
+    return AnnyBody("decimated")
+
+
+@pytest.fixture(scope="module")
+def _full():
+    from primocap.body.anny import AnnyBody
+
+    return AnnyBody("full")
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory, _dec):
+    """(prior, encoder, normalisation, licence) from 2-step tiny trainings on the CMU dev clips."""
+    _need_data()
+    from primocap.data.prepare import prepare_cache
+    from primocap.model.checkpoint import load_prior
+    from primocap.train.mapping import TrainMappingConfig, load_encoder, train_mapping
+    from primocap.train.prior import TrainPriorConfig, train_prior
+
+    root = tmp_path_factory.mktemp("capture-models")
+    cache = prepare_cache([CMU_DEV / c for c in CLIPS], root / "cache", workers=1)
+    common = dict(steps=2, batch_size=2, log_every=1, ckpt_every=2, warmup_steps=2, bf16=False, threads=1)
+    train_prior(TrainPriorConfig(data=cache, out=root / "prior", preset="tiny", frames=16, vertex_frames=8, **common))
+    train_mapping(TrainMappingConfig(prior=root / "prior" / "last.safetensors", data=cache, out=root / "enc",
+                                     max_frames=8, points_range=(16, 32), **common))  # fmt: skip
+    prior, meta = load_prior(root / "prior" / "last.safetensors", _dec)
+    enc, _ = load_encoder(root / "enc" / "last.safetensors", _dec)
+    return prior, enc, Normalisation(**meta["normalisation"]), meta["licence"]
+
+
+@pytest.fixture(scope="module")
+def seq(_dec) -> PointCloudSequence:
+    """2 s of 01_01 retargeted onto the decimated Anny, 200 points per frame at 10 fps."""
+    _need_data()
+    from primocap.data.bvh import read_bvh
+    from primocap.data.retarget import retarget_bvh
+    from primocap.data.synth import SynthSettings, synthesize
+
+    motion = retarget_bvh(read_bvh(CMU_DEV / "01_01.bvh"), _dec)
+    s, _gt = synthesize(motion, _dec, SynthSettings(points=200, fps=10.0, start=1.0, duration=2.0, seed=0))
+    assert s.num_frames == 21 and (s.lengths == 200).all()
+    return s
+
+
+@pytest.fixture(scope="module")
+def captured(models, seq, _dec, _full):
+    prior, enc, norm, _ = models
+    s = CaptureSettings(iters=3)
+    t_out = output_timestamps(seq, 30.0, None)
+    return capture(seq, prior, enc, norm, _dec, _full, s, t_out, progress=False), s
+
+
+# -- capture ---------------------------------------------------------------------------------
+
+
+def test_capture_result_arrays(captured, models, seq, _full):
+    res, s = captured
+    _, _, _, licence = models
+    arrays = result_arrays(res, _full, s, "synthetic", licence, 30.0)
+    assert set(arrays) == RESULT_KEYS
+    T = 61  # 2 s at 30 fps, both ends included
+    t = arrays["timestamps"]
+    assert t.shape == (T,)
+    np.testing.assert_allclose(t, seq.timestamps[0] + np.arange(T) / 30.0)
+    assert t[0] == pytest.approx(seq.timestamps[0]) and t[-1] == pytest.approx(seq.timestamps[-1])
+    J = _full.num_joints
+    assert J == 31
+    R = arrays["rotations"]
+    assert R.shape == (T, J, 3, 3) and R.dtype == np.float32
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
+    assert arrays["poses"].shape == (T, 3 * J)
+    assert arrays["trans"].shape == (T, 3)
+    assert arrays["shape"].shape == (_full.shape_dim,)
+    assert arrays["latents"].shape == (1, 4, 8)  # one window, tiny prior m=4, D=8
+    assert arrays["window_starts"].shape == arrays["window_ends"].shape == (1,)
+    assert float(arrays["mocap_framerate"]) == 30.0
+    assert str(arrays["body_model"]) == _full.body_id
+    assert list(arrays["joint_names"]) == _full.joint_names
+    assert int(arrays["frames_in"]) == seq.num_frames
+    assert json.loads(str(arrays["settings"]))["iters"] == 3
+    for k in ("rotations", "poses", "trans", "shape"):
+        assert np.isfinite(arrays[k]).all(), k
+    # poses are the axis-angle of the rotations
+    from primocap.geometry.rotations import axis_angle_to_rotmat
+
+    back = axis_angle_to_rotmat(torch.as_tensor(arrays["poses"]).reshape(T, J, 3).double()).numpy()
+    np.testing.assert_allclose(back, R, atol=1e-4)
+    # the translation follows the subject (within a metre of the clouds' centroids)
+    cents = np.stack([p.mean(0) for p in seq.points])
+    assert np.abs(arrays["trans"][::3, :2] - cents[:, :2]).max() < 1.0
+
+
+def test_capture_chamfer_does_not_increase(captured):
+    res, _ = captured
+    assert np.isfinite(res.chamfer_mm_init) and np.isfinite(res.chamfer_mm)
+    assert res.chamfer_mm_init > 0 and res.chamfer_mm > 0
+    assert res.chamfer_mm <= res.chamfer_mm_init + 2.0  # mm; the estimate is noisy (random samples)
+    assert len(res.history) == 1 and len(res.history[0]) == 3
+    print(f"chamfer {res.chamfer_mm_init:.2f} -> {res.chamfer_mm:.2f} mm; history {res.history}")
+
+
+def test_capture_iters_zero_is_encoder_only(models, seq, _dec, _full):
+    prior, enc, norm, _ = models
+    res = capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(iters=0, surface_samples=300), np.array([seq.timestamps[0]]), progress=False)
+    assert res.chamfer_mm == res.chamfer_mm_init
+    assert res.rotations.shape == (1, 31, 3, 3)
+    assert res.history == [[]]
+
+
+def test_capture_negative_iters_refused(models, seq, _dec, _full):
+    prior, enc, norm, _ = models
+    with pytest.raises(PrimocapError, match="iters"):
+        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(iters=-1), output_timestamps(seq, 30.0, None), progress=False)
+
+
+def test_capture_sparse_frames(models, seq, _dec, _full):
+    """Frames with only ~20 points (different counts per frame) work."""
+    prior, enc, norm, _ = models
+    rng = np.random.default_rng(0)
+    pts = [p[rng.choice(len(p), int(rng.integers(18, 23)), replace=False)] for p in seq.points]
+    sparse = sequence_from_arrays(pts, seq.timestamps)
+    res = capture(sparse, prior, enc, norm, _dec, _full, CaptureSettings(iters=1, surface_samples=300),
+                  output_timestamps(sparse, 30.0, None), progress=False)  # fmt: skip
+    assert np.isfinite(res.rotations).all() and np.isfinite(res.trans).all()
+    assert np.isfinite(res.chamfer_mm) and np.isfinite(res.chamfer_mm_init)
+
+
+def test_capture_several_windows(models, seq, _dec, _full):
+    """Short windows force the cross-fade path: outputs stay finite rotations, one latent per window."""
+    prior, enc, norm, _ = models
+    s = CaptureSettings(iters=1, window_s=0.8, overlap_s=0.3, surface_samples=300, fit_points=100)
+    t_out = output_timestamps(seq, 30.0, None)
+    res = capture(seq, prior, enc, norm, _dec, _full, s, t_out, progress=False)
+    W = len(plan_windows(seq.timestamps, 0.8, 0.3))
+    assert W >= 3
+    assert res.latents.shape[0] == W == len(res.window_starts)
+    R = res.rotations
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+    assert np.isfinite(res.trans).all()
+    # cross-fading keeps the translation continuous (no jumps larger than a fast walk allows)
+    assert np.abs(np.diff(res.trans, axis=0)).max() < 0.5
+
+
+def test_capture_deterministic(models, seq, _dec, _full):
+    prior, enc, norm, _ = models
+    s = CaptureSettings(iters=1, surface_samples=300, fit_points=100)
+    t = np.array([seq.timestamps[0], seq.timestamps[-1]])
+    a = capture(seq, prior, enc, norm, _dec, _full, s, t, progress=False)
+    b = capture(seq, prior, enc, norm, _dec, _full, s, t, progress=False)
+    np.testing.assert_array_equal(a.rotations, b.rotations)
+    np.testing.assert_array_equal(a.trans, b.trans)
+
+
+# -- windows ---------------------------------------------------------------------------------
+
+
+def test_plan_windows_long_input():
+    t = np.linspace(0, 10, 101)
+    w = plan_windows(t, 4.0, 1.0)
+    assert len(w) == 3
+    assert w[0][0] == pytest.approx(0.0) and w[-1][1] == pytest.approx(10.0)
+    for a, b in w:
+        assert b - a == pytest.approx(4.0)
+    for (a0, b0), (a1, b1) in zip(w, w[1:]):
+        assert a1 > a0 and b0 - a1 >= 1.0 - 1e-9  # overlap at least the requested one
+    np.testing.assert_allclose(w, [(0, 4), (3, 7), (6, 10)])
+
+
+@pytest.mark.parametrize("end", [6.0, 7.3, 11.0, 30.0, 61.7])
+def test_plan_windows_cover(end):
+    t = np.linspace(0.5, end, 50)
+    w = plan_windows(t, 4.0, 1.0)
+    assert w[0][0] == pytest.approx(0.5) and w[-1][1] == pytest.approx(end)
+    for (a0, b0), (a1, b1) in zip(w, w[1:]):
+        assert b0 - a1 >= 1.0 - 1e-9 and b0 - a1 < 4.0
+    # linear cost: about (end - start) / (window - overlap) windows
+    assert len(w) <= int(np.ceil((end - 0.5 - 4.0) / 3.0)) + 1
+
+
+def test_plan_windows_short_input():
+    assert plan_windows(np.array([1.0, 2.0, 3.5]), 4.0, 1.0) == [(1.0, 3.5)]
+    assert plan_windows(np.linspace(0, 5, 10), 4.0, 1.0) == [(0.0, 5.0)]  # up to 1.25 windows
+    assert len(plan_windows(np.linspace(0, 5.1, 10), 4.0, 1.0)) == 2
+
+
+def test_plan_windows_bad_overlap():
+    with pytest.raises(PrimocapError):
+        plan_windows(np.linspace(0, 10, 10), 4.0, 4.0)
+
+
+@pytest.mark.parametrize("end,window,overlap", [(10.0, 4.0, 1.0), (11.0, 4.0, 1.0), (9.0, 2.0, 0.5), (3.0, 4.0, 1.0)])
+def test_blend_weights(end, window, overlap):
+    t = np.linspace(0, end, 2001)
+    w = plan_windows(t, window, overlap)
+    W = blend_weights(t, w, overlap)
+    assert W.shape == (len(w), len(t))
+    assert (W >= 0).all()
+    np.testing.assert_allclose(W.sum(0), 1.0, atol=1e-9)
+    for k, (a, b) in enumerate(w):
+        outside = (t < a - 1e-9) | (t > b + 1e-9)
+        assert (W[k, outside] == 0).all()
+    # the cross-fade is continuous: no step larger than the ramp slope allows
+    dt = t[1] - t[0]
+    assert np.abs(np.diff(W, axis=1)).max() <= 2 * dt / overlap + 1e-3
+    # away from the overlaps a single window has all the weight
+    if len(w) > 1:
+        mid0 = (w[0][0] + w[1][0]) / 2
+        k = np.argmin(np.abs(t - mid0))
+        assert W[0, k] == pytest.approx(1.0)
+
+
+def test_blend_weights_outside_span_is_zero():
+    w = [(0.0, 4.0), (3.0, 7.0)]
+    W = blend_weights(np.array([-1.0, 8.0]), w, 1.0)
+    assert (W == 0).all()
+
+
+# -- output timestamps -----------------------------------------------------------------------
+
+
+def _tiny_seq(t):
+    rng = np.random.default_rng(0)
+    return sequence_from_arrays([rng.normal(size=(10, 3)).astype(np.float32) * 0.3 for _ in t], np.asarray(t, float))
+
+
+def test_output_timestamps_fps():
+    s = _tiny_seq([0.5, 1.0, 2.5])
+    t = output_timestamps(s, 30.0, None)
+    np.testing.assert_allclose(t, 0.5 + np.arange(61) / 30.0)
+    t = output_timestamps(s, 4.0, None)
+    np.testing.assert_allclose(t, [0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5])
+
+
+@pytest.mark.parametrize("fps", [0.0, -5.0, float("nan"), float("inf"), None])
+def test_output_timestamps_bad_fps(fps):
+    with pytest.raises(PrimocapError, match="fps"):
+        output_timestamps(_tiny_seq([0.0, 1.0]), fps, None)
+
+
+def test_output_timestamps_explicit():
+    s = _tiny_seq([0.0, 1.0, 2.0])
+    t = output_timestamps(s, None, np.array([0.25, -3.0, 5.0]))
+    np.testing.assert_allclose(t, [0.25, 0.0, 2.0])  # clamped into the input span
+    for bad in (np.array([]), np.array([0.1, np.nan]), np.zeros((2, 2))):
+        with pytest.raises(PrimocapError):
+            output_timestamps(s, 30.0, bad)
