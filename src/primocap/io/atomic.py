@@ -39,6 +39,9 @@ def atomic_path(path: str | Path, force: bool = True) -> Iterator[Path]:
         yield target_tmp
         if not target_tmp.exists():
             raise RuntimeError(f"nothing was written to {target_tmp}")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(target_tmp, (0o777 if target_tmp.is_dir() else 0o666) & ~umask)
         if path.is_dir() and not path.is_symlink():
             old = tmp / (path.name + ".old")
             os.replace(path, old)
