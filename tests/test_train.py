@@ -181,6 +181,19 @@ def test_checkpoint_without_metadata_refused(tmp_path):
         read_checkpoint(p)
 
 
+@pytest.mark.xfail(strict=True, reason="read_checkpoint/load_prior let JSONDecodeError, TypeError and KeyError "
+                   "escape on malformed metadata instead of PrimocapError")
+@pytest.mark.parametrize("raw", ["{not json", json.dumps({"kind": "motion-prior", "config": {"foo": 1}}),
+                                 json.dumps({"kind": "motion-prior", "config": {}})], ids=["json", "config", "keys"])
+def test_malformed_metadata_refused(tmp_path, raw, body):
+    from safetensors.torch import save_file
+
+    p = tmp_path / "bad.safetensors"
+    save_file({"w": torch.zeros(2)}, str(p), metadata={"primocap": raw})
+    with pytest.raises(PrimocapError):
+        load_prior(p, body)
+
+
 def test_checkpoint_for_other_body_refused(prior_run, tmp_path, body):
     model, meta = load_prior(prior_run / "last.safetensors")
     other = dict(meta, body_model="smplh")
@@ -265,6 +278,34 @@ def test_resume_after_interruption_drops_unsaved_steps(cache, tmp_path, monkeypa
     tp.train_prior(_tiny_prior_cfg(cache, out, steps=6, ckpt_every=2, vertex_frames=0, resume=True))
     assert _steps(out) == [1, 2, 3, 4, 5, 6]
     assert json.loads((out / "state.json").read_text())["step"] == 6
+
+
+@pytest.mark.xfail(strict=True, reason="the reparametrisation noise comes from the global torch RNG, reseeded "
+                   "(not restored) on resume: see MotionPrior.sample / train_prior")
+def test_resume_is_exact(cache, tmp_path, monkeypatch):
+    """The module doc promises that --resume continues exactly: an interrupted and resumed run
+    logs the same losses as an uninterrupted one."""
+    from primocap.train import prior as tp
+
+    kw = dict(steps=6, ckpt_every=2, vertex_frames=0)
+    tp.train_prior(_tiny_prior_cfg(cache, tmp_path / "ref", **kw))
+    real = WindowSampler.batch
+
+    def batch(self, step, batch_size):
+        if step == 4:
+            raise _Killed()
+        return real(self, step, batch_size)
+
+    monkeypatch.setattr(WindowSampler, "batch", batch)
+    with pytest.raises(_Killed):
+        tp.train_prior(_tiny_prior_cfg(cache, tmp_path / "run", **kw))
+    monkeypatch.setattr(WindowSampler, "batch", real)
+    tp.train_prior(_tiny_prior_cfg(cache, tmp_path / "run", resume=True, **kw))
+
+    def totals(run):
+        return [json.loads(l)["total"] for l in (run / "metrics.jsonl").read_text().splitlines()]
+
+    assert totals(tmp_path / "run") == pytest.approx(totals(tmp_path / "ref"), rel=1e-6)
 
 
 def test_resume_with_other_preset_refused(cache, tmp_path):

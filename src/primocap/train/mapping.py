@@ -190,7 +190,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         step += 1
         bar.update()
         if step % cfg.log_every == 0 or step == cfg.steps:
-            rec = {"step": step, "lr": opt.param_groups[0]["lr"], "time_s": round(time.time() - t0, 1), "total": float(loss)}
+            rec = {"step": step, "lr": opt.param_groups[0]["lr"], "time_s": round(time.time() - t0, 1), "total": float(loss.detach())}
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 enc.eval()
                 vl = []

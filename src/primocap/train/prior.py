@@ -108,8 +108,12 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.frames < 2:
         raise PrimocapError("--steps and --batch-size must be >= 1 and --frames >= 2")
+    from primocap.train import distributed as D
+
+    info = D.setup_distributed()
     if out.exists() and not (cfg.resume or cfg.force):
         raise PrimocapError("run folder exists; pass --resume to continue it or --force to start afresh", out)
+    D.barrier(info)  # every rank has checked before rank 0 creates the folder
     cache = MotionCache.load(cfg.data)
     body = load_body("anny", resolution="decimated")
     if cache.meta["body_model"] != body.body_id:
@@ -133,15 +137,17 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         step, best = st["step"], st["best"]
         _truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
-    else:
+    elif info.main:
         out.mkdir(parents=True, exist_ok=True)
         for f in ("metrics.jsonl", "last.safetensors", "best.safetensors", "optim.pt", "state.json"):
             (out / f).unlink(missing_ok=True)
         write_text_atomic(out / "config.json", json.dumps(_jsonable(asdict(cfg)), indent=1))
+    D.barrier(info)
+    net = D.wrap(model, info)
     train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
     val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None
     t_start = time.time()
-    bar = tqdm(total=cfg.steps, initial=step, desc="train prior", unit="step")
+    bar = tqdm(total=cfg.steps, initial=step, desc="train prior", unit="step", disable=not info.main)
     model.train()
     last_log = None
 
@@ -150,12 +156,12 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         save_checkpoint(out / f"{kind}.safetensors", model, meta)
 
     while step < cfg.steps:
-        batch = train.batch(step, cfg.batch_size)
+        batch = train.batch(step * info.world + info.rank, cfg.batch_size)
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg)
         gen = torch.Generator().manual_seed(cfg.seed * 1000003 + step)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            dec, mu, logvar = model(batch.pose6d, batch.trans, batch.t, batch.beta)
+            dec, mu, logvar = net(batch.pose6d, batch.trans, batch.t, batch.beta)
         dec = _float(dec)
         vt = vertex_loss(body, dec, batch, modelled, norm, cfg.vertex_frames, gen) if cfg.vertex_frames else None
         losses = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, cfg.weights, step, vt)
@@ -165,9 +171,9 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         opt.step()
         step += 1
         bar.update()
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        if info.main and (step % cfg.log_every == 0 or step == cfg.steps):
             rec = {"step": step, "lr": opt.param_groups[0]["lr"], "time_s": round(time.time() - t_start, 1)}
-            rec.update({k: float(v) for k, v in losses.items()})
+            rec.update({k: float(v.detach()) for k, v in losses.items()})
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 rec.update(validate(model, val, body, modelled, norm, cfg))
                 if rec["val_mpjpe_mm"] < best:
@@ -177,8 +183,8 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
                 f.write(json.dumps(rec) + "\n")
             last_log = rec
             bar.set_postfix(loss=f"{rec['total']:.4f}", rec=f"{rec['rec_pose']:.4f}", kl=f"{rec['kl']:.1f}")
-        stop = cfg.max_minutes is not None and (time.time() - t_start) / 60 > cfg.max_minutes
-        if step % cfg.ckpt_every == 0 or step == cfg.steps or stop:
+        stop = D.any_flag(cfg.max_minutes is not None and (time.time() - t_start) / 60 > cfg.max_minutes, info)
+        if info.main and (step % cfg.ckpt_every == 0 or step == cfg.steps or stop):
             checkpoint("last")
             with atomic_path(out / "optim.pt") as tmp:
                 torch.save(opt.state_dict(), tmp)
@@ -187,11 +193,14 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
             print(f"stopping after {cfg.max_minutes} minutes at step {step}")
             break
     bar.close()
-    if not (out / "best.safetensors").exists():
-        checkpoint("best")
-    plot_metrics(metrics_path, out / "loss.png")
-    if last_log:
-        print(json.dumps(last_log))
+    if info.main:
+        if not (out / "best.safetensors").exists():
+            checkpoint("best")
+        plot_metrics(metrics_path, out / "loss.png")
+        if last_log:
+            print(json.dumps(last_log))
+    D.barrier(info)
+    D.teardown(info)
     return out
 
 

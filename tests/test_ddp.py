@@ -1,0 +1,35 @@
+"""The training command runs under torchrun with 2 CPU processes (gloo)."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+CMU = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "cmu-dev"
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes(tmp_path):
+    if not (CMU / "01_01.bvh").exists():
+        pytest.skip(f"shared data not found at {CMU}")
+    if shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists():
+        pytest.skip("torchrun not on PATH")
+    from primocap.data.prepare import prepare_cache
+
+    cache = prepare_cache([CMU / "01_01.bvh"], tmp_path / "cache", workers=1)
+    torchrun = shutil.which("torchrun") or str(Path(sys.executable).parent / "torchrun")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    out = tmp_path / "run"
+    cmd = [torchrun, "--nproc_per_node", "2", "--master_port", "29533", "-m", "primocap.cli", "train", "prior",
+           "--data", str(cache), "--out", str(out), "--preset", "tiny", "--steps", "4", "--batch-size", "2",
+           "--frames", "8", "--vertex-frames", "4", "--log-every", "2", "--ckpt-every", "2", "--val-every", "100"]  # fmt: skip
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 4]
+    assert json.loads((out / "state.json").read_text())["step"] == 4
+    assert (out / "last.safetensors").exists()
