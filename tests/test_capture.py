@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -61,7 +62,9 @@ def models(tmp_path_factory, _dec):
     from primocap.train.prior import TrainPriorConfig, train_prior
 
     root = tmp_path_factory.mktemp("capture-models")
-    cache = prepare_cache([CMU_DEV / c for c in CLIPS], root / "cache", workers=1)
+    with warnings.catch_warnings():  # Boxing_Toes.bvh declares one frame fewer than it holds
+        warnings.filterwarnings("ignore", message=".*declares .* frames")
+        cache = prepare_cache([CMU_DEV / c for c in CLIPS], root / "cache", workers=1)
     common = dict(steps=2, batch_size=2, log_every=1, ckpt_every=2, warmup_steps=2, bf16=False, threads=1)
     train_prior(TrainPriorConfig(data=cache, out=root / "prior", preset="tiny", frames=16, vertex_frames=8, **common))
     train_mapping(TrainMappingConfig(prior=root / "prior" / "last.safetensors", data=cache, out=root / "enc",

@@ -8,6 +8,7 @@ marks 01_03 as "val" so that validation and best-checkpoint selection run too.
 from __future__ import annotations
 
 import json
+import warnings
 import os
 import shutil
 import signal
@@ -60,7 +61,9 @@ def cache(tmp_path_factory) -> Path:
     from primocap.data.prepare import prepare_cache
 
     root = tmp_path_factory.mktemp("train-cache")
-    return prepare_cache([CMU_DEV / c for c in CLIPS], root / "cache", workers=1)
+    with warnings.catch_warnings():  # Boxing_Toes.bvh declares one frame fewer than it holds
+        warnings.filterwarnings("ignore", message=".*declares .* frames")
+        return prepare_cache([CMU_DEV / c for c in CLIPS], root / "cache", workers=1)
 
 
 @pytest.fixture(scope="module")

@@ -415,6 +415,165 @@ def _motions(items, data, body):
 
 
 @dataclass
+class DemoCmd:
+    """Synthesize a sparse, partial point-cloud sequence from a shipped clip, capture it, and write
+    the result, meshes, renders, a Chamfer plot and an offline HTML viewer."""
+
+    out: Path = Path("primocap-demo")
+    """Output folder."""
+    points: int = 300
+    fps: float = 10.0
+    views: int = 3
+    """Virtual cameras (partial clouds); 0 for full clouds."""
+    duration: float = 4.0
+    iters: int = 120
+    seed: int = 0
+    force: bool = False
+
+    def run(self):
+        import numpy as np
+        import torch
+
+        from primocap.body.registry import load_body
+        from primocap.capture.capture import CaptureSettings, capture, output_timestamps, result_arrays
+        from primocap.data.synth import SynthSettings, synthesize, write_synth
+        from primocap.evaluate.evaluate import evaluate
+        from primocap.evaluate.metrics import chamfer_mm
+        from primocap.io.atomic import atomic_path, check_output_path
+        from primocap.model.checkpoint import load_prior
+        from primocap.model.config import Normalisation
+        from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_prior_path
+        from primocap.train.mapping import load_encoder
+        from primocap.viz.html import write_viewer
+        from primocap.viz.render import plot_per_frame, render_frames, write_gif
+
+        check_output_path(self.out, self.force)
+        clip = ASSETS / "samples" / "01_03.bvh"
+        body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
+        prior, meta = load_prior(shipped_prior_path(), body)
+        enc, _ = load_encoder(shipped_encoder_path(), body)
+        norm = Normalisation(**meta["normalisation"])
+        print(f"1/4 synthesizing {self.points} points/frame at {self.fps:g} fps from {clip.name} ({self.views} views)")
+        motion = load_motion_any(clip, body_full)
+        seq, gt = synthesize(motion, body_full, SynthSettings(self.points, self.fps, 0.0, self.duration, views=self.views, seed=self.seed))
+        with atomic_path(self.out, force=self.force) as root:
+            root.mkdir()
+            write_synth(root / "input", seq, gt)
+            print(f"2/4 capturing {seq.num_frames} frames")
+            s = CaptureSettings(iters=self.iters, seed=self.seed)
+            t_out = output_timestamps(seq, 30.0, None)
+            res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
+            s0 = CaptureSettings(iters=0, seed=self.seed)
+            init = capture(seq, prior, enc, norm, body, body_full, s0, seq.timestamps, progress=False)
+            from primocap.io.atomic import save_npz_atomic
+
+            save_npz_atomic(root / "result.npz", **result_arrays(res, body_full, s, str(clip), meta["licence"], 30.0))
+            print("3/4 scoring and plotting")
+            metrics = evaluate(root / "result.npz", root / "input" / "ground_truth.npz", body=body_full)
+            fin = res.rotations, res.trans
+
+            def per_frame(rot, tr, times):
+                from primocap.data.motion import interpolate_pose
+
+                R, T = interpolate_pose(res.timestamps, rot, tr, times) if len(rot) != len(times) else (rot, tr)
+                with torch.no_grad():
+                    V = body_full(torch.as_tensor(res.shape)[None], torch.as_tensor(R), torch.as_tensor(T)).vertices
+                return chamfer_mm([torch.as_tensor(p) for p in seq.points], V, per_frame=True)
+
+            before = per_frame(init.rotations, init.trans, seq.timestamps)
+            after = per_frame(*fin, seq.timestamps)
+            plot_per_frame(seq.timestamps, before, after, root / "chamfer.png")
+            print("4/4 rendering")
+            with torch.no_grad():
+                Vd = body(torch.as_tensor(res.shape)[None], torch.as_tensor(res.rotations), torch.as_tensor(res.trans)).vertices.numpy()
+            near = [int(np.argmin(np.abs(seq.timestamps - t))) for t in res.timestamps]
+            pts = [seq.points[k] if abs(seq.timestamps[k] - t) < 0.5 / 30 else None for k, t in zip(near, res.timestamps)]
+            frames = render_frames(Vd, body.faces().numpy(), pts, root / "render")
+            write_gif(frames, root / "render.gif", fps=30)
+            write_viewer(root / "viewer.html", res.timestamps, Vd, body.faces().numpy(), seq.points, seq.timestamps, title="primocap demo")
+        print(f"""
+wrote {self.out}/
+  input/            the synthesized input (per-frame PLY + timestamps.txt) and ground_truth.npz
+  result.npz        the capture: shape, rotations, AMASS-style poses, trans at 30 fps, latents
+  chamfer.png       per-input-frame Chamfer, encoder initialisation vs after optimisation
+  render/ render.gif  input points (left) and the captured body with the points over it (right)
+  viewer.html       offline viewer: timeline, play/pause, drag to orbit
+numbers (mm): Chamfer to the input clouds {res.chamfer_mm_init:.1f} (encoder) -> {res.chamfer_mm:.1f} (optimised);
+  against the ground-truth body at 30 fps: Chamfer {metrics['chamfer_mm']:.1f}, per-vertex {metrics['vertex_error_mm']:.1f}, MPJPE {metrics['mpjpe_mm']:.1f}
+  (Chamfer: mean of the two mean nearest-neighbour distances, not squared; see README)""")
+
+
+@dataclass
+class ViewCmd:
+    """Write a self-contained offline HTML viewer for a capture result (and its input points)."""
+
+    result: Pos[Path]
+    html: Path
+    """The page to write."""
+    points: Path | None = None
+    """The input point-cloud sequence, shown over the body."""
+    force: bool = False
+
+    def run(self):
+        import torch
+
+        from primocap.body.registry import load_body
+        from primocap.evaluate.evaluate import load_result_motion
+        from primocap.io.atomic import check_output_path
+        from primocap.io.pointclouds import read_sequence
+        from primocap.viz.html import write_viewer
+
+        check_output_path(self.html, self.force)
+        m = load_result_motion(self.result)
+        body = load_body("anny", "decimated")
+        R, T, sh = m.torch()
+        with torch.no_grad():
+            V = body(sh[None], R, T).vertices.numpy()
+        seq = read_sequence(self.points) if self.points else None
+        write_viewer(self.html, m.timestamps, V, body.faces().numpy(), seq.points if seq else None, seq.timestamps if seq else None,
+                     title=str(self.result.name), force=self.force)  # fmt: skip
+        print(f"wrote {self.html}")
+
+
+@dataclass
+class RenderCmd:
+    """Render a capture result headless to PNG frames and a GIF (no display, no GPU)."""
+
+    result: Pos[Path]
+    out: Path
+    """Output .gif (the PNG frames go to a folder beside it)."""
+    points: Path | None = None
+    fps: float = 30.0
+    force: bool = False
+
+    def run(self):
+        import numpy as np
+        import torch
+
+        from primocap.body.registry import load_body
+        from primocap.evaluate.evaluate import load_result_motion
+        from primocap.io.atomic import check_output_path
+        from primocap.io.pointclouds import read_sequence
+        from primocap.viz.render import render_frames, write_gif
+
+        check_output_path(self.out, self.force)
+        m = load_result_motion(self.result)
+        body = load_body("anny", "decimated")
+        R, T, sh = m.torch()
+        with torch.no_grad():
+            V = body(sh[None], R, T).vertices.numpy()
+        pts = None
+        if self.points:
+            seq = read_sequence(self.points)
+            near = [int(np.argmin(np.abs(seq.timestamps - t))) for t in m.timestamps]
+            pts = [seq.points[k] if abs(seq.timestamps[k] - t) < 0.5 / 30 else None for k, t in zip(near, m.timestamps)]
+        frames_dir = self.out.with_suffix("")
+        frames = render_frames(V, body.faces().numpy(), pts, frames_dir.parent / (frames_dir.name + "_frames"))
+        write_gif(frames, self.out, self.fps, force=self.force)
+        print(f"wrote {self.out} ({len(frames)} frames)")
+
+
+@dataclass
 class DataPrepareCmd:
     """Import a motion corpus (BVH files, folders, .tar.xz archives) into a compact cache."""
 
@@ -488,6 +647,9 @@ COMMANDS = {
     "evaluate prior": EvaluatePriorCmd,
     "capture": CaptureCmd,
     "benchmark": BenchmarkCmd,
+    "demo": DemoCmd,
+    "view": ViewCmd,
+    "render": RenderCmd,
     "benchmark merge": BenchmarkMergeCmd,
     "data prepare": DataPrepareCmd,
     "data import": DataImportCmd,

@@ -1,0 +1,1 @@
+"""Visualisation: headless renders (PNG/GIF) and a self-contained offline HTML viewer."""
