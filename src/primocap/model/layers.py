@@ -52,6 +52,8 @@ class SequenceToPrimitives(nn.Module):
         self.queries = nn.Parameter(torch.randn(m, d_model) * 0.02)
         self.norm = nn.LayerNorm(d_model)
         self.head = nn.Linear(d_model, 2 * latent_dim)
+        with torch.no_grad():  # start with informative codes (sigma ~ 0.14), not pure noise
+            self.head.bias[latent_dim:].fill_(-4.0)
 
     def forward(self, feats: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None):
         """

@@ -1,0 +1,67 @@
+"""Capture cost vs sequence length (linear growth through windowing), and peak memory.
+
+    python benchmarks/bench_capture.py [--lengths 4,16,64] [--points 1000] [--fps 10] [--iters 120]
+
+Synthesizes a sequence of each length from the shipped sample clip (looped by time-warping
+when the clip is shorter), captures it with the shipped models on CPU (1 thread) and prints
+a markdown table: seconds, seconds per 4 s of input, peak resident memory (MB).
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import numpy as np
+import torch
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--lengths", default="4,16,64")
+    ap.add_argument("--points", type=int, default=1000)
+    ap.add_argument("--fps", type=float, default=10.0)
+    ap.add_argument("--iters", type=int, default=120)
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    from primocap.body.registry import load_body
+    from primocap.capture.capture import CaptureSettings, capture, output_timestamps
+    from primocap.cli import load_motion_any
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.model.checkpoint import load_prior
+    from primocap.model.config import Normalisation
+    from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_prior_path
+    from primocap.train.mapping import load_encoder
+
+    body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
+    prior, meta = load_prior(shipped_prior_path(), body)
+    enc, _ = load_encoder(shipped_encoder_path(), body)
+    norm = Normalisation(**meta["normalisation"])
+    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", body_full)
+    rows = []
+    for L in [float(x) for x in a.lengths.split(",")]:
+        # loop the clip in time (ping-pong) to reach L seconds
+        reps = int(np.ceil(L / motion.duration)) + 1
+        t = np.concatenate([motion.timestamps - motion.timestamps[0] + k * (motion.duration + 1 / 120) for k in range(reps)])
+        idx = np.concatenate([np.arange(motion.num_frames) if k % 2 == 0 else np.arange(motion.num_frames)[::-1] for k in range(reps)])
+        from dataclasses import replace
+
+        long = replace(motion, timestamps=t, rotations=motion.rotations[idx], trans=motion.trans[idx])
+        seq, _ = synthesize(long, body_full, SynthSettings(points=a.points, fps=a.fps, duration=L, seed=0))
+        t0 = time.time()
+        res = capture(seq, prior, enc, norm, body, body_full, CaptureSettings(iters=a.iters), output_timestamps(seq, 30.0, None), progress=False)
+        dt = time.time() - t0
+        rows.append((L, seq.num_frames, len(res.window_starts), dt, dt / (L / 4), res.chamfer_mm))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"capture on CPU ({a.threads} thread), {a.points} points/frame at {a.fps:g} fps, {a.iters} iterations per window")
+    print("| input length (s) | frames | windows | seconds | seconds per 4 s | Chamfer to input (mm) |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r[0]:.0f} | {r[1]} | {r[2]} | {r[3]:.1f} | {r[4]:.1f} | {r[5]:.1f} |")
+    print(f"peak resident memory: {peak:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
