@@ -115,7 +115,7 @@ def test_cache_layout(cache):
 
 
 def test_train_prior_smoke(prior_run):
-    for f in ("last.safetensors", "best.safetensors", "metrics.jsonl", "state.json", "loss.png", "optim.pt", "config.json"):
+    for f in ("last.safetensors", "best.safetensors", "metrics.jsonl", "state.json", "loss.png", "ckpt/optim.pt", "ckpt/last.safetensors", "ckpt/state.json", "config.json"):
         assert (prior_run / f).is_file(), f
     rows = [json.loads(l) for l in (prior_run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2]
@@ -184,8 +184,6 @@ def test_checkpoint_without_metadata_refused(tmp_path):
         read_checkpoint(p)
 
 
-@pytest.mark.xfail(strict=True, reason="read_checkpoint/load_prior let JSONDecodeError, TypeError and KeyError "
-                   "escape on malformed metadata instead of PrimocapError")
 @pytest.mark.parametrize("raw", ["{not json", json.dumps({"kind": "motion-prior", "config": {"foo": 1}}),
                                  json.dumps({"kind": "motion-prior", "config": {}})], ids=["json", "config", "keys"])
 def test_malformed_metadata_refused(tmp_path, raw, body):
@@ -283,8 +281,6 @@ def test_resume_after_interruption_drops_unsaved_steps(cache, tmp_path, monkeypa
     assert json.loads((out / "state.json").read_text())["step"] == 6
 
 
-@pytest.mark.xfail(strict=True, reason="the reparametrisation noise comes from the global torch RNG, reseeded "
-                   "(not restored) on resume: see MotionPrior.sample / train_prior")
 def test_resume_is_exact(cache, tmp_path, monkeypatch):
     """The module doc promises that --resume continues exactly: an interrupted and resumed run
     logs the same losses as an uninterrupted one."""
@@ -380,7 +376,7 @@ def test_train_mapping_smoke(prior_run, cache_val, tmp_path, body):
 
     out = tmp_path / "map"
     train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, out))
-    for f in ("last.safetensors", "best.safetensors", "metrics.jsonl", "state.json", "optim.pt"):
+    for f in ("last.safetensors", "best.safetensors", "metrics.jsonl", "state.json", "ckpt/optim.pt"):
         assert (out / f).is_file(), f
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2]

@@ -161,7 +161,7 @@ class WindowFit:
             opt.zero_grad(set_to_none=True)
             total.backward()
             opt.step()
-            hist.append(float(cd) * 1000)
+            hist.append(cd.item() * 1000)
             if bar is not None:
                 bar.update()
                 bar.set_postfix(chamfer_mm=f"{hist[-1]:.1f}")
@@ -211,7 +211,7 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
     nfr = np.array([len(f.idx) for f in fits], dtype=np.float64)
     shape = torch.stack([f.beta.detach() for f in fits]).mul(torch.as_tensor(nfr / nfr.sum(), dtype=torch.float32)[:, None]).sum(0)
     # decode every window at the output times it covers, cross-fade in 6D
-    t_out = np.asarray(out_timestamps, dtype=np.float64)
+    t_out = np.clip(np.asarray(out_timestamps, dtype=np.float64), seq.timestamps[0], seq.timestamps[-1])
     Wt = blend_weights(t_out, windows, s.overlap_s)
     J = body.num_joints
     acc6 = torch.zeros(len(t_out), J, 6)

@@ -44,7 +44,13 @@ def read_checkpoint(path) -> tuple[dict, dict]:
         raise PrimocapError(f"not a readable safetensors checkpoint ({e})", path) from None
     if raw is None:
         raise PrimocapError("not a primocap checkpoint (no metadata)", path)
-    return json.loads(raw), state
+    try:
+        meta = json.loads(raw)
+    except ValueError as e:
+        raise PrimocapError(f"checkpoint metadata is not valid JSON ({e})", path) from None
+    if not isinstance(meta, dict):
+        raise PrimocapError("checkpoint metadata is not a JSON object", path)
+    return meta, state
 
 
 def prior_meta(cfg: PriorConfig, norm: Normalisation, body, licence, step: int, extra: dict | None = None) -> dict:
@@ -69,7 +75,7 @@ def load_prior(path, body=None, map_location="cpu"):
     if meta.get("kind") != "motion-prior":
         raise PrimocapError(f"checkpoint holds a {meta.get('kind')!r}, not a motion prior", path)
     check_body(meta, body, path)
-    cfg = PriorConfig(**meta["config"])
+    cfg = config_from_meta(meta, path)
     model = MotionPrior(cfg)
     try:
         model.load_state_dict(state, strict=True)
@@ -78,7 +84,17 @@ def load_prior(path, body=None, map_location="cpu"):
     return model.to(map_location).eval(), meta
 
 
+def config_from_meta(meta: dict, path) -> PriorConfig:
+    try:
+        return PriorConfig(**meta["config"])
+    except (KeyError, TypeError) as e:
+        raise PrimocapError(f"checkpoint config is missing or does not match this primocap version ({e})", path) from None
+
+
 def check_body(meta: dict, body, path) -> None:
+    missing = [k for k in ("body_model", "modelled_joints", "config") if k not in meta]
+    if missing:
+        raise PrimocapError(f"checkpoint metadata lacks {', '.join(missing)}", path)
     if body is None:
         return
     if meta["body_model"] != body.body_id:

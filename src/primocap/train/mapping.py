@@ -28,6 +28,7 @@ from primocap.model.config import Normalisation
 from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
 from primocap.model.prior import kl_gaussians
 from primocap.train.data import WindowSampler
+from primocap.train.runstate import clear_run, load_run_state, save_run_state
 from primocap.train.prior import _jsonable, _lr, _truncate_metrics, full_rotations, plot_metrics
 
 
@@ -158,18 +159,12 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         m["pointnet"] = asdict(pcfg)
         return m
 
-    if cfg.resume and (out / "last.safetensors").exists():
-        meta, state = read_checkpoint(out / "last.safetensors")
-        enc.load_state_dict(state, strict=True)
-        opt.load_state_dict(torch.load(out / "optim.pt", weights_only=True))
-        st = json.loads((out / "state.json").read_text())
-        step, best = st["step"], st["best"]
+    if cfg.resume and (out / "ckpt").exists():
+        step, best, _ = load_run_state(out, enc, opt)
         _truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
     else:
-        out.mkdir(parents=True, exist_ok=True)
-        for f in ("metrics.jsonl", "last.safetensors", "best.safetensors", "optim.pt", "state.json"):
-            (out / f).unlink(missing_ok=True)
+        clear_run(out)
     sampler = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
     val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None
     t0 = time.time()
@@ -189,7 +184,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         opt.step()
         step += 1
         bar.update()
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        if step % cfg.log_every == 0 or step % cfg.val_every == 0 or step == cfg.steps:
             rec = {"step": step, "lr": opt.param_groups[0]["lr"], "time_s": round(time.time() - t0, 1), "total": float(loss.detach())}
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 enc.eval()
@@ -210,10 +205,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
             bar.set_postfix(kl=f"{rec['total']:.2f}")
         stop = cfg.max_minutes is not None and (time.time() - t0) / 60 > cfg.max_minutes
         if step % cfg.ckpt_every == 0 or step == cfg.steps or stop:
-            save_checkpoint(out / "last.safetensors", enc, meta_for())
-            with atomic_path(out / "optim.pt") as tmp:
-                torch.save(opt.state_dict(), tmp)
-            write_text_atomic(out / "state.json", json.dumps({"step": step, "best": best}))
+            save_run_state(out, enc, meta_for(), opt, step, best)
         if stop:
             break
     bar.close()
@@ -233,7 +225,9 @@ def load_encoder(path, body=None):
         raise PrimocapError(f"checkpoint holds a {meta.get('kind')!r}, not a point-cloud encoder", path)
     check_body(meta, body, path)
     pc = meta.get("pointnet", {})
-    enc = PointCloudEncoder(PriorConfig(**meta["config"]), PointEncoderConfig(widths=tuple(pc.get("widths", (64, 128, 128))), max_points=pc.get("max_points", 256)))
+    from primocap.model.checkpoint import config_from_meta
+
+    enc = PointCloudEncoder(config_from_meta(meta, path), PointEncoderConfig(widths=tuple(pc.get("widths", (64, 128, 128))), max_points=pc.get("max_points", 256)))
     try:
         enc.load_state_dict(state, strict=True)
     except RuntimeError as e:

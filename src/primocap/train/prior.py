@@ -1,8 +1,9 @@
 """Stage 1: train the motion prior on a prepared motion cache.
 
 ``primocap train prior --data CACHE --preset cpu --out RUN``. The run folder holds
-``last.safetensors`` / ``best.safetensors`` (self-describing checkpoints), ``optim.pt``
-(optimiser state, loaded with ``weights_only=True``), ``state.json``, ``metrics.jsonl`` (one
+``ckpt/`` (the last checkpoint, written atomically as a folder: see
+:mod:`primocap.train.runstate`), ``last.safetensors`` / ``best.safetensors`` (self-describing
+checkpoints), ``state.json``, ``metrics.jsonl`` (one
 line per logged step, no gaps or duplicates across resumes) and ``loss.png``. The data order is
 a function of (seed, step), so ``--resume`` continues exactly where the last checkpoint was.
 """
@@ -28,6 +29,7 @@ from primocap.model.config import Normalisation, PriorConfig, preset
 from primocap.model.prior import MotionPrior
 from primocap.train.data import Batch, WindowSampler
 from primocap.train.losses import LossWeights, prior_losses
+from primocap.train.runstate import clear_run, load_run_state, save_run_state
 
 
 @dataclass
@@ -127,20 +129,15 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best = 0, float("inf")
     metrics_path = out / "metrics.jsonl"
-    if cfg.resume and (out / "last.safetensors").exists():
-        meta, state = read_checkpoint(out / "last.safetensors")
+    if cfg.resume and (out / "ckpt").exists():
+        meta, _ = read_checkpoint(out / "ckpt" / "last.safetensors")
         if meta["config"] != asdict(mcfg):
             raise PrimocapError("the run was started with another model config; use the same --preset", out)
-        model.load_state_dict(state, strict=True)
-        opt.load_state_dict(torch.load(out / "optim.pt", weights_only=True))
-        st = json.loads((out / "state.json").read_text())
-        step, best = st["step"], st["best"]
+        step, best, _ = load_run_state(out, model, opt)
         _truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
     elif info.main:
-        out.mkdir(parents=True, exist_ok=True)
-        for f in ("metrics.jsonl", "last.safetensors", "best.safetensors", "optim.pt", "state.json"):
-            (out / f).unlink(missing_ok=True)
+        clear_run(out)
         write_text_atomic(out / "config.json", json.dumps(_jsonable(asdict(cfg)), indent=1))
     D.barrier(info)
     net = D.wrap(model, info)
@@ -156,6 +153,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         save_checkpoint(out / f"{kind}.safetensors", model, meta)
 
     while step < cfg.steps:
+        torch.manual_seed(cfg.seed * 1000003 + step * info.world + info.rank)  # exact resumes
         batch = train.batch(step * info.world + info.rank, cfg.batch_size)
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg)
@@ -171,7 +169,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         opt.step()
         step += 1
         bar.update()
-        if info.main and (step % cfg.log_every == 0 or step == cfg.steps):
+        if info.main and (step % cfg.log_every == 0 or step % cfg.val_every == 0 or step == cfg.steps):
             rec = {"step": step, "lr": opt.param_groups[0]["lr"], "time_s": round(time.time() - t_start, 1)}
             rec.update({k: float(v.detach()) for k, v in losses.items()})
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
@@ -185,10 +183,8 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
             bar.set_postfix(loss=f"{rec['total']:.4f}", rec=f"{rec['rec_pose']:.4f}", kl=f"{rec['kl']:.1f}")
         stop = D.any_flag(cfg.max_minutes is not None and (time.time() - t_start) / 60 > cfg.max_minutes, info)
         if info.main and (step % cfg.ckpt_every == 0 or step == cfg.steps or stop):
-            checkpoint("last")
-            with atomic_path(out / "optim.pt") as tmp:
-                torch.save(opt.state_dict(), tmp)
-            write_text_atomic(out / "state.json", json.dumps({"step": step, "best": best}))
+            meta = prior_meta(mcfg, norm, body, licence, step, {"train": _jsonable(asdict(cfg))})
+            save_run_state(out, model, meta, opt, step, best)
         if stop:
             print(f"stopping after {cfg.max_minutes} minutes at step {step}")
             break
@@ -240,7 +236,13 @@ def _truncate_metrics(path: Path, step: int) -> None:
     """Drop logged lines past ``step`` (written after the last checkpoint of a killed run)."""
     if not path.exists():
         return
-    keep = [l for l in path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= step]
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= step:
+                keep.append(line)
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut short by a kill
     write_text_atomic(path, "".join(l + "\n" for l in keep))
 
 

@@ -1,0 +1,67 @@
+"""Run-folder state shared by the training loops: an atomic checkpoint and its resume.
+
+``RUN/ckpt/`` holds ``last.safetensors`` (model + metadata), ``optim.pt`` (optimiser state,
+loaded with ``weights_only=True``) and ``state.json`` (step, best score); the folder is written
+as a whole and renamed into place, so a kill at any moment leaves the previous complete
+checkpoint or the new one, never a mix. ``RUN/last.safetensors`` and ``RUN/state.json`` are
+copies for people and tools.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import torch
+
+from primocap.errors import PrimocapError
+from primocap.io.atomic import atomic_path
+from primocap.model.checkpoint import read_checkpoint, save_checkpoint
+
+RUN_FILES = ("metrics.jsonl", "last.safetensors", "best.safetensors", "optim.pt", "state.json", "ckpt")
+
+
+def clear_run(out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    for f in RUN_FILES:
+        p = out / f
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink(missing_ok=True)
+
+
+def save_run_state(out: Path, module, meta: dict, opt, step: int, best: float) -> None:
+    state = {"step": step, "best": None if not math.isfinite(best) else best}
+    with atomic_path(out / "ckpt") as tmp:
+        tmp.mkdir()
+        save_checkpoint(tmp / "last.safetensors", module, meta)
+        torch.save(opt.state_dict(), tmp / "optim.pt")
+        (tmp / "state.json").write_text(json.dumps(state))
+    for name in ("last.safetensors", "state.json"):
+        with atomic_path(out / name) as tmp:
+            shutil.copyfile(out / "ckpt" / name, tmp)
+
+
+def load_run_state(out: Path, module, opt) -> tuple[int, float, dict]:
+    """Restore module and optimiser from ``RUN/ckpt``; -> (step, best, checkpoint metadata)."""
+    ck = out / "ckpt"
+    if not (ck / "state.json").exists():
+        raise PrimocapError("no complete checkpoint to resume from (RUN/ckpt/state.json is missing)", out)
+    meta, weights = read_checkpoint(ck / "last.safetensors")
+    try:
+        st = json.loads((ck / "state.json").read_text())
+        opt_state = torch.load(ck / "optim.pt", weights_only=True)
+    except (OSError, ValueError, RuntimeError) as e:
+        raise PrimocapError(f"corrupt checkpoint ({e})", ck) from None
+    if meta.get("step") != st.get("step"):
+        raise PrimocapError(f"checkpoint weights are at step {meta.get('step')} but its state at {st.get('step')}", ck)
+    try:
+        module.load_state_dict(weights, strict=True)
+    except RuntimeError as e:
+        raise PrimocapError(f"checkpoint does not match the model ({str(e).splitlines()[0]})", ck) from None
+    opt.load_state_dict(opt_state)
+    best = st["best"] if st.get("best") is not None else float("inf")
+    return int(st["step"]), best, meta
