@@ -11,9 +11,9 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import tyro
 
@@ -503,6 +503,21 @@ numbers (mm): Chamfer to the input clouds {res.chamfer_mm_init:.1f} (encoder) ->
   (Chamfer: mean of the two mean nearest-neighbour distances, not squared; see README)""")
 
 
+def _result_vertices(path: Path):
+    """(motion, decimated body, (T, V, 3) vertices) of a result file, for display."""
+    import torch
+
+    from primocap.body.registry import load_body
+    from primocap.evaluate.evaluate import load_result_motion
+
+    m = load_result_motion(path)
+    body = load_body("anny", "decimated")
+    R, T, sh = m.torch()
+    with torch.no_grad():
+        V = body(sh[None], R, T).vertices.numpy()
+    return m, body, V
+
+
 @dataclass
 class ViewCmd:
     """Write a self-contained offline HTML viewer for a capture result (and its input points)."""
@@ -515,20 +530,13 @@ class ViewCmd:
     force: bool = False
 
     def run(self):
-        import torch
 
-        from primocap.body.registry import load_body
-        from primocap.evaluate.evaluate import load_result_motion
         from primocap.io.atomic import check_output_path
         from primocap.io.pointclouds import read_sequence
         from primocap.viz.html import write_viewer
 
         check_output_path(self.html, self.force)
-        m = load_result_motion(self.result)
-        body = load_body("anny", "decimated")
-        R, T, sh = m.torch()
-        with torch.no_grad():
-            V = body(sh[None], R, T).vertices.numpy()
+        m, body, V = _result_vertices(self.result)
         seq = read_sequence(self.points) if self.points else None
         write_viewer(self.html, m.timestamps, V, body.faces().numpy(), seq.points if seq else None, seq.timestamps if seq else None,
                      title=str(self.result.name), force=self.force)  # fmt: skip
@@ -548,20 +556,13 @@ class RenderCmd:
 
     def run(self):
         import numpy as np
-        import torch
 
-        from primocap.body.registry import load_body
-        from primocap.evaluate.evaluate import load_result_motion
         from primocap.io.atomic import check_output_path
         from primocap.io.pointclouds import read_sequence
         from primocap.viz.render import render_frames, write_gif
 
         check_output_path(self.out, self.force)
-        m = load_result_motion(self.result)
-        body = load_body("anny", "decimated")
-        R, T, sh = m.torch()
-        with torch.no_grad():
-            V = body(sh[None], R, T).vertices.numpy()
+        m, body, V = _result_vertices(self.result)
         pts = None
         if self.points:
             seq = read_sequence(self.points)

@@ -119,9 +119,23 @@ class BodyModel(nn.Module):
         """
         return torch.zeros(self.shape_dim)
 
+    def _shape_batch(self, shape: torch.Tensor) -> torch.Tensor:
+        """(S,) or (B, S) -> (B, S), validated."""
+        if shape.ndim == 1:
+            shape = shape[None]
+        if shape.ndim != 2 or shape.shape[1] != self.shape_dim:
+            raise PrimocapError(f"{self.body_id}: shape must be (B, {self.shape_dim}), got {tuple(shape.shape)}")
+        return shape
+
     def identity_pose(self, batch: int = 1, dtype=torch.float32, device=None) -> torch.Tensor:
         """(batch, J, 3, 3) identity rotations (the rest pose)."""
         return torch.eye(3, dtype=dtype, device=device).expand(batch, self.num_joints, 3, 3).clone()
+
+
+def linear_blend(template: torch.Tensor, dirs_flat: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
+    """Linear shape space: (N, 3) template + (B, S) @ (S, 3N) directions -> (B, N, 3), in ``shape``'s dtype."""
+    d = shape.dtype
+    return template.to(d) + (shape @ dirs_flat.to(d)).view(shape.shape[0], -1, 3)
 
 
 def world_rotations(parents: list[int], rotations: torch.Tensor) -> torch.Tensor:

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from primocap.body.base import BodyModel, BodyOutput, forward_kinematics, lbs
+from primocap.body.base import BodyModel, BodyOutput, forward_kinematics, lbs, linear_blend
 from primocap.errors import PrimocapError
 
 
@@ -146,24 +146,13 @@ class SyntheticBody(BodyModel):
     def faces(self) -> torch.Tensor:
         return self._faces
 
-    def _shape_batch(self, shape: torch.Tensor) -> torch.Tensor:
-        if shape.ndim == 1:
-            shape = shape[None]
-        if shape.ndim != 2 or shape.shape[1] != self.shape_dim:
-            raise PrimocapError(f"{self.body_id}: shape must be (B, {self.shape_dim}), got {tuple(shape.shape)}")
-        return shape
-
     def rest_vertices(self, shape: torch.Tensor) -> torch.Tensor:
         """(B, S) or (S,) shape -> (B, V, 3) shaped rest vertices."""
-        shape = self._shape_batch(shape)
-        d = shape.dtype
-        return self.template.to(d) + (shape @ self.shapedirs_flat.to(d)).view(shape.shape[0], -1, 3)
+        return linear_blend(self.template, self.shapedirs_flat, self._shape_batch(shape))
 
     def rest_joints(self, shape: torch.Tensor) -> torch.Tensor:
         """(B, S) or (S,) shape -> (B, J, 3) rest joints."""
-        shape = self._shape_batch(shape)
-        d = shape.dtype
-        return self.joint_template.to(d) + (shape @ self.joint_shapedirs_flat.to(d)).view(shape.shape[0], -1, 3)
+        return linear_blend(self.joint_template, self.joint_shapedirs_flat, self._shape_batch(shape))
 
     def forward(self, shape: torch.Tensor, rotations: torch.Tensor, trans: torch.Tensor) -> BodyOutput:
         shape, rotations, trans = self.check_inputs(shape, rotations, trans)

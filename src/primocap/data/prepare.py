@@ -17,7 +17,6 @@ are held out for evaluation (never used for training or model selection).
 
 from __future__ import annotations
 
-import io
 import json
 import re
 import tarfile
@@ -133,7 +132,6 @@ class MotionCache:
 
 def _retarget_one(args):
     name, data, body_kind = args
-    from primocap.body.registry import load_body
     from primocap.data.bvh import parse_bvh_text
     from primocap.data.retarget import retarget_bvh
 

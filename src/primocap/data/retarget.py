@@ -147,7 +147,6 @@ def retarget_bvh(
     Gs = torch.as_tensor(Gs_np, dtype=torch.float64)
     Ps = torch.as_tensor(Ps_np, dtype=torch.float64)
     F = Gs.shape[0]
-    offsets = np.asarray(bvh.offsets, dtype=np.float64)
 
     # -- units, leg length, up axis --------------------------------------------------------
     def src_leg(side):

@@ -9,9 +9,7 @@ and per-vertex error (mm). Work can be split with ``--shard i/n`` and joined wit
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch

@@ -22,7 +22,6 @@ from tqdm import tqdm
 
 from primocap.errors import PrimocapError
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
-from primocap.io.atomic import atomic_path, write_text_atomic
 from primocap.model.checkpoint import load_prior, read_checkpoint, save_checkpoint
 from primocap.model.config import Normalisation
 from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
@@ -218,7 +217,6 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
 def load_encoder(path, body=None):
     """-> (PointCloudEncoder in eval mode, metadata), strictly loaded."""
     from primocap.model.checkpoint import check_body
-    from primocap.model.config import PriorConfig
 
     meta, state = read_checkpoint(path)
     if meta.get("kind") != "pointcloud-encoder":

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -25,7 +24,7 @@ from primocap.errors import PrimocapError
 from primocap.geometry.rotations import sixd_to_rotmat
 from primocap.io.atomic import atomic_path, write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
-from primocap.model.config import Normalisation, PriorConfig, preset
+from primocap.model.config import Normalisation, preset
 from primocap.model.prior import MotionPrior
 from primocap.train.data import Batch, WindowSampler
 from primocap.train.losses import LossWeights, prior_losses
