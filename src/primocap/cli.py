@@ -230,6 +230,8 @@ class CaptureCmd:
     device: Literal["cpu", "cuda"] = "cpu"
     meshes: Path | None = None
     """Write per-frame PLY meshes (full resolution) to this folder."""
+    glb: Path | None = None
+    """Write an animated, skinned glTF binary (.glb) of the capture."""
     json: bool = False
     """Print a JSON summary."""
     seed: int = 0
@@ -248,8 +250,9 @@ class CaptureCmd:
         from primocap.train.mapping import load_encoder
 
         check_output_path(self.out, self.force)
-        if self.meshes is not None:
-            check_output_path(self.meshes, self.force)
+        for extra in (self.meshes, self.glb):
+            if extra is not None:
+                check_output_path(extra, self.force)
         if self.iters < 0:
             raise PrimocapError(f"--iters must be >= 0, got {self.iters}")
         if self.device == "cuda":
@@ -274,8 +277,15 @@ class CaptureCmd:
         res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
         arrays = result_arrays(res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None)
         save_npz_atomic(self.out, force=self.force, **arrays)
-        if self.meshes is not None:
-            write_meshes(self.meshes, body_full, res, self.force)
+        if self.meshes is not None or self.glb is not None:
+            from primocap.evaluate.evaluate import load_result_motion
+            from primocap.io.export import export_motion
+
+            motion = load_result_motion(self.out)
+            if self.meshes is not None:
+                export_motion(motion, body_full, "ply", self.meshes, force=self.force)
+            if self.glb is not None:
+                export_motion(motion, body_full, "glb", self.glb, force=self.force)
         summary = {"chamfer_mm_init": res.chamfer_mm_init, "chamfer_mm": res.chamfer_mm, "seconds": res.seconds,
                    "frames_in": res.frames_in, "frames_out": len(res.timestamps)}  # fmt: skip
         if self.json:
@@ -283,25 +293,6 @@ class CaptureCmd:
         else:
             print(f"captured {res.frames_in} input frames -> {len(res.timestamps)} output frames in {res.seconds:.1f} s; "
                   f"Chamfer {res.chamfer_mm_init:.1f} mm (encoder) -> {res.chamfer_mm:.1f} mm (optimised); wrote {self.out}")  # fmt: skip
-
-
-def write_meshes(folder: Path, body_full, res, force: bool):
-    import torch
-
-    from primocap.io.atomic import atomic_path
-    from primocap.io.ply import write_ply
-
-    faces = body_full.faces().numpy()
-    with atomic_path(folder, force=force) as tmp:
-        tmp.mkdir()
-        R = torch.as_tensor(res.rotations)
-        T = torch.as_tensor(res.trans)
-        sh = torch.as_tensor(res.shape)[None]
-        with torch.no_grad():
-            for a in range(0, len(R), 32):
-                V = body_full(sh, R[a : a + 32], T[a : a + 32]).vertices.numpy()
-                for k, v in enumerate(V):
-                    write_ply(tmp / f"frame_{a + k:05d}.ply", v, faces)
 
 
 @dataclass
@@ -575,6 +566,25 @@ class RenderCmd:
 
 
 @dataclass
+class ExportCmd:
+    """Export a capture result (or any motion npz on the body) to glb, bvh, npz-amass or ply."""
+
+    result: Pos[Path]
+    out: Path
+    """Output file (a folder for ply)."""
+    format: Literal["glb", "bvh", "npz-amass", "ply"] = "glb"
+    force: bool = False
+
+    def run(self):
+        from primocap.evaluate.evaluate import body_for_id, load_result_motion
+        from primocap.io.export import export_motion
+
+        m = load_result_motion(self.result)
+        export_motion(m, body_for_id(m.body_id), self.format, self.out, force=self.force)
+        print(f"wrote {self.out}")
+
+
+@dataclass
 class DataPrepareCmd:
     """Import a motion corpus (BVH files, folders, .tar.xz archives) into a compact cache."""
 
@@ -649,6 +659,7 @@ COMMANDS = {
     "capture": CaptureCmd,
     "benchmark": BenchmarkCmd,
     "demo": DemoCmd,
+    "export": ExportCmd,
     "view": ViewCmd,
     "render": RenderCmd,
     "benchmark merge": BenchmarkMergeCmd,

@@ -140,6 +140,10 @@ class AnnyBody(BodyModel):
     def faces(self) -> torch.Tensor:
         return self._faces
 
+    def skinning(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-vertex joint influences: indices (V, K) long and weights (V, K) summing to 1."""
+        return self.model.vertex_bone_indices.long(), self.model.vertex_bone_weights.float()
+
     def _blendshape_coeffs(self, shape: torch.Tensor) -> torch.Tensor:
         m = self.model
         phen = beta_to_phenotype(shape.to(m.dtype))
