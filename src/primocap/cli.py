@@ -13,7 +13,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
@@ -105,7 +105,7 @@ class SynthCmd:
     """Built-in map name (cmu, cmu-daz, bandai, boxing, mixamo) or a JSON map file."""
     units: str = "auto"
     """Length unit of a BVH file: auto, m, cm, mm, inch, cmu."""
-    body: BodyArgs = field(default_factory=BodyArgs)
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
     force: bool = False
     """Overwrite --out if it exists."""
 
@@ -620,7 +620,7 @@ class DataImportCmd:
     units: str = "auto"
     up: str = "auto"
     """Up axis of the BVH file, e.g. +Y (default: detected)."""
-    body: BodyArgs = field(default_factory=BodyArgs)
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
     force: bool = False
 
     def run(self):
