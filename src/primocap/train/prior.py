@@ -62,6 +62,8 @@ class TrainPriorConfig:
     force: bool = False
     """Start afresh in an existing --out."""
     threads: int | None = None
+    grad_clip: float = 1.0
+    """Gradient-norm clipping threshold."""
     weights: LossWeights = field(default_factory=LossWeights)
 
     def run(self):
@@ -164,7 +166,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         losses = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, cfg.weights, step, vt)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
         step += 1
         bar.update()
