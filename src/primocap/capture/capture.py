@@ -42,6 +42,8 @@ class CaptureSettings:
     """Learning rate for the latent primitives."""
     lr_shape: float = 0.02
     lr_offset: float = 0.005
+    lr_yaw: float = 0.01
+    """Learning rate of a global turn about the vertical (radians), beyond the paper."""
     window_s: float = 4.0
     """Window length for long inputs, seconds."""
     overlap_s: float = 1.0
@@ -118,6 +120,7 @@ class WindowFit:
         self.z = self.z0.clone().requires_grad_(True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
         self.offset = torch.zeros(3, requires_grad=True)
+        self.yaw = torch.zeros(1, requires_grad=True)  # global turn about the vertical through the centre
         self.fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
         self.all_pts = [torch.as_tensor(p) for p in pts]
         del allp
@@ -127,7 +130,11 @@ class WindowFit:
         beta = self.beta if beta is None else beta
         dec = self.prior.decoder(self.z[None], beta[None], t_norm[None])
         R = full_rotations(dec.pose6d[0], self.body.modelled_indices, self.body.num_joints)
-        T = dec.trans[0] * self.norm.trans_scale + self.center + self.offset
+        c, s_ = torch.cos(self.yaw[0]), torch.sin(self.yaw[0])
+        z, o = torch.zeros_like(c), torch.ones_like(c)
+        Ry = torch.stack([c, -s_, z, s_, c, z, z, z, o]).reshape(3, 3)
+        R = torch.cat([(Ry @ R[:, 0])[:, None], R[:, 1:]], dim=1)
+        T = (dec.trans[0] * self.norm.trans_scale) @ Ry.T + self.center + self.offset
         return R, T
 
     def surface(self, body, t_norm, gen, samples):
@@ -153,6 +160,7 @@ class WindowFit:
             {"params": [self.z], "lr": self.s.lr},
             {"params": [self.beta], "lr": self.s.lr_shape},
             {"params": [self.offset], "lr": self.s.lr_offset},
+            {"params": [self.yaw], "lr": self.s.lr_yaw},
         ])  # fmt: skip
         gen = torch.Generator().manual_seed(self.s.seed)
         hist = []
