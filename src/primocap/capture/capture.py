@@ -43,6 +43,8 @@ class CaptureSettings:
     lr_shape: float = 0.02
     lr_offset: float = 0.005
     lr_yaw: float = 0.01
+    headings: int = 4
+    """Global turns tried before optimising (the best by Chamfer is kept); 1 to disable."""
     """Learning rate of a global turn about the vertical (radians), beyond the paper."""
     window_s: float = 4.0
     """Window length for long inputs, seconds."""
@@ -155,6 +157,19 @@ class WindowFit:
         S = self.surface(body_full, self.t_in, gen, 10000)
         return float(chamfer_distance(self.all_pts, S)) * 1000
 
+    @torch.no_grad()
+    def pick_heading(self, candidates: int, gen) -> None:
+        """Start from the best of ``candidates`` global turns (guards against front/back flips)."""
+        if candidates <= 1:
+            return
+        best, best_yaw = None, 0.0
+        for k in range(candidates):
+            self.yaw.fill_(2 * math.pi * k / candidates)
+            cd, _ = self.loss(gen)
+            if best is None or cd < best:
+                best, best_yaw = float(cd), 2 * math.pi * k / candidates
+        self.yaw.fill_(best_yaw)
+
     def optimise(self, iters: int, bar=None):
         opt = torch.optim.Adam([
             {"params": [self.z], "lr": self.s.lr},
@@ -163,6 +178,7 @@ class WindowFit:
             {"params": [self.yaw], "lr": self.s.lr_yaw},
         ])  # fmt: skip
         gen = torch.Generator().manual_seed(self.s.seed)
+        self.pick_heading(self.s.headings, gen)
         hist = []
         for i in range(iters):
             cd, total = self.loss(gen)
