@@ -12,8 +12,7 @@ variations of capture's input validation and of checkpoint loading run in-proces
 The readers are fuzzed with hypothesis (deterministic, 100 examples; set
 ``PRIMOCAP_FUZZ_EXAMPLES=N`` for a longer, randomised campaign).
 
-Tests marked ``xfail(strict=True)`` pin known bugs (see each reason); they turn into failures
-once the bug is fixed, as a reminder to drop the mark.
+Several tests are regressions for bugs this suite found (their names say which case).
 """
 
 from __future__ import annotations
@@ -459,8 +458,6 @@ def test_cli_unknown_skeleton_lists_joints_and_maps(files, tmp_path_factory):
         assert builtin in line
 
 
-@pytest.mark.xfail(strict=True, reason="bug: the auto-map error names no file (data/jointmaps.py auto_map and "
-                   "data/retarget.py resolve_map/detect_units raise PrimocapError without the BVH path)")
 def test_cli_unknown_skeleton_names_the_file(files, tmp_path_factory):
     out, r = _unknown_skeleton_run(files, tmp_path_factory)
     assert_cli_refused(r, "data import", [files.three_joint_bvh], out)
@@ -491,16 +488,12 @@ def test_cli_smpl_body_path_missing(files, tmp_path):
 
 
 # ============================================================================ other commands
-@pytest.mark.xfail(strict=True, reason="bug: an --out whose parent is a file raises FileExistsError from "
-                   "io/atomic.py atomic_path (path.parent.mkdir) -> traceback, after the whole import ran")
 def test_cli_output_below_a_file(files):
     out = files.a_file / "m.npz"
     r = run_cli("data", "import", files.short_bvh, "--out", out)
     assert_cli_refused(r, "data import", [files.a_file])
 
 
-@pytest.mark.xfail(strict=True, reason="bug: cli.py BenchmarkMergeCmd.run: json.loads (JSONDecodeError) and "
-                   "summarise (KeyError) on a bad records.jsonl escape as tracebacks")
 @pytest.mark.parametrize("records", ['{"method": "primocap"}\nnot json\n', '{"a": 1}\n'], ids=["not-json", "no-keys"])
 def test_benchmark_merge_bad_records(records, tmp_path, capsys):
     shard = tmp_path / "shard"
@@ -520,8 +513,6 @@ def _motion_npz(path: Path, body_model="anny-cmu_mb", joints=2, **override) -> P
     return path
 
 
-@pytest.mark.xfail(strict=True, reason="bug: cli.py load_motion_any returns a primocap motion npz without checking "
-                   "its body_model/joint_names against --body: a motion on SMPL is 'imported' onto Anny")
 def test_data_import_motion_on_another_body(tmp_path, capsys):
     src = _motion_npz(tmp_path / "smpl_motion.npz", body_model="smpl-neutral", joints=24)
     out = tmp_path / "m.npz"
@@ -716,7 +707,6 @@ MOTION_ARRAYS_BUG = ("bug: data/motion.py Motion.from_npz / Motion.__post_init__
                      "array raises ValueError (not PrimocapError)")  # fmt: skip
 
 
-@pytest.mark.xfail(strict=True, reason=MOTION_ARRAYS_BUG)
 def test_fuzz_motion_load_arrays(tmp_path_factory):
     path = tmp_path_factory.mktemp("fuzz_motion_arrays") / "motion.npz"
     keys = ["timestamps", "rotations", "trans", "shape", "body_model", "joint_names", "source", "licence"]
@@ -757,7 +747,7 @@ MOTION_REGRESSIONS = {
 
 
 @pytest.mark.parametrize(
-    "case", [pytest.param(k, marks=pytest.mark.xfail(strict=True, reason=r)) for k, (r, _) in MOTION_REGRESSIONS.items()]
+    "case", list(MOTION_REGRESSIONS)
 )
 def test_motion_load_regressions(case, tmp_path):
     path = tmp_path / "motion.npz"
@@ -774,7 +764,6 @@ def test_read_sequence_damaged_zip(case, tmp_path):
         read_sequence(path)
 
 
-@pytest.mark.xfail(strict=True, reason=_ZIP_BUG)
 def test_export_encrypted_npz_is_refused(tmp_path, capsys):
     src = tmp_path / "result.npz"
     src.write_bytes(_patch_central_directory(MOTION_BASES[0], 8, 1))

@@ -51,7 +51,10 @@ def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto"):
     if path.suffix.lower() == ".npz":
         with load_npz(path) as d:
             if "rotations" in d and "body_model" in d:
-                return Motion.from_npz(d, str(path))
+                m = Motion.from_npz(d, str(path))
+                if m.body_id != body.body_id or m.joint_names != body.joint_names:
+                    raise PrimocapError(f"motion is on body model {m.body_id} ({len(m.joint_names)} joints), not {body.body_id}", path)
+                return m
             if "poses" in d and "trans" in d:
                 return amass_motion(path, body)
         raise PrimocapError("npz is neither a primocap motion nor an AMASS file (no rotations/poses)", path)
@@ -378,7 +381,17 @@ class BenchmarkMergeCmd:
             f = Path(d) / "records.jsonl"
             if not f.exists():
                 raise PrimocapError("not a benchmark folder (no records.jsonl)", d)
-            recs += [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+            for i, line in enumerate(f.read_text().splitlines(), 1):
+                if not line.strip():
+                    continue
+                try:
+                    r = json.loads(line)
+                except ValueError:
+                    raise PrimocapError(f"line {i} is not JSON", f) from None
+                missing = [k for k in ("method", "points", "fps", "chamfer_mm", "vertex_error_mm", "seconds") if k not in r]
+                if missing:
+                    raise PrimocapError(f"line {i} lacks {', '.join(missing)}", f)
+                recs.append(r)
         summ = summarise(recs)
         with atomic_path(self.out, force=self.force) as tmp:
             tmp.mkdir()
@@ -704,6 +717,12 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         print(f"primocap {name}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # disk full, permissions...: one line, not a traceback
+        if debug:
+            raise
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"primocap {name}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"primocap {name}: interrupted", file=sys.stderr)

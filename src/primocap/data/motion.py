@@ -8,8 +8,6 @@ convention, see :mod:`primocap.body.base`), ``trans (T, 3)`` metres, ``shape (S,
 
 from __future__ import annotations
 
-import zipfile
-import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -116,6 +114,13 @@ class Motion:
         missing = [k for k in ("timestamps", "rotations", "trans", "shape", "body_model", "joint_names") if k not in data]
         if missing:
             raise PrimocapError(f"not a primocap motion file: missing {', '.join(missing)}", path)
+        arrays = {k: data[k] for k in ("timestamps", "rotations", "trans", "shape", "body_model", "joint_names")}
+        for k, nd in (("timestamps", 1), ("rotations", 4), ("trans", 2), ("shape", 1)):
+            a = arrays[k]
+            if a.ndim != nd or not np.issubdtype(a.dtype, np.number):
+                raise PrimocapError(f"{k} must be a {nd}-D numeric array, got {a.dtype} of shape {a.shape}", path)
+        if arrays["joint_names"].ndim != 1 or arrays["body_model"].ndim != 0:
+            raise PrimocapError("joint_names must be a 1-D string array and body_model a string", path)
         return Motion(
             timestamps=data["timestamps"],
             rotations=data["rotations"],
@@ -145,7 +150,7 @@ class load_npz:
             raise PrimocapError("file not found", self.path)
         try:
             self.data = np.load(self.path, allow_pickle=False)
-        except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as e:
+        except Exception as e:  # zipfile raises many types on corrupt archives
             raise PrimocapError(f"not a readable .npz file ({e})", self.path) from None
         if not hasattr(self.data, "files"):
             raise PrimocapError("expected an .npz archive, found a single array", self.path)
@@ -174,7 +179,7 @@ class _SafeNpz:
             return self._data[key]
         except KeyError:
             raise PrimocapError(f"missing array {key!r}", self._path) from None
-        except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as e:
+        except Exception as e:  # zipfile raises many types on corrupt members
             raise PrimocapError(f"array {key!r} is corrupt ({e})", self._path) from None
 
 

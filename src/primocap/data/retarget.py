@@ -115,7 +115,17 @@ def _unit(x, eps=1e-9):
     return x / x.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
-def retarget_bvh(
+def retarget_bvh(bvh, body: BodyModel, **kwargs) -> Motion:
+    """Retarget a parsed BVH (see :func:`_retarget_bvh` for the arguments); errors name the file."""
+    try:
+        return _retarget_bvh(bvh, body, **kwargs)
+    except PrimocapError as e:
+        if e.path is None:
+            raise PrimocapError(str(e), bvh.path) from None
+        raise
+
+
+def _retarget_bvh(
     bvh,
     body: BodyModel,
     joint_map: str | Path | None = None,

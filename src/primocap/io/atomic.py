@@ -21,6 +21,11 @@ def check_output_path(path: str | Path, force: bool) -> Path:
     path = Path(path)
     if path.exists() and not force:
         raise PrimocapError("output exists; pass --force to overwrite it", path)
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise PrimocapError(f"cannot write here: {parent} is a file, not a folder", path)
+            break
     return path
 
 
@@ -32,8 +37,11 @@ def atomic_path(path: str | Path, force: bool = True) -> Iterator[Path]:
     temporary path). On an exception the temporary is removed and the target is untouched.
     """
     path = check_output_path(path, force)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    except OSError as e:
+        raise PrimocapError(f"cannot write the output ({e.strerror or e})", path) from None
     target_tmp = tmp / path.name
     try:
         yield target_tmp
