@@ -96,4 +96,4 @@ def body_for_id(body_id: str, resolution: str = "full"):
         return load_body("anny", resolution=resolution)
     if body_id.startswith("synthetic"):
         return load_body("synthetic")
-    raise PrimocapError(f"body model {body_id!r} needs its model file", hint="pass --body and --body-path")
+    raise PrimocapError(f"results on body model {body_id!r} need its model file, which this command cannot load yet", hint="use the Python API: primocap.body.registry.load_body(name, path=...)")

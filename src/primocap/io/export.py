@@ -33,7 +33,8 @@ def export_motion(motion: Motion, body, fmt: str, out: str | Path, force: bool =
     if out.exists() and not force:
         raise PrimocapError("output exists; pass --force to overwrite it", out)
     if motion.body_id != body.body_id or motion.joint_names != body.joint_names:
-        raise PrimocapError(f"motion is on {motion.body_id}, not {body.body_id}")
+        raise PrimocapError(f"motion ({motion.body_id}, {len(motion.joint_names)} joints) does not match body {body.body_id} "
+                            f"({body.num_joints} joints)", motion.source or None)  # fmt: skip
     if fmt == "npz-amass":
         return save_npz_atomic(out, force=True, poses=motion.axis_angle(), trans=motion.trans, betas=motion.shape,
                                mocap_framerate=np.array(_fps(motion)), gender=np.array("neutral"),

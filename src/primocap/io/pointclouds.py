@@ -175,7 +175,7 @@ class PointCloudSequence:
                 raise PrimocapError(f"{self.frame_label(i)} has no points", src)
             if len(p) < min_points:
                 raise PrimocapError(
-                    f"{self.frame_label(i)} has {len(p)} points, fewer than the minimum {min_points}", src,
+                    f"{self.frame_label(i)} has {len(p)} point{'s' if len(p) != 1 else ''}, fewer than the minimum {min_points}", src,
                     hint="lower --min-points",
                 )
             if not np.isfinite(p).all():

@@ -14,7 +14,7 @@ ENCODER = "pointcloud_encoder_anny.safetensors"
 def asset_path(name: str) -> Path:
     p = ASSETS / name
     if not p.exists():
-        raise PrimocapError(f"the shipped file {name} is missing from the installation", p, hint="reinstall primocap or pass --checkpoint")
+        raise PrimocapError(f"the shipped file {name} is missing from the installation", p, hint="reinstall primocap, or pass your own checkpoint (--checkpoint / --encoder / --pose-vae)")
     return p
 
 
