@@ -1,0 +1,65 @@
+"""Renders, the offline viewer page, and the benchmark plumbing (with untrained tiny models)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from primocap.evaluate.benchmark import Models, benchmark, summarise, table_md
+from primocap.model.config import Normalisation, preset
+from primocap.model.pointnet import PointCloudEncoder
+from primocap.model.pose_vae import PoseVAE, PoseVAEConfig
+from primocap.model.prior import MotionPrior
+
+
+@pytest.fixture(scope="module")
+def motion(anny_full, cmu_dev):
+    from primocap.cli import load_motion_any
+
+    return load_motion_any(cmu_dev / "01_01.bvh", anny_full)
+
+
+def test_render_and_viewer(anny_decimated, tmp_path):
+    from primocap.viz.html import write_viewer
+    from primocap.viz.render import render_frames, write_gif
+
+    T = 3
+    R = anny_decimated.identity_pose(T)
+    tr = torch.zeros(T, 3)
+    tr[:, 0] = torch.linspace(0, 0.3, T)
+    with torch.no_grad():
+        V = anny_decimated(torch.zeros(6), R, tr).vertices.numpy()
+    pts = [V[t][::10] for t in range(T)]
+    frames = render_frames(V, anny_decimated.faces().numpy(), pts, tmp_path / "frames", size=160)
+    assert len(frames) == T and all(f.stat().st_size > 1000 for f in frames)
+    from PIL import Image
+
+    a = np.asarray(Image.open(frames[0]).convert("L"), dtype=float)
+    b = np.asarray(Image.open(frames[-1]).convert("L"), dtype=float)
+    assert (a < 250).mean() > 0.01  # something is drawn
+    assert np.abs(a - b).mean() > 0.1  # and it moves
+    gif = write_gif(frames, tmp_path / "x.gif", fps=10)
+    assert gif.read_bytes()[:3] == b"GIF"
+    html = write_viewer(tmp_path / "v.html", np.arange(T) / 30, V, anny_decimated.faces().numpy(), pts, np.arange(T) / 30)
+    text = html.read_text()
+    assert "<canvas" in text and '"V": 1229' in text and "fetch(" not in text and "http" not in text.split("<script>")[1]
+
+
+def test_benchmark_plumbing(anny_decimated, anny_full, motion):
+    torch.manual_seed(0)
+    cfg = preset("tiny", num_joints=21, shape_dim=6)
+    models = Models(MotionPrior(cfg).eval(), PointCloudEncoder(cfg).eval(), Normalisation(), PoseVAE(PoseVAEConfig(num_joints=20)).eval(),
+                    anny_decimated, anny_full)  # fmt: skip
+    recs = benchmark([motion], models, points=[50], fps=[5.0], duration=1.0, methods=["primocap", "encoder-only", "perframe-slerp"],
+                     iters=1, noise_mm=0, views=0, seed=0, max_windows=1, shard=(0, 1))  # fmt: skip
+    assert {r["method"] for r in recs} == {"primocap", "encoder-only", "perframe-slerp"}
+    for r in recs:
+        assert np.isfinite(r["chamfer_mm"]) and r["chamfer_mm"] > 0 and r["vertex_error_mm"] > 0
+    summ = summarise(recs)
+    assert summ["primocap|50|5"]["sequences"] == 1
+    md = table_md(summ)
+    assert "perframe-slerp" in md and "VPoser+SLERP" in md
+    json.dumps(summ)
+    # sharding splits the jobs
+    assert benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], 0, 0, 0, 0, 1, (1, 2)) == []
