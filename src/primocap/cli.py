@@ -312,6 +312,8 @@ class BenchmarkCmd:
     duration: float = 4.0
     max_windows: int = 1
     """4 s windows per motion."""
+    max_motions: int | None = None
+    """Use at most this many motions, evenly spaced through the list (for quick runs)."""
     methods: str = "primocap,encoder-only,perframe-slerp"
     iters: int = 120
     noise_mm: float = 0.0
@@ -353,6 +355,10 @@ class BenchmarkCmd:
             pv, _ = load_pose_vae(self.pose_vae or asset_path("pose_vae_anny.safetensors"), body)
         models = Models(prior, enc, Normalisation(**meta["normalisation"]), pv, body, body_full)
         motions = _motions(self.motions, self.data, body_full)
+        if self.max_motions is not None and len(motions) > self.max_motions:
+            import numpy as np
+
+            motions = [motions[int(k)] for k in np.linspace(0, len(motions) - 1, self.max_motions).round()]
         recs = benchmark(motions, models, points, fps, self.duration, methods, self.iters, self.noise_mm, self.views, self.seed, self.max_windows, (i, n))
         summ = summarise(recs)
         with atomic_path(self.out, force=self.force) as tmp:
