@@ -61,6 +61,14 @@ def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto"):
     raise PrimocapError("unsupported motion file (expected .bvh or .npz)", path)
 
 
+def _load_source(path: Path, body_args: BodyArgs, resolution: str, joint_map, units, up):
+    """(body, motion): check the file first (a body model can take a minute to build), then load both."""
+    if not Path(path).exists():
+        raise PrimocapError("file not found", path)
+    body = body_args.load(resolution)
+    return body, load_motion_any(path, body, joint_map, units, up)
+
+
 def amass_motion(path: Path, body):
     """An AMASS npz as a Motion on the SMPL-family ``body`` it was fitted with."""
     from primocap.data.amass import read_amass_npz
@@ -117,10 +125,7 @@ class SynthCmd:
         from primocap.io.atomic import check_output_path
 
         check_output_path(self.out, self.force)
-        if not self.motion.exists():
-            raise PrimocapError("file not found", self.motion)
-        body = self.body.load("full")
-        motion = load_motion_any(self.motion, body, self.joint_map, self.units)
+        body, motion = _load_source(self.motion, self.body, "full", self.joint_map, self.units, "auto")
         s = SynthSettings(self.points, self.fps, self.start, self.duration, self.noise_mm, self.outliers, self.views, self.seed)
         seq, gt = synthesize(motion, body, s)
         write_synth(self.out, seq, gt, force=self.force)
@@ -646,10 +651,7 @@ class DataImportCmd:
         from primocap.io.atomic import check_output_path
 
         check_output_path(self.out, self.force)
-        if not self.motion.exists():
-            raise PrimocapError("file not found", self.motion)
-        body = self.body.load("decimated")
-        m = load_motion_any(self.motion, body, self.joint_map, self.units, self.up)
+        body, m = _load_source(self.motion, self.body, "decimated", self.joint_map, self.units, self.up)
         rep = m.meta.get("retarget")
         if rep is not None:
             print(f"joint map: {rep.map_name}; units: {rep.units}; up: {rep.up_axis}; estimated height {rep.height_m:.2f} m")
