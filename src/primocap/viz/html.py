@@ -74,7 +74,7 @@ slider.oninput=()=>{frame=+slider.value;draw();};
 document.getElementById('play').onclick=(e)=>{playing=!playing;e.target.textContent=playing?'pause':'play';};
 let drag=null;cv.onmousedown=e=>drag=[e.clientX,e.clientY];window.onmouseup=()=>drag=null;
 window.onmousemove=e=>{if(!drag)return;yaw+=(e.clientX-drag[0])*0.01;pitch+=(e.clientY-drag[1])*0.01;drag=[e.clientX,e.clientY];draw();};
-const q=new URLSearchParams(location.search);if(q.has('frame')){frame=Math.min(T-1,+q.get('frame'));playing=false;}
+const q=new URLSearchParams(location.search);if(q.has('frame')){frame=Math.min(T-1,+q.get('frame'));playing=false;document.getElementById('play').textContent='play';}
 draw();requestAnimationFrame(tick);
 </script></body></html>
 """
