@@ -1,0 +1,27 @@
+"""The weights that ship in the package load strictly, match the Anny body, and capture."""
+
+import numpy as np
+
+from primocap.model.checkpoint import load_prior
+from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_prior_path
+from primocap.train.mapping import load_encoder
+from primocap.train.pose_vae import load_pose_vae
+
+
+def test_shipped_models_load_and_capture(anny_decimated, anny_full):
+    from primocap.capture.capture import CaptureSettings, capture, output_timestamps
+    from primocap.cli import load_motion_any
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.model.config import Normalisation
+
+    prior, meta = load_prior(shipped_prior_path(), anny_decimated)
+    enc, emeta = load_encoder(shipped_encoder_path(), anny_decimated)
+    load_pose_vae(ASSETS / "pose_vae_anny.safetensors", anny_decimated)
+    assert "CC-BY-NC-4.0" in meta["licence"] and "CC-BY-NC-4.0" in emeta["licence"]
+    assert (ASSETS / "LICENCE-weights.md").exists() and (ASSETS / "samples" / "LICENCE.md").exists()
+    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
+    seq, _ = synthesize(motion, anny_full, SynthSettings(points=200, fps=10, duration=1.5, seed=0))
+    res = capture(seq, prior, enc, Normalisation(**meta["normalisation"]), anny_decimated, anny_full,
+                  CaptureSettings(iters=5), output_timestamps(seq, 30.0, None), progress=False)  # fmt: skip
+    assert np.isfinite(res.chamfer_mm) and res.chamfer_mm <= res.chamfer_mm_init + 1.0
+    assert res.rotations.shape == (len(res.timestamps), anny_full.num_joints, 3, 3)
