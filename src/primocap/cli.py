@@ -17,6 +17,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from primocap.data.synth import SynthSettings
 from primocap.errors import PrimocapError
 
 Pos = tyro.conf.Positional
@@ -97,21 +98,7 @@ class SynthCmd:
     """A BVH file (any skeleton the importer maps), an AMASS npz or a primocap motion npz."""
     out: Path
     """Output folder: per-frame PLY + timestamps.txt + ground_truth.npz."""
-    points: int = 1000
-    """Points per frame (uniform by area on the full-resolution body)."""
-    fps: float = 10.0
-    """Input frame rate of the synthesized clouds."""
-    start: float = 0.0
-    """Window start, seconds from the motion's first frame."""
-    duration: float | None = None
-    """Window length in seconds (default: to the end of the motion)."""
-    noise_mm: float = 0.0
-    """Gaussian noise (standard deviation, mm) added to every point."""
-    outliers: float = 0.0
-    """Fraction of points replaced by uniform outliers around the body."""
-    views: int = 0
-    """Keep only the points visible from this many virtual cameras around the subject (0: all)."""
-    seed: int = 0
+    settings: Annotated[SynthSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=SynthSettings)
     joint_map: str | None = None
     """Built-in map name (cmu, cmu-daz, bandai, boxing, mixamo) or a JSON map file."""
     units: str = "auto"
@@ -121,13 +108,12 @@ class SynthCmd:
     """Overwrite --out if it exists."""
 
     def run(self):
-        from primocap.data.synth import SynthSettings, synthesize, write_synth
+        from primocap.data.synth import synthesize, write_synth
         from primocap.io.atomic import check_output_path
 
         check_output_path(self.out, self.force)
         body, motion = _load_source(self.motion, self.body, "full", self.joint_map, self.units, "auto")
-        s = SynthSettings(self.points, self.fps, self.start, self.duration, self.noise_mm, self.outliers, self.views, self.seed)
-        seq, gt = synthesize(motion, body, s)
+        seq, gt = synthesize(motion, body, self.settings)
         write_synth(self.out, seq, gt, force=self.force)
         print(f"wrote {seq.num_frames} frames ({int(seq.lengths.mean())} points/frame on average) and ground truth to {self.out}")
 
@@ -187,19 +173,7 @@ class EvaluatePriorCmd:
             raise PrimocapError(f"--durations must be comma-separated seconds, got {self.durations!r}") from None
         if not durations or min(durations) <= 0:
             raise PrimocapError("--durations must be positive")
-        motions = []
-        for item in self.motions:
-            if item in ("train", "val", "test"):
-                if self.data is None:
-                    raise PrimocapError(f"--motions {item} names a split: pass --data CACHE")
-                from primocap.data.prepare import MotionCache
-
-                cache = MotionCache.load(self.data)
-                motions += [cache.motion(c) for c in cache.clip_indices(item)]
-            else:
-                motions.append(load_motion_any(Path(item), body))
-        if not motions:
-            raise PrimocapError("no motions to evaluate")
+        motions = _motions(self.motions, self.data, body)
         res = evaluate_prior(model, meta, motions, body, durations, self.max_windows)
         if self.plot:
             plot_curve(res, self.plot)
@@ -334,8 +308,8 @@ class BenchmarkCmd:
 
     def run(self):
         from primocap.body.registry import load_body
-        from primocap.evaluate.benchmark import Models, benchmark, summarise, table_md
-        from primocap.io.atomic import atomic_path, check_output_path
+        from primocap.evaluate.benchmark import Models, benchmark, write_results
+        from primocap.io.atomic import check_output_path
         from primocap.model.checkpoint import load_prior
         from primocap.model.config import Normalisation
         from primocap.model.shipped import asset_path, shipped_encoder_path, shipped_prior_path
@@ -365,13 +339,7 @@ class BenchmarkCmd:
 
             motions = [motions[int(k)] for k in np.linspace(0, len(motions) - 1, self.max_motions).round()]
         recs = benchmark(motions, models, points, fps, self.duration, methods, self.iters, self.noise_mm, self.views, self.seed, self.max_windows, (i, n))
-        summ = summarise(recs)
-        with atomic_path(self.out, force=self.force) as tmp:
-            tmp.mkdir()
-            (tmp / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
-            (tmp / "results.json").write_text(json.dumps(summ, indent=1))
-            (tmp / "table.md").write_text(table_md(summ))
-        print(table_md(summ))
+        print(write_results(self.out, recs, force=self.force))
 
 
 @dataclass
@@ -383,33 +351,12 @@ class BenchmarkMergeCmd:
     force: bool = False
 
     def run(self):
-        from primocap.evaluate.benchmark import summarise, table_md
-        from primocap.io.atomic import atomic_path, check_output_path
+        from primocap.evaluate.benchmark import read_records, write_results
+        from primocap.io.atomic import check_output_path
 
         check_output_path(self.out, self.force)
-        recs = []
-        for d in self.shards:
-            f = Path(d) / "records.jsonl"
-            if not f.exists():
-                raise PrimocapError("not a benchmark folder (no records.jsonl)", d)
-            for i, line in enumerate(f.read_text().splitlines(), 1):
-                if not line.strip():
-                    continue
-                try:
-                    r = json.loads(line)
-                except ValueError:
-                    raise PrimocapError(f"line {i} is not JSON", f) from None
-                missing = [k for k in ("method", "points", "fps", "chamfer_mm", "vertex_error_mm", "seconds") if k not in r]
-                if missing:
-                    raise PrimocapError(f"line {i} lacks {', '.join(missing)}", f)
-                recs.append(r)
-        summ = summarise(recs)
-        with atomic_path(self.out, force=self.force) as tmp:
-            tmp.mkdir()
-            (tmp / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
-            (tmp / "results.json").write_text(json.dumps(summ, indent=1))
-            (tmp / "table.md").write_text(table_md(summ))
-        print(table_md(summ))
+        recs = [r for d in self.shards for r in read_records(d)]
+        print(write_results(self.out, recs, force=self.force))
 
 
 def _motions(items, data, body):

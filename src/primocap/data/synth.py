@@ -30,13 +30,22 @@ GT_FPS = 30.0
 
 @dataclass
 class SynthSettings:
+    """How to sample the input clouds (the options of ``primocap synth``)."""
+
     points: int = 1000
+    """Points per frame (uniform by area on the full-resolution body)."""
     fps: float = 10.0
+    """Input frame rate of the synthesized clouds."""
     start: float = 0.0
+    """Window start, seconds from the motion's first frame."""
     duration: float | None = None
+    """Window length in seconds (default: to the end of the motion)."""
     noise_mm: float = 0.0
+    """Gaussian noise (standard deviation, mm) added to every point."""
     outliers: float = 0.0
+    """Fraction of points replaced by uniform outliers around the body."""
     views: int = 0
+    """Keep only the points visible from this many virtual cameras around the subject (0: all)."""
     seed: int = 0
 
 

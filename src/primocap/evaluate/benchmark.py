@@ -9,7 +9,11 @@ and per-vertex error (mm). Work can be split with ``--shard i/n`` and joined wit
 
 from __future__ import annotations
 
+import json
+
 from dataclasses import dataclass
+
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -92,6 +96,43 @@ def benchmark(motions: list, models: Models, points: list[int], fps: list[float]
             bar.update()
             bar.set_postfix(method=meth, chamfer=f"{sc['chamfer_mm']:.1f}")
     bar.close()
+    return recs
+
+
+RECORD_KEYS = ("method", "points", "fps", "chamfer_mm", "vertex_error_mm", "seconds")
+
+
+def write_results(out: Path, recs: list[dict], force: bool = False) -> str:
+    """Write ``records.jsonl``, ``results.json`` and ``table.md`` into the folder ``out`` atomically; -> the table."""
+    from primocap.io.atomic import atomic_path
+
+    summ = summarise(recs)
+    table = table_md(summ)
+    with atomic_path(out, force=force) as tmp:
+        tmp.mkdir()
+        (tmp / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+        (tmp / "results.json").write_text(json.dumps(summ, indent=1))
+        (tmp / "table.md").write_text(table)
+    return table
+
+
+def read_records(folder: Path) -> list[dict]:
+    """The validated records of a benchmark (shard) folder."""
+    f = Path(folder) / "records.jsonl"
+    if not f.exists():
+        raise PrimocapError("not a benchmark folder (no records.jsonl)", folder)
+    recs = []
+    for i, line in enumerate(f.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+        except ValueError:
+            raise PrimocapError(f"line {i} is not JSON", f) from None
+        missing = [k for k in RECORD_KEYS if k not in r]
+        if missing:
+            raise PrimocapError(f"line {i} lacks {', '.join(missing)}", f)
+        recs.append(r)
     return recs
 
 

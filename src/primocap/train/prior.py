@@ -149,9 +149,11 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
     model.train()
     last_log = None
 
+    def meta_now():
+        return prior_meta(mcfg, norm, body, licence, step, {"train": _jsonable(asdict(cfg))})
+
     def checkpoint(kind):
-        meta = prior_meta(mcfg, norm, body, licence, step, {"train": _jsonable(asdict(cfg))})
-        save_checkpoint(out / f"{kind}.safetensors", model, meta)
+        save_checkpoint(out / f"{kind}.safetensors", model, meta_now())
 
     while step < cfg.steps:
         torch.manual_seed(cfg.seed * 1000003 + step * info.world + info.rank)  # exact resumes
@@ -184,8 +186,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
             bar.set_postfix(loss=f"{rec['total']:.4f}", rec=f"{rec['rec_pose']:.4f}", kl=f"{rec['kl']:.1f}")
         stop = D.any_flag(cfg.max_minutes is not None and (time.time() - t_start) / 60 > cfg.max_minutes, info)
         if info.main and (step % cfg.ckpt_every == 0 or step == cfg.steps or stop):
-            meta = prior_meta(mcfg, norm, body, licence, step, {"train": _jsonable(asdict(cfg))})
-            save_run_state(out, model, meta, opt, step, best)
+            save_run_state(out, model, meta_now(), opt, step, best)
         if stop:
             print(f"stopping after {cfg.max_minutes} minutes at step {step}")
             break
