@@ -8,10 +8,16 @@ import re
 import numpy as np
 import pytest
 import torch
+from bvh_samples import THREE_JOINT_BVH
 
 from primocap.data import jointmaps
 from primocap.data.bvh import parse_bvh_text, read_bvh
-from primocap.data.retarget import bone_direction_agreement, detect_units, ground_offset, retarget_bvh
+from primocap.data.retarget import (
+    bone_direction_agreement,
+    detect_units,
+    ground_offset,
+    retarget_bvh,
+)
 from primocap.errors import PrimocapError
 
 MAX_FRAMES = 600
@@ -193,33 +199,7 @@ def test_named_builtin_map(boxing_text, anny_decimated):
 
 
 def test_unmatched_skeleton_errors(anny_decimated):
-    text = """HIERARCHY
-ROOT Base
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT Middle
-  {
-    OFFSET 0 10 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    JOINT Tip
-    {
-      OFFSET 0 10 0
-      CHANNELS 3 Zrotation Xrotation Yrotation
-      End Site
-      {
-        OFFSET 0 5 0
-      }
-    }
-  }
-}
-MOTION
-Frames: 2
-Frame Time: 0.04
-0 0 0 0 0 0 0 0 0 0 0 0
-0 0 0 10 0 0 0 0 0 0 0 0
-"""
-    bvh = parse_bvh_text(text, "<chain>")
+    bvh = parse_bvh_text(THREE_JOINT_BVH, "<chain>")
     with pytest.raises(PrimocapError) as e:
         retarget_bvh(bvh, anny_decimated)
     msg = str(e.value)

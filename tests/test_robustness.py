@@ -28,6 +28,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from bvh_samples import THREE_JOINT_BVH
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -137,32 +138,6 @@ def write_bvh(path: Path, declared: int, data: list[str]) -> Path:
     return path
 
 
-THREE_JOINT_BVH = """HIERARCHY
-ROOT Base
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT Middle
-  {
-    OFFSET 0 10 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    JOINT Tip
-    {
-      OFFSET 0 10 0
-      CHANNELS 3 Zrotation Xrotation Yrotation
-      End Site
-      {
-        OFFSET 0 5 0
-      }
-    }
-  }
-}
-MOTION
-Frames: 2
-Frame Time: 0.1
-0 0 0 0 0 0 0 0 0 0 0 0
-0 0 0 0 0 0 0 0 0 0 0 0
-"""
 
 
 @pytest.fixture(scope="module")
