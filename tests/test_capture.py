@@ -90,7 +90,7 @@ def seq(_dec) -> PointCloudSequence:
 @pytest.fixture(scope="module")
 def captured(models, seq, _dec, _full):
     prior, enc, norm, _ = models
-    s = CaptureSettings(iters=3)
+    s = CaptureSettings(iters=3, refine_iters=2)
     t_out = output_timestamps(seq, 30.0, None)
     return capture(seq, prior, enc, norm, _dec, _full, s, t_out, progress=False), s
 
@@ -141,13 +141,13 @@ def test_capture_chamfer_does_not_increase(captured):
     assert np.isfinite(res.chamfer_mm_init) and np.isfinite(res.chamfer_mm)
     assert res.chamfer_mm_init > 0 and res.chamfer_mm > 0
     assert res.chamfer_mm <= res.chamfer_mm_init + 2.0  # mm; the estimate is noisy (random samples)
-    assert len(res.history) == 1 and len(res.history[0]) == 3
+    assert len(res.history) == 1 and len(res.history[0]) == 5  # 3 latent + 2 refinement steps
     print(f"chamfer {res.chamfer_mm_init:.2f} -> {res.chamfer_mm:.2f} mm; history {res.history}")
 
 
 def test_capture_iters_zero_is_encoder_only(models, seq, _dec, _full):
     prior, enc, norm, _ = models
-    res = capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(iters=0, surface_samples=300), np.array([seq.timestamps[0]]), progress=False)
+    res = capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(iters=0, refine_iters=0, surface_samples=300), np.array([seq.timestamps[0]]), progress=False)
     assert res.chamfer_mm == res.chamfer_mm_init
     assert res.rotations.shape == (1, 31, 3, 3)
     assert res.history == [[]]
@@ -157,6 +157,8 @@ def test_capture_negative_iters_refused(models, seq, _dec, _full):
     prior, enc, norm, _ = models
     with pytest.raises(PrimocapError, match="iters"):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(iters=-1), output_timestamps(seq, 30.0, None), progress=False)
+    with pytest.raises(PrimocapError, match="refine-iters"):
+        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(refine_iters=-1), output_timestamps(seq, 30.0, None), progress=False)
 
 
 def test_capture_sparse_frames(models, seq, _dec, _full):
@@ -165,7 +167,7 @@ def test_capture_sparse_frames(models, seq, _dec, _full):
     rng = np.random.default_rng(0)
     pts = [p[rng.choice(len(p), int(rng.integers(18, 23)), replace=False)] for p in seq.points]
     sparse = sequence_from_arrays(pts, seq.timestamps)
-    res = capture(sparse, prior, enc, norm, _dec, _full, CaptureSettings(iters=1, surface_samples=300),
+    res = capture(sparse, prior, enc, norm, _dec, _full, CaptureSettings(iters=1, refine_iters=1, surface_samples=300),
                   output_timestamps(sparse, 30.0, None), progress=False)  # fmt: skip
     assert np.isfinite(res.rotations).all() and np.isfinite(res.trans).all()
     assert np.isfinite(res.chamfer_mm) and np.isfinite(res.chamfer_mm_init)
@@ -174,7 +176,7 @@ def test_capture_sparse_frames(models, seq, _dec, _full):
 def test_capture_several_windows(models, seq, _dec, _full):
     """Short windows force the cross-fade path: outputs stay finite rotations, one latent per window."""
     prior, enc, norm, _ = models
-    s = CaptureSettings(iters=1, window_s=0.8, overlap_s=0.3, surface_samples=300, fit_points=100)
+    s = CaptureSettings(iters=1, refine_iters=1, window_s=0.8, overlap_s=0.3, surface_samples=300, fit_points=100)
     t_out = output_timestamps(seq, 30.0, None)
     res = capture(seq, prior, enc, norm, _dec, _full, s, t_out, progress=False)
     W = len(plan_windows(seq.timestamps, 0.8, 0.3))
@@ -189,12 +191,63 @@ def test_capture_several_windows(models, seq, _dec, _full):
 
 def test_capture_deterministic(models, seq, _dec, _full):
     prior, enc, norm, _ = models
-    s = CaptureSettings(iters=1, surface_samples=300, fit_points=100)
+    s = CaptureSettings(iters=1, refine_iters=1, surface_samples=300, fit_points=100)
     t = np.array([seq.timestamps[0], seq.timestamps[-1]])
     a = capture(seq, prior, enc, norm, _dec, _full, s, t, progress=False)
     b = capture(seq, prior, enc, norm, _dec, _full, s, t, progress=False)
     np.testing.assert_array_equal(a.rotations, b.rotations)
     np.testing.assert_array_equal(a.trans, b.trans)
+
+
+def test_capture_without_encoder_starts_at_prior_mean(models, seq, _dec, _full):
+    """encoder=None (the single-code baseline's path) starts every window at z = 0."""
+    prior, _, norm, _ = models
+    s = CaptureSettings(iters=0, refine_iters=0, surface_samples=300, fit_points=100)
+    res = capture(seq, prior, None, norm, _dec, _full, s, np.array([seq.timestamps[0]]), progress=False)
+    assert np.all(res.latents == 0)
+    res = capture(seq, prior, None, norm, _dec, _full, CaptureSettings(iters=2, refine_iters=0, surface_samples=300), np.array([seq.timestamps[0]]), progress=False)
+    assert np.abs(res.latents).max() > 0
+
+
+def test_refinement_fits_what_the_prior_cannot(_dec, _full):
+    """Clouds of a pose outside a (random, untrained) prior: the smooth residual stage brings the
+    Chamfer far below the latent-only fit with the same number of iterations."""
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.data.motion import Motion
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    T = 11
+    R = np.broadcast_to(np.eye(3, dtype=np.float32), (T, _dec.num_joints, 3, 3)).copy()
+    from primocap.geometry.rotations import axis_angle_to_rotmat
+
+    arm = _dec.joint_names.index("LeftArm")
+    for i in range(T):  # the left arm swings up over one second
+        R[i, arm] = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, 1.2 * i / (T - 1)])).numpy()
+    motion = Motion(np.arange(T) / 10.0, R, np.tile([0.0, 0.0, 0.95], (T, 1)).astype(np.float32), np.zeros(_dec.shape_dim, np.float32),
+                    _dec.body_id, list(_dec.joint_names), source="test")
+    seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
+    norm = Normalisation()
+    base = dict(surface_samples=600, fit_points=300, headings=1)
+    paper = capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(iters=80, refine_iters=0, **base), seq.timestamps, progress=False)
+    refined = capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(iters=40, refine_iters=40, **base), seq.timestamps, progress=False)
+    print(f"latent-only {paper.chamfer_mm:.1f} mm, refined {refined.chamfer_mm:.1f} mm")
+    assert refined.chamfer_mm < 0.7 * paper.chamfer_mm
+
+
+def test_knot_interp_matches_numpy():
+    from primocap.capture.capture import knot_interp
+
+    g = torch.Generator().manual_seed(0)
+    v = torch.randn(5, 2, 3, generator=g, dtype=torch.float64)
+    t = torch.tensor([-0.5, 0.0, 0.1, 0.25, 0.6, 0.99, 1.0, 2.0], dtype=torch.float64)
+    out = knot_interp(v, t)
+    xs = np.linspace(0, 1, 5)
+    ref = np.stack([[np.interp(t.numpy(), xs, v[:, a, b].numpy()) for b in range(3)] for a in range(2)]).transpose(2, 0, 1)
+    np.testing.assert_allclose(out.numpy(), ref, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda x: knot_interp(x, t[1:-1]), (v.clone().requires_grad_(True),))
 
 
 # -- windows ---------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from primocap.errors import PrimocapError
 from primocap.evaluate.benchmark import Models, benchmark, summarise, table_md
 from primocap.model.config import Normalisation, preset
 from primocap.model.pointnet import PointCloudEncoder
@@ -49,17 +50,21 @@ def test_render_and_viewer(anny_decimated, tmp_path):
 def test_benchmark_plumbing(anny_decimated, anny_full, motion):
     torch.manual_seed(0)
     cfg = preset("tiny", num_joints=21, shape_dim=6)
+    single = MotionPrior(preset("tiny", num_joints=21, shape_dim=6, num_primitives=1)).eval()
     models = Models(MotionPrior(cfg).eval(), PointCloudEncoder(cfg).eval(), Normalisation(), PoseVAE(PoseVAEConfig(num_joints=20)).eval(),
-                    anny_decimated, anny_full)  # fmt: skip
-    recs = benchmark([motion], models, points=[50], fps=[5.0], duration=1.0, methods=["primocap", "encoder-only", "perframe-slerp"],
-                     iters=1, noise_mm=0, views=0, seed=0, max_windows=1, shard=(0, 1))  # fmt: skip
-    assert {r["method"] for r in recs} == {"primocap", "encoder-only", "perframe-slerp"}
+                    anny_decimated, anny_full, single)  # fmt: skip
+    methods = ["primocap", "primocap-paper", "encoder-only", "perframe-slerp", "single-code"]
+    recs = benchmark([motion], models, points=[50], fps=[5.0], duration=1.0, methods=methods,
+                     iters=1, noise_mm=0, views=0, seed=0, max_windows=1, shard=(0, 1), refine_iters=1)  # fmt: skip
+    assert [r["method"] for r in recs] == methods
     for r in recs:
         assert np.isfinite(r["chamfer_mm"]) and r["chamfer_mm"] > 0 and r["vertex_error_mm"] > 0
     summ = summarise(recs)
     assert summ["primocap|50|5"]["sequences"] == 1
     md = table_md(summ)
-    assert "perframe-slerp" in md and "VPoser+SLERP" in md
+    assert "perframe-slerp" in md and "VPoser+SLERP" in md and "`single-code`: a one-code prior" in md
+    with pytest.raises(PrimocapError, match="unknown method"):
+        benchmark([motion], models, [50], [5.0], 1.0, ["vibe"], 0, 0, 0, 0, 1, (0, 1))
     json.dumps(summ)
     # sharding splits the jobs
     assert benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], 0, 0, 0, 0, 1, (1, 2)) == []

@@ -197,8 +197,11 @@ class CaptureCmd:
     """Output frame rate."""
     timestamps: Path | None = None
     """Text file of output timestamps (seconds, one per line) instead of --fps."""
-    iters: int = 120
-    """Adam iterations per window (0: point-cloud encoder only)."""
+    iters: int = 60
+    """Adam iterations per window on the latent primitives and shape (the paper's fit)."""
+    refine_iters: int = 60
+    """Further iterations that also fit a temporally smooth residual on the decoded motion
+    (beyond the paper; 0 for the paper's fit only; --iters 0 --refine-iters 0: encoder only)."""
     input_fps: float | None = None
     """Frame rate of a folder without an index file (t_i = i / fps)."""
     units: str = "m"
@@ -235,8 +238,8 @@ class CaptureCmd:
         for extra in (self.meshes, self.glb):
             if extra is not None:
                 check_output_path(extra, self.force)
-        if self.iters < 0:
-            raise PrimocapError(f"--iters must be >= 0, got {self.iters}")
+        if self.iters < 0 or self.refine_iters < 0:
+            raise PrimocapError(f"--iters and --refine-iters must be >= 0, got {self.iters} and {self.refine_iters}")
         if self.device == "cuda":
             import torch
 
@@ -255,7 +258,7 @@ class CaptureCmd:
         enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
         norm = Normalisation(**meta["normalisation"])
         body_full = load_body("anny", "full")
-        s = CaptureSettings(iters=self.iters, robust=None if self.robust == "none" else self.robust, seed=self.seed)
+        s = CaptureSettings(iters=self.iters, refine_iters=self.refine_iters, robust=None if self.robust == "none" else self.robust, seed=self.seed)
         res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
         arrays = result_arrays(res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None)
         save_npz_atomic(self.out, force=self.force, **arrays)
@@ -293,8 +296,12 @@ class BenchmarkCmd:
     """4 s windows per motion."""
     max_motions: int | None = None
     """Use at most this many motions, evenly spaced through the list (for quick runs)."""
-    methods: str = "primocap,encoder-only,perframe-slerp"
-    iters: int = 120
+    methods: str = "primocap,primocap-paper,encoder-only,perframe-slerp,single-code"
+    """Comma-separated: primocap, primocap-paper, encoder-only, perframe-slerp, single-code."""
+    iters: int = 60
+    """Latent iterations of primocap; every optimising method gets iters + refine_iters steps."""
+    refine_iters: int = 60
+    """primocap's refinement iterations (latent + smooth residual)."""
     noise_mm: float = 0.0
     views: int = 0
     seed: int = 0
@@ -304,6 +311,8 @@ class BenchmarkCmd:
     encoder: Path | None = None
     pose_vae: Path | None = None
     """Per-frame pose VAE for perframe-slerp (default: the shipped one)."""
+    single_code: Path | None = None
+    """m = 1 prior for single-code (default: the shipped one)."""
     force: bool = False
 
     def run(self):
@@ -326,19 +335,31 @@ class BenchmarkCmd:
         if not 0 <= i < n or min(points) < 1 or min(fps) <= 0:
             raise PrimocapError("invalid --shard, --points or --fps")
         methods = [m for m in self.methods.split(",") if m]
+        from primocap.evaluate.benchmark import METHODS
+
+        if not methods or any(m not in METHODS for m in methods):
+            raise PrimocapError(f"--methods {self.methods!r}: choose from {', '.join(METHODS)}")
         body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
         prior, meta = load_prior(self.checkpoint or shipped_prior_path(), body)
         enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
         pv = None
         if "perframe-slerp" in methods:
             pv, _ = load_pose_vae(self.pose_vae or asset_path("pose_vae_anny.safetensors"), body)
-        models = Models(prior, enc, Normalisation(**meta["normalisation"]), pv, body, body_full)
+        single = None
+        if "single-code" in methods:
+            single, smeta = load_prior(self.single_code or asset_path("prior_single_code_anny.safetensors"), body)
+            if smeta["normalisation"] != meta["normalisation"]:
+                raise PrimocapError("the single-code prior was trained with another normalisation than the prior", self.single_code)
+        models = Models(prior, enc, Normalisation(**meta["normalisation"]), pv, body, body_full, single)
         motions = _motions(self.motions, self.data, body_full)
         if self.max_motions is not None and len(motions) > self.max_motions:
             import numpy as np
 
             motions = [motions[int(k)] for k in np.linspace(0, len(motions) - 1, self.max_motions).round()]
-        recs = benchmark(motions, models, points, fps, self.duration, methods, self.iters, self.noise_mm, self.views, self.seed, self.max_windows, (i, n))
+        if self.iters < 0 or self.refine_iters < 0:
+            raise PrimocapError("--iters and --refine-iters must be >= 0")
+        recs = benchmark(motions, models, points, fps, self.duration, methods, self.iters, self.noise_mm, self.views, self.seed,
+                         self.max_windows, (i, n), refine_iters=self.refine_iters)  # fmt: skip
         print(write_results(self.out, recs, force=self.force))
 
 
@@ -388,7 +409,10 @@ class DemoCmd:
     views: int = 3
     """Virtual cameras (partial clouds); 0 for full clouds."""
     duration: float = 4.0
-    iters: int = 120
+    iters: int = 60
+    """Latent iterations per window."""
+    refine_iters: int = 60
+    """Latent + smooth-residual iterations per window (beyond the paper)."""
     seed: int = 0
     force: bool = False
 
@@ -422,10 +446,10 @@ class DemoCmd:
             root.mkdir()
             write_synth(root / "input", seq, gt)
             print(f"2/4 capturing {seq.num_frames} frames")
-            s = CaptureSettings(iters=self.iters, seed=self.seed)
+            s = CaptureSettings(iters=self.iters, refine_iters=self.refine_iters, seed=self.seed)
             t_out = output_timestamps(seq, 30.0, None)
             res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
-            s0 = CaptureSettings(iters=0, seed=self.seed)
+            s0 = CaptureSettings(iters=0, refine_iters=0, seed=self.seed)
             init = capture(seq, prior, enc, norm, body, body_full, s0, seq.timestamps, progress=False)
             from primocap.io.atomic import save_npz_atomic
 

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from primocap.errors import PrimocapError
 from primocap.evaluate.metrics import chamfer_distance
-from primocap.geometry.rotations import rotmat_to_6d, sixd_to_rotmat
+from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_6d, sixd_to_rotmat
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
@@ -36,8 +36,8 @@ from primocap.train.prior import full_rotations
 class CaptureSettings:
     """Options of :func:`capture`."""
 
-    iters: int = 120
-    """Adam iterations per window (0: encoder initialisation only)."""
+    iters: int = 60
+    """Adam iterations per window on (z, beta) (0 with refine_iters 0: encoder initialisation only)."""
     lr: float = 0.03
     """Learning rate for the latent primitives."""
     lr_shape: float = 0.02
@@ -60,6 +60,18 @@ class CaptureSettings:
     """None, 'trim' (keep the 90% closest pairs per direction) or 'huber' (2 cm)."""
     latent_weight: float = 1e-3
     """Weight of ||z - z_init||^2 / (m D) keeping the fit near the prior's manifold."""
+    refine_iters: int = 60
+    """Beyond the paper: after the latent fit, this many Adam iterations that also optimise a
+    temporally smooth residual (per-joint rotation vectors and a root offset on knots every
+    ``knot_s`` seconds, linearly interpolated) on top of the decoded motion (0: the paper's fit)."""
+    knot_s: float = 0.1
+    """Knot spacing of the residual, seconds (never finer than the input frame spacing)."""
+    lr_residual: float = 0.02
+    """Adam learning rate of the residual (radians, and metres / 10 for the offset)."""
+    residual_weight: float = 1e-4
+    """Weight of the mean squared residual rotation (rad^2)."""
+    smooth_weight: float = 1e-3
+    """Weight of the mean squared second difference of the residual between knots."""
     seed: int = 0
 
 
@@ -116,27 +128,45 @@ class WindowFit:
         for i, p in enumerate(enc_pts):
             buf[0, i, : len(p)] = (torch.as_tensor(p) - self.center) / norm.trans_scale
             mask[0, i, : len(p)] = True
-        with torch.no_grad():
-            mu, _ = encoder(buf, mask, self.t_in[None])
-        self.z0 = mu[0].detach()
+        if encoder is None:  # no point-cloud encoder: start from the prior's mean, z = 0
+            self.z0 = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim)
+        else:
+            with torch.no_grad():
+                mu, _ = encoder(buf, mask, self.t_in[None])
+            self.z0 = mu[0].detach()
         self.z = self.z0.clone().requires_grad_(True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
         self.offset = torch.zeros(3, requires_grad=True)
         self.yaw = torch.zeros(1, requires_grad=True)  # global turn about the vertical through the centre
+        # residual on knots (used by the refinement stage only)
+        dt = float(np.median(np.diff(seq.timestamps[idx]))) if n > 1 else self.dur
+        k = max(2, int(math.ceil(self.dur / max(s.knot_s, dt, 1e-3) - 1e-6)) + 1)
+        self.dpose = torch.zeros(k, len(body.modelled_indices), 3, requires_grad=True)
+        self.dtrans = torch.zeros(k, 3, requires_grad=True)
+        self.use_residual = False
         self.fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
         self.all_pts = [torch.as_tensor(p) for p in pts]
         del allp
+
+    def release(self) -> None:
+        """Drop the window's points (the fitted variables stay, for decoding)."""
+        self.fit_pts, self.all_pts = [], []
 
     def decode(self, t_norm: torch.Tensor, beta: torch.Tensor | None = None):
         """Rotations (T, J, 3, 3) of all joints and translations (T, 3) metres at normalised times."""
         beta = self.beta if beta is None else beta
         dec = self.prior.decoder(self.z[None], beta[None], t_norm[None])
-        R = full_rotations(dec.pose6d[0], self.body.modelled_indices, self.body.num_joints)
+        p6 = dec.pose6d[0]
+        if self.use_residual:
+            p6 = rotmat_to_6d(sixd_to_rotmat(p6) @ axis_angle_to_rotmat(knot_interp(self.dpose, t_norm)))
+        R = full_rotations(p6, self.body.modelled_indices, self.body.num_joints)
         c, s_ = torch.cos(self.yaw[0]), torch.sin(self.yaw[0])
         z, o = torch.zeros_like(c), torch.ones_like(c)
         Ry = torch.stack([c, -s_, z, s_, c, z, z, z, o]).reshape(3, 3)
         R = torch.cat([(Ry @ R[:, 0])[:, None], R[:, 1:]], dim=1)
         T = (dec.trans[0] * self.norm.trans_scale) @ Ry.T + self.center + self.offset
+        if self.use_residual:
+            T = T + 0.1 * knot_interp(self.dtrans, t_norm)
         return R, T
 
     def surface(self, body, t_norm, gen, samples):
@@ -150,6 +180,12 @@ class WindowFit:
         robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust) if self.s.robust else None
         cd = chamfer_distance(self.fit_pts, S, robust=robust)
         reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
+        if self.use_residual:
+            reg = reg + self.s.residual_weight * self.dpose.pow(2).mean()
+            if len(self.dpose) > 2:
+                d2 = self.dpose[2:] - 2 * self.dpose[1:-1] + self.dpose[:-2]
+                t2 = self.dtrans[2:] - 2 * self.dtrans[1:-1] + self.dtrans[:-2]
+                reg = reg + self.s.smooth_weight * (d2.pow(2).mean() + t2.pow(2).mean())
         return cd, cd + reg
 
     @torch.no_grad()
@@ -170,15 +206,24 @@ class WindowFit:
                 best, best_yaw = float(cd), 2 * math.pi * k / candidates
         self.yaw.fill_(best_yaw)
 
-    def optimise(self, iters: int, bar=None):
-        opt = torch.optim.Adam([
+    def optimise(self, iters: int, bar=None, refine_iters: int = 0):
+        """``iters`` steps on (z, beta, offset, yaw), then ``refine_iters`` with the residual too."""
+        groups = [
             {"params": [self.z], "lr": self.s.lr},
             {"params": [self.beta], "lr": self.s.lr_shape},
             {"params": [self.offset], "lr": self.s.lr_offset},
             {"params": [self.yaw], "lr": self.s.lr_yaw},
-        ])  # fmt: skip
+        ]  # fmt: skip
         gen = torch.Generator().manual_seed(self.s.seed)
         self.pick_heading(self.s.headings, gen)
+        hist = self._run(torch.optim.Adam(groups), iters, gen, bar)
+        if refine_iters > 0:
+            self.use_residual = True
+            groups.append({"params": [self.dpose, self.dtrans], "lr": self.s.lr_residual})
+            hist += self._run(torch.optim.Adam(groups), refine_iters, gen, bar)
+        return hist
+
+    def _run(self, opt, iters: int, gen, bar) -> list[float]:
         hist = []
         for i in range(iters):
             cd, total = self.loss(gen)
@@ -190,6 +235,16 @@ class WindowFit:
                 bar.update()
                 bar.set_postfix(chamfer_mm=f"{hist[-1]:.1f}")
         return hist
+
+
+def knot_interp(values: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Piecewise-linear interpolation of ``values`` (K, ...) on K uniform knots over [0, 1] at
+    normalised times ``t`` (T,) -> (T, ...); constant beyond the ends."""
+    k = values.shape[0]
+    x = t.clamp(0, 1) * (k - 1)
+    i0 = x.floor().long().clamp(0, k - 2)
+    w = (x - i0.to(x.dtype)).reshape(-1, *([1] * (values.dim() - 1)))
+    return values[i0] * (1 - w) + values[i0 + 1] * w
 
 
 def blend_weights(t: np.ndarray, windows: list[tuple[float, float]], overlap_s: float) -> np.ndarray:
@@ -208,30 +263,38 @@ def blend_weights(t: np.ndarray, windows: list[tuple[float, float]], overlap_s: 
 
 def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, body_full, s: CaptureSettings,
             out_timestamps: np.ndarray, progress: bool = True) -> CaptureResult:  # fmt: skip
-    """Capture ``seq`` and decode at ``out_timestamps`` (seconds, inside the input span)."""
+    """Capture ``seq`` and decode at ``out_timestamps`` (seconds, inside the input span).
+
+    ``encoder=None`` starts every window from z = 0 (the prior's mean) instead of the
+    point-cloud encoder's prediction."""
     t_start = time.time()
     if s.iters < 0:
         raise PrimocapError(f"--iters must be >= 0, got {s.iters}")
     torch.manual_seed(s.seed)
-    for p in list(prior.parameters()) + list(encoder.parameters()):
+    for p in list(prior.parameters()) + (list(encoder.parameters()) if encoder is not None else []):
         p.requires_grad_(False)
     windows = plan_windows(seq.timestamps, s.window_s, s.overlap_s)
-    fits = []
-    bar = tqdm(total=len(windows) * s.iters, desc="capture", unit="it", disable=not progress or s.iters == 0)
+    if s.refine_iters < 0:
+        raise PrimocapError(f"--refine-iters must be >= 0, got {s.refine_iters}")
+    for a, b in windows:  # check every window before spending time on any
+        if np.count_nonzero((seq.timestamps >= a - 1e-9) & (seq.timestamps <= b + 1e-9)) < 2:
+            raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time")
+    total_iters = s.iters + s.refine_iters
+    bar = tqdm(total=len(windows) * total_iters, desc="capture", unit="it", disable=not progress or total_iters == 0)
+    gen = torch.Generator().manual_seed(s.seed)
+    fits, init, final, hist = [], [], [], []
+    # one window at a time: its points are dropped once it is fitted, so memory beyond the
+    # input stays bounded by one window whatever the sequence length
     for a, b in windows:
         idx = np.nonzero((seq.timestamps >= a - 1e-9) & (seq.timestamps <= b + 1e-9))[0]
-        if len(idx) < 2:
-            raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds {len(idx)} frame(s); the input is too sparse in time")
         f = WindowFit(prior, encoder, body, norm, seq, idx, a, b, s)
         f.idx = idx
+        init.append(f.chamfer_mm(body_full, gen))
+        hist.append(f.optimise(s.iters, bar, s.refine_iters))
+        final.append(f.chamfer_mm(body_full, gen) if total_iters else init[-1])
+        f.release()
         fits.append(f)
-    gen = torch.Generator().manual_seed(s.seed)
-    init = [f.chamfer_mm(body_full, gen) for f in fits]
-    hist = []
-    for f in fits:
-        hist.append(f.optimise(s.iters, bar))
     bar.close()
-    final = [f.chamfer_mm(body_full, gen) for f in fits] if s.iters else init
     nfr = np.array([len(f.idx) for f in fits], dtype=np.float64)
     shape = torch.stack([f.beta.detach() for f in fits]).mul(torch.as_tensor(nfr / nfr.sum(), dtype=torch.float32)[:, None]).sum(0)
     # decode every window at the output times it covers, cross-fade in 6D

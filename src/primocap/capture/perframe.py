@@ -3,8 +3,9 @@
 Each input frame gets its own pose latent (the per-frame pose VAE of
 :mod:`primocap.model.pose_vae`), global orientation (6D) and translation; the body shape is
 shared. All are fitted by Chamfer to that frame's cloud with Adam (frames batched, independent).
-The orientation starts from the best of four yaw hypotheses per frame, and the translation
-from the cloud centroid. Output frames are interpolated between fitted input frames: SLERP for
+The orientation starts from the best of four yaw hypotheses for the whole sequence, each
+fitted for ``pick_iters`` steps first (a mean-pose Chamfer cannot tell front from back), and the
+translation from the cloud centroid. Output frames are interpolated between fitted input frames: SLERP for
 rotations, linear for translations.
 """
 
@@ -29,7 +30,7 @@ def _yaw(a: float) -> torch.Tensor:
 
 
 def fit_perframe(seq: PointCloudSequence, pose_vae, body, body_full, out_timestamps, iters: int = 150, lr: float = 0.03,
-                 fit_points: int = 1000, surface_samples: int = 2000, seed: int = 0) -> dict:  # fmt: skip
+                 fit_points: int = 1000, surface_samples: int = 2000, seed: int = 0, headings: int = 4, pick_iters: int = 15) -> dict:  # fmt: skip
     t0 = time.time()
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -55,30 +56,28 @@ def fit_perframe(seq: PointCloudSequence, pose_vae, body, body_full, out_timesta
         fi, bw = sample_surface_barycentric(V, b.faces(), k, gen)
         return interpolate_barycentric(V, b.faces(), torch.stack(fi), torch.stack(bw))
 
-    # best of four yaws per frame
-    with torch.no_grad():
-        best, best_root = None, None
-        for a in (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi):
-            root6 = rotmat_to_6d(_yaw(a)).expand(n, 6)
-            S = surface(body, rotations(z, root6), cent - rest_root, beta, surface_samples)
-            cd = chamfer_distance(pts, S, reduction="none")
-            if best is None:
-                best, best_root = cd, root6.clone()
-            else:
-                better = cd < best
-                best = torch.where(better, cd, best)
-                best_root[better] = root6[better]
-    z.requires_grad_(True)
-    root6 = best_root.clone().requires_grad_(True)
-    trans = (cent - rest_root).clone().requires_grad_(True)
-    beta.requires_grad_(True)
-    opt = torch.optim.Adam([{"params": [z, root6], "lr": lr}, {"params": [trans], "lr": lr * 0.2}, {"params": [beta], "lr": lr * 0.5}])
-    for _ in range(iters):
-        S = surface(body, rotations(z, root6), trans, beta, surface_samples)
-        loss = chamfer_distance(pts, S) + 1e-3 * z.pow(2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+    def fit(z, root6, trans, beta, steps):
+        z, root6, trans, beta = (x.detach().clone().requires_grad_(True) for x in (z, root6, trans, beta))
+        opt = torch.optim.Adam([{"params": [z, root6], "lr": lr}, {"params": [trans], "lr": lr * 0.2}, {"params": [beta], "lr": lr * 0.5}])
+        for _ in range(steps):
+            S = surface(body, rotations(z, root6), trans, beta, surface_samples)
+            loss = chamfer_distance(pts, S) + 1e-3 * z.pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            cd = chamfer_distance(pts, surface(body, rotations(z, root6), trans, beta, surface_samples), reduction="none")
+        return cd, z.detach(), root6.detach(), trans.detach(), beta.detach()
+
+    # one heading for the sequence: the best of `headings` yaw hypotheses by total Chamfer after
+    # a short fit (a mean-pose Chamfer cannot tell front from back; per-frame picks flip frames)
+    best = None
+    for k in range(headings):
+        root6 = rotmat_to_6d(_yaw(2 * math.pi * k / headings)).expand(n, 6).clone()
+        cd, zk, rk, tk, bk = fit(z, root6, cent - rest_root, beta, pick_iters if headings > 1 else 0)
+        if best is None or float(cd.mean()) < float(best[0].mean()):
+            best = [cd, zk, rk, tk, bk]
+    _, z, root6, trans, beta = fit(*best[1:4], beta, iters)
     with torch.no_grad():
         R = rotations(z, root6)
         allp = [torch.as_tensor(p) for p in seq.points]

@@ -28,7 +28,15 @@ PAPER_TABLE1 = {
     "Li et al.": {(100, 5): 83, (100, 10): 79, (1000, 5): 52, (1000, 10): 48, (10000, 5): 42, (10000, 10): 40},
     "Ours (paper)": {(100, 5): 21, (100, 10): 17, (1000, 5): 17, (1000, 10): 13, (10000, 5): 17, (10000, 10): 13},
 }
-METHODS = ("primocap", "encoder-only", "perframe-slerp")
+#: every method gets the same optimisation budget: ``iters + refine_iters`` Adam steps
+METHODS = ("primocap", "primocap-paper", "encoder-only", "perframe-slerp", "single-code")
+METHOD_NOTES = {
+    "primocap": "encoder init, latent fit, then latent + smooth residual fit (the default)",
+    "primocap-paper": "encoder init, latent (z, beta) fit only (the paper's eq. 6)",
+    "encoder-only": "point-cloud encoder prediction, no optimisation",
+    "perframe-slerp": "per-frame pose-VAE fit, SLERP to 30 fps (the paper's VPoser+SLERP)",
+    "single-code": "a one-code prior (m = 1), latent fit from z = 0",
+}
 
 
 @dataclass
@@ -39,21 +47,35 @@ class Models:
     pose_vae: object | None
     body: object
     body_full: object
+    single_code: object | None = None
+    """The m = 1 prior of the single-code baseline (None: that method is unavailable)."""
 
 
-def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, seed: int) -> dict:
+def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, seed: int, refine_iters: int = 60) -> dict:
+    """Run one method; ``iters`` latent steps then ``refine_iters`` refinement steps for
+    primocap, the same total budget for the other optimising methods."""
     from primocap.capture.capture import CaptureSettings, capture
     from primocap.capture.perframe import fit_perframe
 
-    if method in ("primocap", "encoder-only"):
-        s = CaptureSettings(iters=iters if method == "primocap" else 0, seed=seed)
-        r = capture(seq, models.prior, models.encoder, models.norm, models.body, models.body_full, s, t_out, progress=False)
+    total = iters + refine_iters
+    settings = {
+        "primocap": CaptureSettings(iters=iters, refine_iters=refine_iters, seed=seed),
+        "primocap-paper": CaptureSettings(iters=total, refine_iters=0, seed=seed),
+        "encoder-only": CaptureSettings(iters=0, refine_iters=0, seed=seed),
+        "single-code": CaptureSettings(iters=total, refine_iters=0, seed=seed),
+    }
+    if method in settings:
+        prior, encoder = models.prior, models.encoder
+        if method == "single-code":
+            if models.single_code is None:
+                raise PrimocapError("single-code needs an m = 1 prior (--single-code CKPT)")
+            prior, encoder = models.single_code, None
+        r = capture(seq, prior, encoder, models.norm, models.body, models.body_full, settings[method], t_out, progress=False)
         return {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
     if method == "perframe-slerp":
         if models.pose_vae is None:
             raise PrimocapError("perframe-slerp needs a pose VAE (--pose-vae)")
-        r = fit_perframe(seq, models.pose_vae, models.body, models.body_full, t_out, iters=iters, seed=seed)
-        return r
+        return fit_perframe(seq, models.pose_vae, models.body, models.body_full, t_out, iters=total, seed=seed)
     raise PrimocapError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
 
 
@@ -71,8 +93,12 @@ def score(result: dict, gt: dict, body_full) -> dict:
 
 
 def benchmark(motions: list, models: Models, points: list[int], fps: list[float], duration: float, methods: list[str],
-              iters: int, noise_mm: float, views: int, seed: int, max_windows: int, shard: tuple[int, int]) -> list[dict]:  # fmt: skip
+              iters: int, noise_mm: float, views: int, seed: int, max_windows: int, shard: tuple[int, int],
+              refine_iters: int = 60) -> list[dict]:  # fmt: skip
     """-> one record per (motion window, cell, method)."""
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise PrimocapError(f"unknown method(s) {', '.join(bad)}; choose from {', '.join(METHODS)}")
     from primocap.data.synth import SynthSettings, synthesize
 
     jobs = []
@@ -90,7 +116,7 @@ def benchmark(motions: list, models: Models, points: list[int], fps: list[float]
         m = motions[mi]
         seq, gt = synthesize(m, models.body_full, SynthSettings(points=p, fps=f, start=s0, duration=duration, noise_mm=noise_mm, views=views, seed=seed))
         for meth in methods:
-            res = run_method(meth, seq, models, gt["timestamps"], iters, seed)
+            res = run_method(meth, seq, models, gt["timestamps"], iters, seed, refine_iters)
             sc = score(res, gt, models.body_full)
             recs.append({"motion": m.source, "start": s0, "points": p, "fps": f, "method": meth, "seconds": res["seconds"], **sc})
             bar.update()
@@ -166,6 +192,8 @@ def table_md(summary: dict, title: str = "") -> str:
         lines.append(f"| {meth} | " + " | ".join(row) + " |")
     for meth, vals in PAPER_TABLE1.items():
         lines.append(f"| *{meth}* (paper, other data) | " + " | ".join(str(vals.get((p, int(f)), "–")) for p, f in cols) + " |")
-    lines += ["", "Ours: Chamfer mm (per-vertex error mm in brackets), same inputs for every method. Paper rows: Table 1 of",
-              "Marsot et al. 2022 on their multi-view test set, printed for reference only (different data)."]  # fmt: skip
+    lines += ["", "Ours: Chamfer mm (per-vertex error mm in brackets), same inputs and optimisation budget for every",
+              "method. Paper rows: Table 1 of Marsot et al. 2022 on their multi-view test set, printed for reference",
+              "only (different data).", ""]
+    lines += [f"- `{m}`: {METHOD_NOTES[m]}" for m in methods if m in METHOD_NOTES]  # fmt: skip
     return "\n".join(lines) + "\n"
