@@ -431,7 +431,7 @@ class DemoCmd:
         from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_prior_path
         from primocap.train.mapping import load_encoder
         from primocap.viz.html import write_viewer
-        from primocap.viz.render import plot_per_frame, render_frames, write_gif
+        from primocap.viz.render import plot_per_frame, render_frames, write_gif, write_mp4
 
         check_output_path(self.out, self.force)
         clip = ASSETS / "samples" / "01_03.bvh"
@@ -454,6 +454,12 @@ class DemoCmd:
             from primocap.io.atomic import save_npz_atomic
 
             save_npz_atomic(root / "result.npz", **result_arrays(res, body_full, s, str(clip), meta["licence"], 30.0))
+            from primocap.evaluate.evaluate import load_result_motion
+            from primocap.io.export import export_motion
+
+            captured = load_result_motion(root / "result.npz")
+            export_motion(captured, body_full, "glb", root / "result.glb")
+            export_motion(captured, body_full, "ply", root / "meshes")
             print("3/4 scoring and plotting")
             metrics = evaluate(root / "result.npz", root / "input" / "ground_truth.npz", body=body_full)
             fin = res.rotations, res.trans
@@ -476,13 +482,20 @@ class DemoCmd:
             pts = [seq.points[k] if abs(seq.timestamps[k] - t) < 0.5 / 30 else None for k, t in zip(near, res.timestamps)]
             frames = render_frames(Vd, body.faces().numpy(), pts, root / "render")
             write_gif(frames, root / "render.gif", fps=30)
+            try:
+                write_mp4(frames, root / "render.mp4", fps=30)
+                video = "render.mp4 / render.gif"
+            except PrimocapError:  # imageio-ffmpeg not installed: the GIF is enough
+                video = "render.gif (pip install 'primocap[video]' for an MP4)"
             write_viewer(root / "viewer.html", res.timestamps, Vd, body.faces().numpy(), seq.points, seq.timestamps, title="primocap demo")
         print(f"""
 wrote {self.out}/
   input/            the synthesized input (per-frame PLY + timestamps.txt) and ground_truth.npz
   result.npz        the capture: shape, rotations, AMASS-style poses, trans at 30 fps, latents
+  result.glb        animated, skinned glTF (Blender: File > Import > glTF; or drag into a browser viewer)
+  meshes/           per-frame PLY meshes of the captured body (full resolution)
   chamfer.png       per-input-frame Chamfer, encoder initialisation vs after optimisation
-  render/ render.gif  input points (left) and the captured body with the points over it (right)
+  render/ {video}  input points (left) and the captured body with the points over it (right)
   viewer.html       offline viewer: timeline, play/pause, drag to orbit
 numbers (mm): Chamfer to the input clouds {res.chamfer_mm_init:.1f} (encoder) -> {res.chamfer_mm:.1f} (optimised);
   against the ground-truth body at 30 fps: Chamfer {metrics['chamfer_mm']:.1f}, per-vertex {metrics['vertex_error_mm']:.1f}, MPJPE {metrics['mpjpe_mm']:.1f}
@@ -506,36 +519,57 @@ def _result_vertices(path: Path):
 
 @dataclass
 class ViewCmd:
-    """Write a self-contained offline HTML viewer for a capture result (and its input points)."""
+    """View a capture result in the browser: a live viser viewer, or with --html an offline page."""
 
     result: Pos[Path]
-    html: Path
-    """The page to write."""
     points: Path | None = None
     """The input point-cloud sequence, shown over the body."""
+    html: Path | None = None
+    """Write a self-contained offline HTML page here instead of serving the live viewer."""
+    host: str = "127.0.0.1"
+    """Live viewer: interface to serve on (0.0.0.0 to reach it from other machines)."""
+    port: int = 8080
+    """Live viewer: port (open http://HOST:PORT)."""
+    fps: float = 30.0
+    """Initial playback rate (adjustable in the viewer)."""
+    max_seconds: float | None = None
+    """Live viewer: stop after this many seconds (default: until Ctrl-C)."""
     force: bool = False
 
     def run(self):
-
         from primocap.io.atomic import check_output_path
         from primocap.io.pointclouds import read_sequence
-        from primocap.viz.html import write_viewer
 
-        check_output_path(self.html, self.force)
+        if self.html is not None:
+            check_output_path(self.html, self.force)
+        if not 0 < self.port < 65536:
+            raise PrimocapError(f"--port must be in 1..65535, got {self.port}")
+        if self.fps <= 0:
+            raise PrimocapError(f"--fps must be positive, got {self.fps}")
         m, body, V = _result_vertices(self.result)
         seq = read_sequence(self.points) if self.points else None
-        write_viewer(self.html, m.timestamps, V, body.faces().numpy(), seq.points if seq else None, seq.timestamps if seq else None,
-                     title=str(self.result.name), force=self.force)  # fmt: skip
-        print(f"wrote {self.html}")
+        if self.html is not None:
+            from primocap.viz.html import write_viewer
+
+            write_viewer(self.html, m.timestamps, V, body.faces().numpy(), seq.points if seq else None, seq.timestamps if seq else None,
+                         title=str(self.result.name), force=self.force)  # fmt: skip
+            print(f"wrote {self.html}")
+            return
+        from primocap.viz.live import LiveViewer
+
+        viewer = LiveViewer(m.timestamps, V, body.faces().numpy(), seq.points if seq else None, seq.timestamps if seq else None,
+                            host=self.host, port=self.port, fps=self.fps, title=str(self.result.name))  # fmt: skip
+        print(f"viewer at http://{'localhost' if self.host in ('127.0.0.1', '0.0.0.0') else self.host}:{viewer.port} (Ctrl-C to stop)", flush=True)
+        viewer.serve(self.max_seconds)
 
 
 @dataclass
 class RenderCmd:
-    """Render a capture result headless to PNG frames and a GIF (no display, no GPU)."""
+    """Render a capture result headless to PNG frames and an MP4 or GIF (no display, no GPU)."""
 
     result: Pos[Path]
     out: Path
-    """Output .gif (the PNG frames go to a folder beside it)."""
+    """Output .mp4 (needs imageio-ffmpeg) or .gif; the PNG frames go to a folder beside it."""
     points: Path | None = None
     fps: float = 30.0
     force: bool = False
@@ -545,9 +579,13 @@ class RenderCmd:
 
         from primocap.io.atomic import check_output_path
         from primocap.io.pointclouds import read_sequence
-        from primocap.viz.render import render_frames, write_gif
+        from primocap.viz.render import render_frames, write_video
 
         check_output_path(self.out, self.force)
+        if self.out.suffix.lower() not in (".mp4", ".gif"):
+            raise PrimocapError("--out must end in .mp4 or .gif", self.out)
+        if self.fps <= 0:
+            raise PrimocapError(f"--fps must be positive, got {self.fps}")
         m, body, V = _result_vertices(self.result)
         pts = None
         if self.points:
@@ -556,7 +594,7 @@ class RenderCmd:
             pts = [seq.points[k] if abs(seq.timestamps[k] - t) < 0.5 / 30 else None for k, t in zip(near, m.timestamps)]
         frames_dir = self.out.with_suffix("")
         frames = render_frames(V, body.faces().numpy(), pts, frames_dir.parent / (frames_dir.name + "_frames"))
-        write_gif(frames, self.out, self.fps, force=self.force)
+        write_video(frames, self.out, self.fps, force=self.force)
         print(f"wrote {self.out} ({len(frames)} frames)")
 
 

@@ -58,6 +58,8 @@ class TrainMappingConfig:
     bf16: bool = True
     resume: bool = False
     force: bool = False
+    init: Path | None = None
+    """Start from this encoder checkpoint's weights (e.g. after fine-tuning its prior)."""
     threads: int | None = None
 
     def run(self):
@@ -163,6 +165,13 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         _truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
     else:
+        if cfg.init is not None:
+            from primocap.train.prior import init_weights
+
+            meta0, _ = read_checkpoint(cfg.init)
+            if meta0.get("kind") != "pointcloud-encoder" or meta0.get("pointnet") != asdict(pcfg):
+                raise PrimocapError("--init is not a point-cloud encoder of this architecture", cfg.init)
+            init_weights(enc, cfg.init, asdict(prior.cfg), body)
         clear_run(out)
     sampler = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
     val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None

@@ -61,6 +61,8 @@ class TrainPriorConfig:
     """Continue the run in --out from its last checkpoint."""
     force: bool = False
     """Start afresh in an existing --out."""
+    init: Path | None = None
+    """Start from this prior checkpoint's weights (fine-tuning; its config must match --preset)."""
     threads: int | None = None
     grad_clip: float = 1.0
     """Gradient-norm clipping threshold."""
@@ -102,6 +104,19 @@ def vertex_loss(body, dec, batch: Batch, modelled, norm: Normalisation, k: int, 
     return (pr - gt).pow(2).sum(-1).mean()
 
 
+def init_weights(model: torch.nn.Module, path: Path, config: dict, body) -> None:
+    """Load a checkpoint's weights into ``model`` strictly (same architecture and body model)."""
+    meta, state = read_checkpoint(path)
+    if meta.get("config") != config:
+        raise PrimocapError("--init checkpoint has another model config than this run (check --preset)", path)
+    if meta.get("body_model") != body.body_id:
+        raise PrimocapError(f"--init checkpoint is for body {meta.get('body_model')}, not {body.body_id}", path)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise PrimocapError(f"--init weights do not fit the model: {str(e).splitlines()[0]}", path) from None
+
+
 def train_prior(cfg: TrainPriorConfig) -> Path:
     from primocap.body.registry import load_body
     from primocap.data.prepare import MotionCache
@@ -137,9 +152,12 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         step, best, _ = load_run_state(out, model, opt)
         _truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
-    elif info.main:
-        clear_run(out)
-        write_text_atomic(out / "config.json", json.dumps(_jsonable(asdict(cfg)), indent=1))
+    else:
+        if cfg.init is not None:
+            init_weights(model, cfg.init, asdict(mcfg), body)
+        if info.main:
+            clear_run(out)
+            write_text_atomic(out / "config.json", json.dumps(_jsonable(asdict(cfg)), indent=1))
     D.barrier(info)
     net = D.wrap(model, info)
     train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from primocap.errors import PrimocapError
 from primocap.io.atomic import atomic_path
 
 
@@ -77,6 +78,38 @@ def write_gif(frames: list[Path], out: Path, fps: float, force: bool = True) -> 
     with atomic_path(out, force=force) as tmp:
         imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
     return out
+
+
+def write_mp4(frames: list[Path], out: Path, fps: float, force: bool = True) -> Path:
+    """H.264 MP4 of the PNG ``frames`` (needs ``imageio-ffmpeg``: ``pip install 'primocap[video]'``)."""
+    from PIL import Image
+
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise PrimocapError("MP4 output needs imageio-ffmpeg: pip install 'primocap[video]' (or write a .gif)", out) from None
+    first = Image.open(frames[0]).convert("RGB")
+    w, h = first.size
+    w2, h2 = w - w % 2, h - h % 2  # yuv420p needs even sizes
+    with atomic_path(out, force=force) as tmp:
+        writer = imageio_ffmpeg.write_frames(str(tmp), (w2, h2), fps=float(fps), codec="libx264", pix_fmt_out="yuv420p",
+                                             output_params=["-f", "mp4"], macro_block_size=1, ffmpeg_log_level="error")  # fmt: skip
+        writer.send(None)
+        for f in frames:
+            img = Image.open(f).convert("RGB").crop((0, 0, w2, h2))
+            writer.send(np.ascontiguousarray(np.asarray(img)))
+        writer.close()
+    return out
+
+
+def write_video(frames: list[Path], out: Path, fps: float, force: bool = True) -> Path:
+    """A .gif or .mp4 (by the suffix of ``out``) of the PNG ``frames``."""
+    suffix = Path(out).suffix.lower()
+    if suffix == ".mp4":
+        return write_mp4(frames, out, fps, force)
+    if suffix == ".gif":
+        return write_gif(frames, out, fps, force)
+    raise PrimocapError("video output must end in .mp4 or .gif", out)
 
 
 def plot_per_frame(t_in: np.ndarray, before: np.ndarray, after: np.ndarray, out: Path, force: bool = True) -> Path:
