@@ -1,6 +1,6 @@
 """Capture cost vs sequence length (linear growth through windowing), and peak memory.
 
-    python benchmarks/bench_capture.py [--lengths 4,16,64] [--points 1000] [--fps 10] [--iters 120]
+    python benchmarks/bench_capture.py [--lengths 4,16,64] [--points 1000] [--fps 10] [--iters 60] [--refine-iters 60]
 
 Synthesizes a sequence of each length from the shipped sample clip (looped by time-warping
 when the clip is shorter), captures it with the shipped models on CPU (1 thread) and prints
@@ -22,7 +22,8 @@ def main():
     ap.add_argument("--lengths", default="4,16,64")
     ap.add_argument("--points", type=int, default=1000)
     ap.add_argument("--fps", type=float, default=10.0)
-    ap.add_argument("--iters", type=int, default=120)
+    ap.add_argument("--iters", type=int, default=60)
+    ap.add_argument("--refine-iters", type=int, default=60)
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -51,11 +52,11 @@ def main():
         long = replace(motion, timestamps=t, rotations=motion.rotations[idx], trans=motion.trans[idx])
         seq, _ = synthesize(long, body_full, SynthSettings(points=a.points, fps=a.fps, duration=L, seed=0))
         t0 = time.time()
-        res = capture(seq, prior, enc, norm, body, body_full, CaptureSettings(iters=a.iters), output_timestamps(seq, 30.0, None), progress=False)
+        res = capture(seq, prior, enc, norm, body, body_full, CaptureSettings(iters=a.iters, refine_iters=a.refine_iters), output_timestamps(seq, 30.0, None), progress=False)
         dt = time.time() - t0
         rows.append((L, seq.num_frames, len(res.window_starts), dt, dt / (L / 4), res.chamfer_mm))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"capture on CPU ({a.threads} thread), {a.points} points/frame at {a.fps:g} fps, {a.iters} iterations per window")
+    print(f"capture on CPU ({a.threads} thread), {a.points} points/frame at {a.fps:g} fps, {a.iters} + {a.refine_iters} iterations per window")
     print("| input length (s) | frames | windows | seconds | seconds per 4 s | Chamfer to input (mm) |")
     print("|---:|---:|---:|---:|---:|---:|")
     for r in rows:
