@@ -502,3 +502,33 @@ def test_window_sampler_empty_split(cache, body):
 
     with pytest.raises(PrimocapError, match="no clips"):
         WindowSampler(MotionCache.load(cache), "test", body.modelled_indices, Normalisation())
+
+
+def test_init_fine_tunes_from_a_checkpoint(prior_run, cache_val, tmp_path, body):
+    """--init starts from a checkpoint's weights (step 0, fresh optimiser); a mismatched preset or
+    a checkpoint of another kind is refused."""
+    from primocap.model.checkpoint import read_checkpoint
+    from primocap.train.mapping import train_mapping
+    from primocap.train.prior import train_prior
+
+    src = prior_run / "last.safetensors"
+    _, w0 = read_checkpoint(src)
+    out = tmp_path / "ft"
+    train_prior(_tiny_prior_cfg(cache_val, out, steps=1, lr=0.0, warmup_steps=1, init=src))
+    _, w1 = read_checkpoint(out / "last.safetensors")
+    assert w0.keys() == w1.keys()
+    for k in w0:  # lr 0: the weights are exactly the initial checkpoint's
+        torch.testing.assert_close(w0[k], w1[k])
+    assert _steps(out) == [1]
+    with pytest.raises(PrimocapError, match="another model config"):
+        train_prior(_tiny_prior_cfg(cache_val, tmp_path / "ft2", preset="ablation-m4", init=src))
+    # the encoder: init from an encoder of the same prior; a prior checkpoint is not an encoder
+    enc_run = tmp_path / "map"
+    train_mapping(_tiny_mapping_cfg(src, cache_val, enc_run))
+    train_mapping(_tiny_mapping_cfg(src, cache_val, tmp_path / "map2", lr=0.0, steps=1, init=enc_run / "last.safetensors"))
+    _, e0 = read_checkpoint(enc_run / "last.safetensors")
+    _, e1 = read_checkpoint(tmp_path / "map2" / "last.safetensors")
+    for k in e0:
+        torch.testing.assert_close(e0[k], e1[k])
+    with pytest.raises(PrimocapError, match="not a point-cloud encoder"):
+        train_mapping(_tiny_mapping_cfg(src, cache_val, tmp_path / "map3", init=src))

@@ -169,7 +169,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
             from primocap.train.prior import init_weights
 
             meta0, _ = read_checkpoint(cfg.init)
-            if meta0.get("kind") != "pointcloud-encoder" or meta0.get("pointnet") != asdict(pcfg):
+            if meta0.get("kind") != "pointcloud-encoder" or meta0.get("pointnet") != json.loads(json.dumps(asdict(pcfg))):
                 raise PrimocapError("--init is not a point-cloud encoder of this architecture", cfg.init)
             init_weights(enc, cfg.init, asdict(prior.cfg), body)
         clear_run(out)
