@@ -619,11 +619,16 @@ class ExportCmd:
 
 @dataclass
 class DataPrepareCmd:
-    """Import a motion corpus (BVH files, folders, .tar.xz archives) into a compact cache."""
+    """Import a motion corpus (BVH files, folders, .tar.xz archives; AMASS npz files with
+    --source-body) into a compact cache on the Anny body."""
 
     sources: Pos[list[Path]]
     out: Path
     """Cache folder to write."""
+    source_body: Literal["smpl", "smplh", "smplx"] | None = None
+    """Body model the AMASS .npz sources were fitted with (their motion is transferred onto Anny)."""
+    source_body_path: Path | None = None
+    """Model file of --source-body (.npz preferred)."""
     workers: int = 2
     limit: int | None = None
     """Import only the first N files (for quick tests)."""
@@ -633,7 +638,10 @@ class DataPrepareCmd:
         from primocap.data.prepare import MotionCache, prepare_cache
 
         t = time.time()
-        prepare_cache(self.sources, self.out, workers=self.workers, force=self.force, limit=self.limit)
+        if (self.source_body is None) != (self.source_body_path is None):
+            raise PrimocapError("--source-body and --source-body-path go together (the SMPL-family model of the AMASS files)")
+        src = None if self.source_body is None else (self.source_body, self.source_body_path)
+        prepare_cache(self.sources, self.out, workers=self.workers, force=self.force, limit=self.limit, source_body=src)
         c = MotionCache.load(self.out)
         splits = {}
         for clip in c.clips:

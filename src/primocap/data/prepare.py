@@ -55,22 +55,28 @@ def bandai_split(name: str) -> str:
     return "train"
 
 
+AMASS_LICENCE = "AMASS (see its licence, https://amass.is.tue.mpg.de/license.html)"
+
+
 def licence_for(name: str) -> str:
+    if name.endswith(".npz"):
+        return AMASS_LICENCE
     return BANDAI_LICENCE if _BANDAI_RE.search(Path(name).name) else "see source"
 
 
-def iter_sources(sources: list[str | Path]) -> Iterator[tuple[str, bytes]]:
-    """(name, bytes) of every BVH in files, folders (recursive) and .tar/.tar.xz archives."""
+def iter_sources(sources: list[str | Path], npz: bool = False) -> Iterator[tuple[str, bytes]]:
+    """(name, bytes) of every BVH in files, folders (recursive) and .tar/.tar.xz archives; with
+    ``npz``, also (path, b"") of every AMASS ``.npz`` in files and folders (read by the worker)."""
     for src in sources:
         src = Path(src)
         if not src.exists():
             raise PrimocapError("source not found", src)
         if src.is_dir():
-            files = sorted(src.rglob("*.bvh"))
+            files = sorted(list(src.rglob("*.bvh")) + (list(src.rglob("*.npz")) if npz else []))
             if not files:
-                raise PrimocapError("no .bvh files in folder", src)
+                raise PrimocapError("no .bvh files in folder" + (" (nor .npz)" if npz else ""), src)
             for f in files:
-                yield str(f), f.read_bytes()
+                yield str(f), (b"" if f.suffix == ".npz" else f.read_bytes())
         elif src.name.endswith((".tar", ".tar.xz", ".tar.gz", ".tgz")):
             try:
                 with tarfile.open(src) as tf:
@@ -81,8 +87,13 @@ def iter_sources(sources: list[str | Path]) -> Iterator[tuple[str, bytes]]:
                 raise PrimocapError(f"cannot read archive ({e})", src) from None
         elif src.suffix.lower() == ".bvh":
             yield str(src), src.read_bytes()
+        elif src.suffix.lower() == ".npz":
+            if not npz:
+                raise PrimocapError("AMASS .npz sources need the body they were fitted with: pass --source-body smplh "
+                                    "--source-body-path MODEL", src)  # fmt: skip
+            yield str(src), b""
         else:
-            raise PrimocapError("unsupported source (expected .bvh, a folder or a .tar.xz of BVH files)", src)
+            raise PrimocapError("unsupported source (expected .bvh, .npz, a folder or a .tar.xz of BVH files)", src)
 
 
 @dataclass
@@ -131,41 +142,57 @@ class MotionCache:
 
 
 def _retarget_one(args):
-    name, data, body_kind = args
-    from primocap.data.bvh import parse_bvh_text
+    name, data, body_kind, source = args
     from primocap.data.retarget import retarget_bvh
 
     torch.set_num_threads(1)
     body = _worker_body(body_kind)
-    bvh = parse_bvh_text(data.decode("utf-8", errors="replace"), path=name)
-    m = retarget_bvh(bvh, body, licence=licence_for(name))
+    if name.endswith(".npz"):  # an AMASS clip on the SMPL-family source body, transferred onto `body`
+        from primocap.cli import amass_motion
+        from primocap.data.transfer import transfer_motion
+
+        src_body = _worker_body(*source)
+        m = transfer_motion(amass_motion(Path(name), src_body), src_body, body, licence=AMASS_LICENCE)
+        fps = 1.0 / float(np.median(np.diff(m.timestamps))) if m.num_frames > 1 else 30.0
+    else:
+        from primocap.data.bvh import parse_bvh_text
+
+        bvh = parse_bvh_text(data.decode("utf-8", errors="replace"), path=name)
+        m = retarget_bvh(bvh, body, licence=licence_for(name))
+        fps = bvh.fps
     r6 = rotmat_to_6d(torch.from_numpy(m.rotations)).numpy().astype(np.float16)
-    return name, r6, m.trans, (m.timestamps - m.timestamps[0]).astype(np.float32), m.shape, bvh.fps
+    return name, r6, m.trans, (m.timestamps - m.timestamps[0]).astype(np.float32), m.shape, fps
 
 
 _BODY = {}
 
 
-def _worker_body(kind):
-    if kind not in _BODY:
+def _worker_body(kind, path=None):
+    key = (kind, None if path is None else str(path))
+    if key not in _BODY:
         from primocap.body.registry import load_body
 
-        _BODY[kind] = load_body(kind, resolution="decimated")
-    return _BODY[kind]
+        _BODY[key] = load_body(kind, resolution="decimated", path=path)
+    return _BODY[key]
 
 
-def prepare_cache(sources: list[str | Path], out: str | Path, body: str = "anny", workers: int = 2, force: bool = False, limit: int | None = None) -> Path:
-    """Retarget every BVH in ``sources`` onto ``body`` and write a :class:`MotionCache` at ``out``."""
+def prepare_cache(sources: list[str | Path], out: str | Path, body: str = "anny", workers: int = 2, force: bool = False, limit: int | None = None,
+                  source_body: tuple[str, str | Path] | None = None) -> Path:  # fmt: skip
+    """Retarget every BVH in ``sources`` (and, given ``source_body`` = (kind, model file) of an
+    SMPL-family body, every AMASS npz) onto ``body`` and write a :class:`MotionCache` at ``out``."""
     out = Path(out)
     if out.exists() and not force:
         raise PrimocapError("output exists; pass --force to overwrite it", out)
-    items = list(iter_sources(sources))
+    if source_body is not None:
+        _worker_body(*source_body)  # fail early (and once) on a bad model file
+    items = list(iter_sources(sources, npz=source_body is not None))
     if limit:
         items = items[:limit]
     if not items:
-        raise PrimocapError("no BVH files found in the sources")
+        raise PrimocapError("no motion files found in the sources")
     results, errors = [], []
-    jobs = [(n, d, body) for n, d in items]
+    src = None if source_body is None else (source_body[0], str(source_body[1]))
+    jobs = [(n, d, body, src) for n, d in items]
     bar = tqdm(total=len(jobs), desc="retargeting", unit="clip")
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:

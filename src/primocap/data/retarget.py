@@ -57,6 +57,13 @@ class RetargetReport:
 
 def resolve_map(names, parents, offsets, joint_map=None, target_semantic=None):
     """-> (mapping source name -> label, map name, log lines)."""
+    if isinstance(joint_map, dict):  # {source joint: semantic label}, e.g. a body model's own labels
+        m = {k: v for k, v in joint_map.items() if k in names}
+        bad = sorted(v for v in m.values() if v not in jointmaps.SEMANTIC_LABELS)
+        miss = jointmaps.missing_required(m)
+        if bad or miss:
+            raise PrimocapError(f"joint map: unknown labels {bad}" if bad else f"joint map lacks required labels {', '.join(miss)}")
+        return m, "given", []
     if joint_map is not None and str(joint_map) in jointmaps.BUILTIN_MAPS:
         m = jointmaps.apply_builtin_map(names, str(joint_map))
         miss = jointmaps.missing_required(m)
@@ -140,7 +147,8 @@ def _retarget_bvh(
     Args:
         bvh: the parsed file.
         body: target body model (its ``semantic`` labels drive the matching).
-        joint_map: a built-in map name, a JSON map file, or None (choose / match automatically).
+        joint_map: a built-in map name, a JSON map file, a dict {source joint: semantic label},
+            or None (choose / match automatically).
         units: "auto" or one of :data:`UNITS` (only used for the height estimate).
         up: "auto" or a signed axis of the file such as "+Y".
         ground: shift the motion so that the lowest point of the body touches z = 0.
