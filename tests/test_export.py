@@ -118,3 +118,49 @@ def test_npz_amass_and_ply(motion, anny_full, tmp_path):
         assert d["trans"].shape == (motion.num_frames, 3)
     folder = export_motion(motion, anny_full, "ply", tmp_path / "plys")
     assert len(list(folder.glob("*.ply"))) == motion.num_frames
+
+
+BLENDER_SCRIPT = r"""
+import sys, json, bpy
+glb, bvh, out = sys.argv[sys.argv.index("--") + 1:]
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.import_scene.gltf(filepath=glb)
+arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+meshes = [o for o in bpy.data.objects if o.type == "MESH"]
+acts = [a for a in bpy.data.actions]
+res = {"glb_armatures": len(arms), "glb_bones": len(arms[0].data.bones) if arms else 0,
+       "glb_mesh_vertices": len(meshes[0].data.vertices) if meshes else 0,
+       "glb_skinned": bool(meshes and any(m.type == "ARMATURE" for m in meshes[0].modifiers)),
+       "glb_action_frames": list(acts[0].frame_range) if acts else None, "fps": bpy.context.scene.render.fps}
+bpy.ops.wm.read_factory_settings(use_empty=True)
+import builtins  # Debian's Blender 3.4 BVH importer opens files with mode 'rU', gone in Python 3.11
+_open = builtins.open
+builtins.open = lambda f, mode="r", *a, **k: _open(f, mode.replace("U", ""), *a, **k)
+bpy.ops.import_anim.bvh(filepath=bvh)
+arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+res["bvh_bones"] = len(arms[0].data.bones) if arms else 0
+res["bvh_action_frames"] = list(bpy.data.actions[0].frame_range) if bpy.data.actions else None
+open(out, "w").write(json.dumps(res))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(__import__("shutil").which("blender") is None, reason="blender not installed (apt-get install blender)")
+def test_blender_imports_glb_and_bvh(motion, anny_full, tmp_path):
+    """Blender (headless) opens the animated GLB (armature, skinned mesh, action) and the BVH."""
+    import subprocess
+
+    glb = export_motion(motion, anny_full, "glb", tmp_path / "m.glb")
+    bvh = export_motion(motion, anny_full, "bvh", tmp_path / "m.bvh")
+    script = tmp_path / "check.py"
+    script.write_text(BLENDER_SCRIPT)
+    out = tmp_path / "res.json"
+    r = subprocess.run(["blender", "-b", "--factory-startup", "--python", str(script), "--", str(glb), str(bvh), str(out)],
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert out.exists(), r.stdout[-3000:] + r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["glb_armatures"] == 1 and res["glb_bones"] == anny_full.num_joints, res
+    assert res["glb_mesh_vertices"] > 0 and res["glb_skinned"], res
+    a, b = res["glb_action_frames"]  # Blender resamples the glTF animation at its scene rate
+    assert (b - a) / res["fps"] == pytest.approx(motion.timestamps[-1] - motion.timestamps[0], abs=1.5 / res["fps"]), res
+    assert res["bvh_bones"] == anny_full.num_joints and res["bvh_action_frames"] is not None, res
