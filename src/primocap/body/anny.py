@@ -37,14 +37,38 @@ import torch
 import contextlib
 import io
 
-# Anny skins with NVIDIA warp, whose start-up banner would pollute our stdout (and --json).
-with contextlib.redirect_stdout(io.StringIO()):
-    import anny.skinning.warp_skinning  # noqa: F401
-    import anny.utils.warp_mesh_utils  # noqa: F401
-    import warp
 
-    warp.config.quiet = True
-    warp.config.log_level = getattr(warp, "LOG_WARNING", 30)
+
+@contextlib.contextmanager
+def _silenced_fds(*fds: int):
+    """Point the OS-level file descriptors ``fds`` at /dev/null for the block (C code printing too)."""
+    saved = [os.dup(fd) for fd in fds]
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd in fds:
+            os.dup2(devnull, fd)
+        yield
+    finally:
+        for fd, s in zip(fds, saved):
+            os.dup2(s, fd)
+            os.close(s)
+        os.close(devnull)
+
+
+# Anny skins with NVIDIA warp, whose start-up banner (stdout) would pollute our --json output and
+# whose native "no CUDA driver" warning (stderr) would precede every command on a CPU machine.
+with contextlib.redirect_stdout(io.StringIO()):
+    import sys as _sys
+
+    _sys.stdout.flush()
+    _sys.stderr.flush()
+    with _silenced_fds(1, 2):
+        import anny.skinning.warp_skinning  # noqa: F401
+        import anny.utils.warp_mesh_utils  # noqa: F401
+        import warp
+
+        warp.config.log_level = getattr(warp, "LOG_WARNING", 30)
+        warp.init()
 from anny.models.rigged_model import RiggedModelWithLinearBlendShapes  # noqa: E402
 
 from primocap.body.base import BodyModel, BodyOutput
