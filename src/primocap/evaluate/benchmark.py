@@ -192,8 +192,9 @@ def table_md(summary: dict, title: str = "") -> str:
         lines.append(f"| {meth} | " + " | ".join(row) + " |")
     for meth, vals in PAPER_TABLE1.items():
         lines.append(f"| *{meth}* (paper, other data) | " + " | ".join(str(vals.get((p, int(f)), "–")) for p, f in cols) + " |")
-    lines += ["", "Ours: Chamfer mm (per-vertex error mm in brackets), same inputs and optimisation budget for every",
-              "method. Paper rows: Table 1 of Marsot et al. 2022 on their multi-view test set, printed for reference",
-              "only (different data).", ""]
+    lines += ["", "Ours: Chamfer mm (per-vertex error mm in brackets), same inputs and the same number of fitting",
+              "iterations for every optimising method (perframe-slerp also gets 4 x 15 to pick its heading). Paper",
+              "rows: Table 1 of Marsot et al. 2022 on their multi-view test set, printed for reference only",
+              "(different data).", ""]
     lines += [f"- `{m}`: {METHOD_NOTES[m]}" for m in methods if m in METHOD_NOTES]  # fmt: skip
     return "\n".join(lines) + "\n"
