@@ -380,3 +380,34 @@ def test_vertex_error_mpjpe_shape_errors():
         mpjpe(a, a, joints=[0, 5])
     with pytest.raises(PrimocapError, match="mask"):
         mpjpe(a, a, joints=torch.ones(4, dtype=torch.bool))
+
+
+def test_area_vertex_error_against_naive_loops():
+    from primocap.evaluate.metrics import area_vertex_error, area_vertex_error_mm, vertex_areas
+
+    g = torch.Generator().manual_seed(3)
+    V, T = 7, 3
+    faces = torch.tensor([[0, 1, 2], [0, 2, 3], [3, 4, 5], [1, 5, 6], [2, 4, 6]])
+    gt = torch.randn(T, V, 3, generator=g, dtype=torch.float64)
+    pred = gt + 0.1 * torch.randn(T, V, 3, generator=g, dtype=torch.float64)
+    ref = []
+    for t in range(T):
+        w = np.zeros(V)
+        for f in faces.tolist():
+            a, b, c = (gt[t, k].numpy() for k in f)
+            ar = 0.5 * np.linalg.norm(np.cross(b - a, c - a))
+            for k in f:
+                w[k] += ar / 3
+        e = np.linalg.norm((pred[t] - gt[t]).numpy(), axis=-1)
+        ref.append((w * e).sum() / w.sum())
+        np.testing.assert_allclose(vertex_areas(gt[t], faces).numpy(), w, atol=1e-12)
+    np.testing.assert_allclose(area_vertex_error(pred, gt, faces, reduction="none").numpy(), ref, atol=1e-12)
+    assert area_vertex_error_mm(pred, gt, faces) == pytest.approx(1000 * np.mean(ref))
+    # an unused vertex (no face) carries no weight however wrong it is
+    far = pred.clone()
+    far[:, 0] += 100.0
+    faces_no0 = faces[(faces != 0).all(1)]
+    assert float(area_vertex_error(far, gt, faces_no0)) == pytest.approx(float(area_vertex_error(pred, gt, faces_no0)))
+    assert torch.autograd.gradcheck(lambda p: area_vertex_error(p, gt, faces), (pred.clone().requires_grad_(True),))
+    with pytest.raises(PrimocapError):
+        area_vertex_error(pred, gt, faces, reduction="sum")

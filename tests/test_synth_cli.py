@@ -162,7 +162,7 @@ def test_evaluate_ground_truth_against_itself(synth_dir, capsys):
     assert main(["evaluate", str(gt), "--gt", str(gt), "--json"]) == 0
     out = last_json(capsys.readouterr().out)
     assert out["chamfer_mm"] < 1e-3
-    assert out["vertex_error_mm"] < 1e-3 and out["mpjpe_mm"] < 1e-3
+    assert out["vertex_error_mm"] < 1e-3 and out["mpjpe_mm"] < 1e-3 and out["vertex_error_area_mm"] < 1e-3
     assert out["frames"] == N_GT
 
 
@@ -175,6 +175,7 @@ def test_evaluate_shifted_result(synth_dir, tmp_path, capsys):
     assert main(["evaluate", str(res), "--gt", str(gt), "--json"]) == 0
     out = last_json(capsys.readouterr().out)
     assert out["vertex_error_mm"] == pytest.approx(50.0, abs=0.5)
+    assert out["vertex_error_area_mm"] == pytest.approx(50.0, abs=0.5)  # a rigid shift: every weighting agrees
     assert out["mpjpe_mm"] == pytest.approx(50.0, abs=0.5)
     assert 1.0 < out["chamfer_mm"] < 50.0
     # plain-text output names each metric

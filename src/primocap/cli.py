@@ -498,7 +498,7 @@ wrote {self.out}/
   render/ {video}  input points (left) and the captured body with the points over it (right)
   viewer.html       offline viewer: timeline, play/pause, drag to orbit
 numbers (mm): Chamfer to the input clouds {res.chamfer_mm_init:.1f} (encoder) -> {res.chamfer_mm:.1f} (optimised);
-  against the ground-truth body at 30 fps: Chamfer {metrics['chamfer_mm']:.1f}, per-vertex {metrics['vertex_error_mm']:.1f}, MPJPE {metrics['mpjpe_mm']:.1f}
+  against the ground-truth body at 30 fps: Chamfer {metrics['chamfer_mm']:.1f}, per-vertex {metrics['vertex_error_mm']:.1f} (area-weighted {metrics['vertex_error_area_mm']:.1f}), MPJPE {metrics['mpjpe_mm']:.1f}
   (Chamfer: mean of the two mean nearest-neighbour distances, not squared; see README)""")
 
 

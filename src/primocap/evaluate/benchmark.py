@@ -81,7 +81,7 @@ def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, 
 
 def score(result: dict, gt: dict, body_full) -> dict:
     from primocap.evaluate.evaluate import surface_chamfer_mm
-    from primocap.evaluate.metrics import vertex_error_mm
+    from primocap.evaluate.metrics import area_vertex_error_mm, vertex_error_mm
 
     R = torch.as_tensor(result["rotations"])
     T = torch.as_tensor(result["trans"])
@@ -89,7 +89,8 @@ def score(result: dict, gt: dict, body_full) -> dict:
     with torch.no_grad():
         V = torch.cat([body_full(sh, R[a : a + 64], T[a : a + 64]).vertices for a in range(0, len(R), 64)])
     gt_v = torch.as_tensor(gt["vertices"])
-    return {"chamfer_mm": surface_chamfer_mm(V, gt_v, body_full.faces(), gt["faces"]), "vertex_error_mm": vertex_error_mm(V, gt_v)}
+    return {"chamfer_mm": surface_chamfer_mm(V, gt_v, body_full.faces(), gt["faces"]), "vertex_error_mm": vertex_error_mm(V, gt_v),
+            "vertex_error_area_mm": area_vertex_error_mm(V, gt_v, body_full.faces())}
 
 
 def benchmark(motions: list, models: Models, points: list[int], fps: list[float], duration: float, methods: list[str],
@@ -173,6 +174,8 @@ def summarise(recs: list[dict]) -> dict:
         out[key] = {"method": meth, "points": int(p), "fps": float(f), "sequences": len(rs),
                     "chamfer_mm": float(np.mean([r["chamfer_mm"] for r in rs])),
                     "vertex_error_mm": float(np.mean([r["vertex_error_mm"] for r in rs])),
+                    "vertex_error_area_mm": (float(np.mean([r["vertex_error_area_mm"] for r in rs]))
+                                             if all("vertex_error_area_mm" in r for r in rs) else None),
                     "seconds": float(np.mean([r["seconds"] for r in rs]))}  # fmt: skip
     return out
 
@@ -188,11 +191,16 @@ def table_md(summary: dict, title: str = "") -> str:
         row = []
         for p, f in cols:
             v = summary.get(f"{meth}|{p}|{f:g}")
-            row.append(f"{v['chamfer_mm']:.1f} ({v['vertex_error_mm']:.0f})" if v else "–")
+            if not v:
+                row.append("–")
+            elif v.get("vertex_error_area_mm") is not None:
+                row.append(f"{v['chamfer_mm']:.1f} ({v['vertex_error_mm']:.0f} / {v['vertex_error_area_mm']:.0f})")
+            else:
+                row.append(f"{v['chamfer_mm']:.1f} ({v['vertex_error_mm']:.0f})")
         lines.append(f"| {meth} | " + " | ".join(row) + " |")
     for meth, vals in PAPER_TABLE1.items():
         lines.append(f"| *{meth}* (paper, other data) | " + " | ".join(str(vals.get((p, int(f)), "–")) for p, f in cols) + " |")
-    lines += ["", "Ours: Chamfer mm (per-vertex error mm in brackets), same inputs and the same number of fitting",
+    lines += ["", "Ours: Chamfer mm (in brackets: per-vertex error / area-weighted per-vertex error, mm), same inputs and the same number of fitting",
               "iterations for every optimising method (perframe-slerp also gets 4 x 15 to pick its heading). Paper",
               "rows: Table 1 of Marsot et al. 2022 on their multi-view test set, printed for reference only",
               "(different data).", ""]

@@ -8,6 +8,8 @@ ground-truth timestamps (the result is resampled there: SLERP / linear):
   barycentric samples on both meshes when the topology is the same, so a result scored
   against itself gives 0);
 - ``vertex_error_mm``: mean per-vertex Euclidean error (same body model only, else null);
+- ``vertex_error_area_mm``: the same error weighted by each vertex's surface area, i.e. the mean
+  over the body surface (Anny's dense fingers and face would otherwise dominate);
 - ``mpjpe_mm``: mean per-joint position error over the joints both bodies share by name.
 """
 
@@ -19,7 +21,7 @@ import torch
 
 from primocap.data.motion import Motion, load_npz
 from primocap.errors import PrimocapError
-from primocap.evaluate.metrics import chamfer_mm, mpjpe_mm, vertex_error_mm
+from primocap.evaluate.metrics import area_vertex_error_mm, chamfer_mm, mpjpe_mm, vertex_error_mm
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 
 SURFACE_SAMPLES = 10000
@@ -76,6 +78,7 @@ def evaluate(result_path: str | Path, gt_path: str | Path, body=None) -> dict:
     out = {
         "chamfer_mm": surface_chamfer_mm(v, gt_v, body.faces(), gt["faces"]),
         "vertex_error_mm": vertex_error_mm(v, gt_v) if same_body else None,
+        "vertex_error_area_mm": area_vertex_error_mm(v, gt_v, body.faces()) if same_body else None,
     }
     gt_names = [str(n) for n in gt["joint_names"]]
     common = [n for n in body.joint_names if n in gt_names]

@@ -479,6 +479,48 @@ def vertex_error(pred: Any, gt: Any, reduction: str = "mean") -> torch.Tensor:
     return d.mean() if reduction == "mean" else d
 
 
+def vertex_areas(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area (m^2) attributed to each vertex: a third of each adjacent triangle's area.
+
+    Args:
+        vertices: ``(..., V, 3)`` metres; faces: ``(F, 3)`` vertex indices.
+    Returns:
+        ``(..., V)``; sums to the mesh's surface area.
+    """
+    faces = torch.as_tensor(faces, dtype=torch.long, device=vertices.device)
+    a, b, c = (vertices[..., faces[:, k], :] for k in range(3))
+    area = 0.5 * torch.linalg.cross(b - a, c - a, dim=-1).norm(dim=-1)  # (..., F)
+    out = torch.zeros(*vertices.shape[:-1], dtype=vertices.dtype, device=vertices.device)
+    share = (area / 3).unsqueeze(-1).expand(*area.shape, 3).reshape(*area.shape[:-1], -1)
+    return out.index_add_(out.dim() - 1, faces.reshape(-1), share)
+
+
+def area_vertex_error(pred: Any, gt: Any, faces: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
+    """Per-vertex Euclidean error (metres) averaged with each vertex's surface area on ``gt`` as
+    weight: the mean distance over the body *surface*, so that a mesh's dense regions (Anny's
+    fingers and face hold more than half of its vertices) do not dominate.
+
+    Args:
+        pred, gt: ``(T, V, 3)`` (or ``(..., V, 3)``) metres, vertices in correspondence;
+        faces: ``(F, 3)``.
+        reduction: ``"mean"`` -> scalar over frames; ``"none"`` -> ``(T,)``.
+    """
+    if reduction not in ("mean", "none"):
+        raise PrimocapError(f"reduction must be 'mean' or 'none', got {reduction!r}")
+    p, g = _check_pair(pred, gt, "area_vertex_error", "V")
+    w = vertex_areas(g.detach(), faces)
+    d = (_safe_norm(p - g) * w).sum(-1) / w.sum(-1).clamp_min(1e-12)
+    return d.mean() if reduction == "mean" else d
+
+
+def area_vertex_error_mm(pred: Any, gt: Any, faces: torch.Tensor, per_frame: bool = False) -> float | np.ndarray:
+    """:func:`area_vertex_error` in millimetres, no gradients."""
+    with torch.no_grad():
+        d = area_vertex_error(pred, gt, faces, reduction="none")
+    mm = d.detach().cpu().double().numpy() * 1000.0
+    return mm if per_frame else float(mm.mean())
+
+
 def mpjpe(
     pred: Any,
     gt: Any,
