@@ -117,7 +117,6 @@ class WindowFit:
         self.t_a, self.dur = t_a, max(t_b - t_a, 1e-3)
         self.t_in = torch.as_tensor((seq.timestamps[idx] - t_a) / self.dur, dtype=torch.float32)
         pts = [seq.points[i] for i in idx]
-        allp = np.concatenate(pts)
         cents = np.stack([p.mean(0) for p in pts])
         self.center = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
         enc_pts = _subsample(pts, s.encoder_points, rng)
@@ -146,7 +145,6 @@ class WindowFit:
         self.use_residual = False
         self.fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
         self.all_pts = [torch.as_tensor(p) for p in pts]
-        del allp
 
     def release(self) -> None:
         """Drop the window's points (the fitted variables stay, for decoding)."""
@@ -270,23 +268,23 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
     t_start = time.time()
     if s.iters < 0:
         raise PrimocapError(f"--iters must be >= 0, got {s.iters}")
+    if s.refine_iters < 0:
+        raise PrimocapError(f"--refine-iters must be >= 0, got {s.refine_iters}")
     torch.manual_seed(s.seed)
     for p in list(prior.parameters()) + (list(encoder.parameters()) if encoder is not None else []):
         p.requires_grad_(False)
     windows = plan_windows(seq.timestamps, s.window_s, s.overlap_s)
-    if s.refine_iters < 0:
-        raise PrimocapError(f"--refine-iters must be >= 0, got {s.refine_iters}")
-    for a, b in windows:  # check every window before spending time on any
-        if np.count_nonzero((seq.timestamps >= a - 1e-9) & (seq.timestamps <= b + 1e-9)) < 2:
+    frames = [np.nonzero((seq.timestamps >= a - 1e-9) & (seq.timestamps <= b + 1e-9))[0] for a, b in windows]
+    for (a, b), idx in zip(windows, frames):  # check every window before spending time on any
+        if len(idx) < 2:
             raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time")
     total_iters = s.iters + s.refine_iters
     bar = tqdm(total=len(windows) * total_iters, desc="capture", unit="it", disable=not progress or total_iters == 0)
     gen = torch.Generator().manual_seed(s.seed)
     fits, init, final, hist = [], [], [], []
-    # one window at a time: its points are dropped once it is fitted, so memory beyond the
-    # input stays bounded by one window whatever the sequence length
-    for a, b in windows:
-        idx = np.nonzero((seq.timestamps >= a - 1e-9) & (seq.timestamps <= b + 1e-9))[0]
+    # one window at a time: its points are dropped once it is fitted, so what capture adds to
+    # the input grows far slower than the input (benchmarks/bench_memory.py)
+    for (a, b), idx in zip(windows, frames):
         f = WindowFit(prior, encoder, body, norm, seq, idx, a, b, s)
         f.idx = idx
         init.append(f.chamfer_mm(body_full, gen))
