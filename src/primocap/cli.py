@@ -335,10 +335,11 @@ class BenchmarkCmd:
         if not 0 <= i < n or min(points) < 1 or min(fps) <= 0:
             raise PrimocapError("invalid --shard, --points or --fps")
         methods = [m for m in self.methods.split(",") if m]
-        from primocap.evaluate.benchmark import METHODS
+        from primocap.evaluate.benchmark import check_methods
 
-        if not methods or any(m not in METHODS for m in methods):
-            raise PrimocapError(f"--methods {self.methods!r}: choose from {', '.join(METHODS)}")
+        check_methods(methods)
+        if self.iters < 0 or self.refine_iters < 0:
+            raise PrimocapError("--iters and --refine-iters must be >= 0")
         body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
         prior, meta = load_prior(self.checkpoint or shipped_prior_path(), body)
         enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
@@ -356,8 +357,6 @@ class BenchmarkCmd:
             import numpy as np
 
             motions = [motions[int(k)] for k in np.linspace(0, len(motions) - 1, self.max_motions).round()]
-        if self.iters < 0 or self.refine_iters < 0:
-            raise PrimocapError("--iters and --refine-iters must be >= 0")
         recs = benchmark(motions, models, points, fps, self.duration, methods, self.iters, self.noise_mm, self.views, self.seed,
                          self.max_windows, (i, n), refine_iters=self.refine_iters)  # fmt: skip
         print(write_results(self.out, recs, force=self.force))

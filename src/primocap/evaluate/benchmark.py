@@ -39,6 +39,13 @@ METHOD_NOTES = {
 }
 
 
+def check_methods(methods: list[str]) -> None:
+    """Refuse an empty list or an unknown method name."""
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise PrimocapError(f"unknown method(s) {', '.join(bad) or '(none given)'}; choose from {', '.join(METHODS)}")
+
+
 @dataclass
 class Models:
     prior: object
@@ -97,9 +104,7 @@ def benchmark(motions: list, models: Models, points: list[int], fps: list[float]
               iters: int, noise_mm: float, views: int, seed: int, max_windows: int, shard: tuple[int, int],
               refine_iters: int = 60) -> list[dict]:  # fmt: skip
     """-> one record per (motion window, cell, method)."""
-    bad = [m for m in methods if m not in METHODS]
-    if bad:
-        raise PrimocapError(f"unknown method(s) {', '.join(bad)}; choose from {', '.join(METHODS)}")
+    check_methods(methods)
     from primocap.data.synth import SynthSettings, synthesize
 
     jobs = []
