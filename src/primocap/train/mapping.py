@@ -168,10 +168,8 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         if cfg.init is not None:
             from primocap.train.prior import init_weights
 
-            meta0, _ = read_checkpoint(cfg.init)
-            if meta0.get("kind") != "pointcloud-encoder" or meta0.get("pointnet") != json.loads(json.dumps(asdict(pcfg))):
-                raise PrimocapError("--init is not a point-cloud encoder of this architecture", cfg.init)
-            init_weights(enc, cfg.init, asdict(prior.cfg), body)
+            expect = {"kind": "pointcloud-encoder", "pointnet": json.loads(json.dumps(asdict(pcfg)))}
+            init_weights(enc, cfg.init, asdict(prior.cfg), body, expect, "point-cloud encoder of this architecture")
         clear_run(out)
     sampler = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
     val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None

@@ -104,9 +104,13 @@ def vertex_loss(body, dec, batch: Batch, modelled, norm: Normalisation, k: int, 
     return (pr - gt).pow(2).sum(-1).mean()
 
 
-def init_weights(model: torch.nn.Module, path: Path, config: dict, body) -> None:
-    """Load a checkpoint's weights into ``model`` strictly (same architecture and body model)."""
+def init_weights(model: torch.nn.Module, path: Path, config: dict, body, expect: dict | None = None, what: str = "checkpoint") -> None:
+    """Load a checkpoint's weights into ``model`` strictly (same architecture and body model).
+
+    ``expect``: further metadata entries the checkpoint must hold (else "--init is not a WHAT")."""
     meta, state = read_checkpoint(path)
+    if any(meta.get(k) != v for k, v in (expect or {}).items()):
+        raise PrimocapError(f"--init is not a {what}", path)
     if meta.get("config") != config:
         raise PrimocapError("--init checkpoint has another model config than this run (check --preset)", path)
     if meta.get("body_model") != body.body_id:
