@@ -13,7 +13,6 @@ import argparse
 import resource
 import time
 
-import numpy as np
 import torch
 
 
@@ -27,29 +26,15 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    from primocap.body.registry import load_body
-    from primocap.capture.capture import CaptureSettings, capture, output_timestamps
-    from primocap.cli import load_motion_any
-    from primocap.data.synth import SynthSettings, synthesize
-    from primocap.model.checkpoint import load_prior
-    from primocap.model.config import Normalisation
-    from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_prior_path
-    from primocap.train.mapping import load_encoder
+    from _shipped import looped_sample, shipped_models
 
-    body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
-    prior, meta = load_prior(shipped_prior_path(), body)
-    enc, _ = load_encoder(shipped_encoder_path(), body)
-    norm = Normalisation(**meta["normalisation"])
-    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", body_full)
+    from primocap.capture.capture import CaptureSettings, capture, output_timestamps
+    from primocap.data.synth import SynthSettings, synthesize
+
+    body, body_full, prior, enc, norm = shipped_models()
     rows = []
     for L in [float(x) for x in a.lengths.split(",")]:
-        # loop the clip in time (ping-pong) to reach L seconds
-        reps = int(np.ceil(L / motion.duration)) + 1
-        t = np.concatenate([motion.timestamps - motion.timestamps[0] + k * (motion.duration + 1 / 120) for k in range(reps)])
-        idx = np.concatenate([np.arange(motion.num_frames) if k % 2 == 0 else np.arange(motion.num_frames)[::-1] for k in range(reps)])
-        from dataclasses import replace
-
-        long = replace(motion, timestamps=t, rotations=motion.rotations[idx], trans=motion.trans[idx])
+        long = looped_sample(body_full, L)
         seq, _ = synthesize(long, body_full, SynthSettings(points=a.points, fps=a.fps, duration=L, seed=0))
         t0 = time.time()
         res = capture(seq, prior, enc, norm, body, body_full, CaptureSettings(iters=a.iters, refine_iters=a.refine_iters), output_timestamps(seq, 30.0, None), progress=False)

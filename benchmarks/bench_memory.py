@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import resource
 import time
-from dataclasses import replace
 
 import numpy as np
 import torch
@@ -35,26 +34,15 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    from primocap.body.registry import load_body
+    from _shipped import looped_sample, shipped_models
+
     from primocap.capture.capture import CaptureSettings, capture, output_timestamps
-    from primocap.cli import load_motion_any
     from primocap.geometry.sampling import sample_surface
     from primocap.io.pointclouds import sequence_from_arrays
-    from primocap.model.checkpoint import load_prior
-    from primocap.model.config import Normalisation
-    from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_prior_path
-    from primocap.train.mapping import load_encoder
 
-    body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
-    prior, meta = load_prior(shipped_prior_path(), body)
-    enc, _ = load_encoder(shipped_encoder_path(), body)
-    norm = Normalisation(**meta["normalisation"])
-    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", body)
+    body, body_full, prior, enc, norm = shipped_models()
     L = a.minutes * 60
-    reps = int(np.ceil(L / motion.duration)) + 1
-    t = np.concatenate([motion.timestamps - motion.timestamps[0] + k * (motion.duration + 1 / 120) for k in range(reps)])
-    idx = np.concatenate([np.arange(motion.num_frames) if k % 2 == 0 else np.arange(motion.num_frames)[::-1] for k in range(reps)])
-    long = replace(motion, timestamps=t, rotations=motion.rotations[idx], trans=motion.trans[idx])
+    long = looped_sample(body, L)
     t_in = np.arange(int(L * a.fps)) / a.fps
     m = long.interpolate(t_in)
     g = torch.Generator().manual_seed(0)

@@ -1,0 +1,33 @@
+"""Set-up shared by the capture benchmarks: the shipped models and a long sample motion."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+
+def shipped_models():
+    """-> (decimated body, full body, prior, point-cloud encoder, normalisation), as shipped."""
+    from primocap.body.registry import load_body
+    from primocap.model.checkpoint import load_prior
+    from primocap.model.config import Normalisation
+    from primocap.model.shipped import shipped_encoder_path, shipped_prior_path
+    from primocap.train.mapping import load_encoder
+
+    body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
+    prior, meta = load_prior(shipped_prior_path(), body)
+    enc, _ = load_encoder(shipped_encoder_path(), body)
+    return body, body_full, prior, enc, Normalisation(**meta["normalisation"])
+
+
+def looped_sample(body, seconds: float):
+    """The shipped sample clip on ``body``, played back and forth (ping-pong) to last ``seconds``."""
+    from primocap.cli import load_motion_any
+    from primocap.model.shipped import ASSETS
+
+    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", body)
+    reps = int(np.ceil(seconds / motion.duration)) + 1
+    t = np.concatenate([motion.timestamps - motion.timestamps[0] + k * (motion.duration + 1 / 120) for k in range(reps)])
+    idx = np.concatenate([np.arange(motion.num_frames) if k % 2 == 0 else np.arange(motion.num_frames)[::-1] for k in range(reps)])
+    return replace(motion, timestamps=t, rotations=motion.rotations[idx], trans=motion.trans[idx])
