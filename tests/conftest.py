@@ -82,3 +82,17 @@ def bandai_files(shared_data, tmp_path_factory) -> dict[str, Path]:
     missing = sorted(set(BANDAI_MEMBERS) - set(found))
     assert not missing, f"members missing from {tar}: {missing}"
     return dict(sorted(found.items()))
+
+
+@pytest.fixture(scope="session")
+def sliding_body(anny_decimated):
+    """``f(T, x1)`` -> (T, V, 3) numpy vertices of the decimated Anny in its rest pose sliding
+    along +X from 0 to ``x1`` metres over T frames (a moving body for render/viewer tests)."""
+
+    def make(T: int, x1: float):
+        tr = torch.zeros(T, 3)
+        tr[:, 0] = torch.linspace(0, x1, T)
+        with torch.no_grad():
+            return anny_decimated(torch.zeros(6), anny_decimated.identity_pose(T), tr).vertices.numpy()
+
+    return make

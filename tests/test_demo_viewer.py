@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 
 def _cli(*args, timeout=600, **kw):
@@ -72,17 +71,13 @@ def test_render_mp4(demo_dir, tmp_path):
     assert bad.returncode != 0 and ".mp4 or .gif" in bad.stderr
 
 
-def test_live_viewer_scene(anny_decimated):
+def test_live_viewer_scene(anny_decimated, sliding_body):
     """The viser scene holds the body and points, the timeline moves them, the web client is served."""
     pytest.importorskip("viser")
     from primocap.viz.live import LiveViewer, points_for_frames
 
     T = 6
-    R = anny_decimated.identity_pose(T)
-    tr = torch.zeros(T, 3)
-    tr[:, 0] = torch.linspace(0, 0.5, T)
-    with torch.no_grad():
-        V = anny_decimated(torch.zeros(6), R, tr).vertices.numpy()
+    V = sliding_body(T, 0.5)
     times = np.arange(T) / 30
     pts = [V[k][::7] for k in range(0, T, 2)]
     v = LiveViewer(times, V, anny_decimated.faces().numpy(), pts, times[::2], port=_free_port(), fps=10)

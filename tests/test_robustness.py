@@ -640,14 +640,15 @@ def _only_primocap_errors(fn, path: Path) -> None:
         pass
 
 
-def test_fuzz_read_sequence_mutated_bytes(tmp_path_factory):
-    path = tmp_path_factory.mktemp("fuzz_seq_bytes") / "seq.npz"
+@pytest.mark.parametrize("bases,reader", [(SEQ_BASES, read_sequence), (MOTION_BASES, Motion.load)], ids=["read_sequence", "motion_load"])
+def test_fuzz_npz_mutated_bytes(bases, reader, tmp_path_factory):
+    path = tmp_path_factory.mktemp("fuzz_npz_bytes") / "data.npz"
 
     @FUZZ
-    @given(mutated(SEQ_BASES))
+    @given(mutated(bases))
     def check(data):
         path.write_bytes(data)
-        _only_primocap_errors(read_sequence, path)
+        _only_primocap_errors(reader, path)
 
     check()
 
@@ -661,18 +662,6 @@ def test_fuzz_read_sequence_arrays(tmp_path_factory):
         np.savez(path, **arrays)
         with np.errstate(all="ignore"):
             _only_primocap_errors(read_sequence, path)
-
-    check()
-
-
-def test_fuzz_motion_load_mutated_bytes(tmp_path_factory):
-    path = tmp_path_factory.mktemp("fuzz_motion_bytes") / "motion.npz"
-
-    @FUZZ
-    @given(mutated(MOTION_BASES))
-    def check(data):
-        path.write_bytes(data)
-        _only_primocap_errors(Motion.load, path)
 
     check()
 

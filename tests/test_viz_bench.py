@@ -21,16 +21,12 @@ def motion(anny_full, cmu_dev):
     return load_motion_any(cmu_dev / "01_01.bvh", anny_full)
 
 
-def test_render_and_viewer(anny_decimated, tmp_path):
+def test_render_and_viewer(anny_decimated, sliding_body, tmp_path):
     from primocap.viz.html import write_viewer
     from primocap.viz.render import render_frames, write_gif
 
     T = 3
-    R = anny_decimated.identity_pose(T)
-    tr = torch.zeros(T, 3)
-    tr[:, 0] = torch.linspace(0, 0.3, T)
-    with torch.no_grad():
-        V = anny_decimated(torch.zeros(6), R, tr).vertices.numpy()
+    V = sliding_body(T, 0.3)
     pts = [V[t][::10] for t in range(T)]
     frames = render_frames(V, anny_decimated.faces().numpy(), pts, tmp_path / "frames", size=160)
     assert len(frames) == T and all(f.stat().st_size > 1000 for f in frames)
