@@ -54,9 +54,8 @@ def transfer_motion(motion: Motion, source_body, target_body, licence: str | Non
     """Retarget ``motion`` from ``source_body`` onto ``target_body`` (keeping its timestamps)."""
     from dataclasses import replace
 
-    from primocap.data.retarget import retarget_bvh
-
     from primocap.data.jointmaps import SEMANTIC_LABELS
+    from primocap.data.retarget import retarget_bvh
 
     bvh = motion_as_bvh(motion, source_body)
     labels = {k: v for k, v in source_body.semantic.items() if v in SEMANTIC_LABELS}  # fingers etc. are not transferred
