@@ -38,7 +38,6 @@ import contextlib
 import io
 
 
-
 @contextlib.contextmanager
 def _silenced_fds(*fds: int):
     """Point the OS-level file descriptors ``fds`` at /dev/null for the block (C code printing too)."""

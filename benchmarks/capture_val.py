@@ -1,0 +1,67 @@
+"""Capture settings compared on validation clips (the split used for tuning; never the test split).
+
+    python benchmarks/capture_val.py --data CACHE [--clips 3] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
+
+For each named set of :class:`primocap.capture.capture.CaptureSettings` overrides, captures
+4 s of ``--clips`` validation motions (evenly spaced through the split) synthesized at
+1000 pts / 10 fps and 100 pts / 5 fps, and prints the mean Chamfer, per-vertex and
+area-weighted per-vertex errors against the 30-fps ground truth (mm), the root-orientation
+error (degrees) and seconds per sequence. ``--perframe`` adds the perframe-slerp baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--clips", type=int, default=3)
+    ap.add_argument("--configs", default='{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}')
+    ap.add_argument("--perframe", action="store_true")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    import roma
+    from _shipped import shipped_models
+
+    from primocap.capture.capture import CaptureSettings, capture
+    from primocap.capture.perframe import fit_perframe
+    from primocap.data.prepare import MotionCache
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.evaluate.benchmark import score
+    from primocap.model.shipped import asset_path
+    from primocap.train.pose_vae import load_pose_vae
+
+    body, body_full, prior, enc, norm = shipped_models()
+    cache = MotionCache.load(a.data)
+    ids = cache.clip_indices("val")
+    motions = [cache.motion(ids[int(k)]) for k in np.linspace(0, len(ids) - 1, a.clips).round()]
+    runs = {name: (lambda seq, t, kw=kw: capture(seq, prior, enc, norm, body, body_full, CaptureSettings(**kw), t, progress=False))
+            for name, kw in json.loads(a.configs).items()}  # fmt: skip
+    if a.perframe:
+        pv, _ = load_pose_vae(asset_path("pose_vae_anny.safetensors"), body)
+        runs["perframe-slerp"] = lambda seq, t: fit_perframe(seq, pv, body, body_full, t, iters=120)
+    print("| run | Chamfer (mm) | per-vertex (mm) | area-weighted (mm) | root orientation (deg) | seconds |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, run in runs.items():
+        rows = []
+        for m in motions:
+            for p, f in ((1000, 10.0), (100, 5.0)):
+                seq, gt = synthesize(m, body_full, SynthSettings(points=p, fps=f, duration=min(4.0, m.duration - 0.05)))
+                r = run(seq, gt["timestamps"])
+                r = r if isinstance(r, dict) else {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
+                sc = score(r, gt, body_full)
+                rot = roma.rotmat_geodesic_distance(torch.as_tensor(r["rotations"][:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float())
+                rows.append((sc["chamfer_mm"], sc["vertex_error_mm"], sc["vertex_error_area_mm"], float(rot.mean()) * 57.2958, r["seconds"]))
+        c = np.mean(rows, axis=0)
+        print(f"| {name} | {c[0]:.1f} | {c[1]:.0f} | {c[2]:.0f} | {c[3]:.0f} | {c[4]:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
