@@ -25,6 +25,8 @@ def main():
     ap.add_argument("--configs", default='{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}')
     ap.add_argument("--perframe", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--per-clip", action="store_true", help="also print one row per clip and cell")
+    ap.add_argument("--cells", default="1000x10,100x5", help="points x fps cells")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     import roma
@@ -38,6 +40,7 @@ def main():
     from primocap.model.shipped import asset_path
     from primocap.train.pose_vae import load_pose_vae
 
+    cells = [(int(c.split("x")[0]), float(c.split("x")[1])) for c in a.cells.split(",")]
     body, body_full, prior, enc, norm = shipped_models()
     cache = MotionCache.load(a.data)
     ids = cache.clip_indices("val")
@@ -52,13 +55,15 @@ def main():
     for name, run in runs.items():
         rows = []
         for m in motions:
-            for p, f in ((1000, 10.0), (100, 5.0)):
+            for p, f in cells:
                 seq, gt = synthesize(m, body_full, SynthSettings(points=p, fps=f, duration=min(4.0, m.duration - 0.05)))
                 r = run(seq, gt["timestamps"])
                 r = r if isinstance(r, dict) else {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
                 sc = score(r, gt, body_full)
                 rot = roma.rotmat_geodesic_distance(torch.as_tensor(r["rotations"][:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float())
                 rows.append((sc["chamfer_mm"], sc["vertex_error_mm"], sc["vertex_error_area_mm"], float(rot.mean()) * 57.2958, r["seconds"]))
+                if a.per_clip:
+                    print(f"| {name} {m.source.rsplit('/', 1)[-1][:28]} {p}/{f:g} | " + " | ".join(f"{v:.1f}" for v in rows[-1]) + " |", flush=True)
         c = np.mean(rows, axis=0)
         print(f"| {name} | {c[0]:.1f} | {c[1]:.0f} | {c[2]:.0f} | {c[3]:.0f} | {c[4]:.1f} |", flush=True)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import struct
@@ -17,6 +18,7 @@ from primocap.errors import PrimocapError
 from primocap.io import pointclouds as pc
 from primocap.io.ply import read_npy_points, read_obj_vertices, read_ply_vertices, read_vertices, read_xyz, write_ply
 from primocap.io.pointclouds import (
+    LazyFrames,
     PointCloudSequence,
     natural_sort_key,
     read_sequence,
@@ -294,6 +296,68 @@ def test_npz_round_trip(tmp_path):
         assert sorted(z.files) == ["lengths", "points", "timestamps"]
 
 
+@pytest.mark.parametrize("layout", ["npz-deflated", "npz-stored", "npz-f8", "ply-folder"])
+def test_streamed_reading_matches_eager(tmp_path, layout):
+    seq = make_seq((40, 75, 52, 61))
+    if layout == "npz-deflated":
+        path = write_sequence(tmp_path / "s.npz", seq)
+    elif layout == "ply-folder":
+        path = write_sequence(tmp_path / "s", seq, format="ply")
+    else:
+        pts, lengths = seq.packed()
+        path = _npz(tmp_path / "s.npz", points=pts.astype(np.float64 if layout == "npz-f8" else np.float32),
+                    lengths=lengths, timestamps=seq.timestamps)  # fmt: skip
+    eager, lazy = read_sequence(path), read_sequence(path, stream=True)
+    assert isinstance(lazy.points, LazyFrames) and not isinstance(eager.points, LazyFrames)
+    assert lazy.num_frames == 4 and lazy.source == eager.source
+    np.testing.assert_array_equal(lazy.lengths, seq.lengths)
+    np.testing.assert_array_equal(lazy.timestamps, eager.timestamps)
+    for i in (0, 3, 1, -1, 2):  # any order, negative indices
+        a = lazy.points[i]
+        assert a.dtype == np.float32 and a.flags.writeable
+        np.testing.assert_array_equal(a, eager.points[i])
+    a = lazy.points[1]
+    a[:] = 0  # a fresh array per read: nothing is shared or cached
+    np.testing.assert_array_equal(lazy.points[1], eager.points[1])
+    sub = lazy.subset([3, 1])
+    assert isinstance(sub.points, LazyFrames) and sub.num_frames == 2
+    np.testing.assert_array_equal(sub.points[0], eager.points[3])
+    assert [len(p) for p in lazy.points[1:3]] == [75, 52]
+    with pytest.raises(IndexError):
+        lazy.points[4]
+    # units are applied on reading
+    mm = sequence_from_arrays([p * 1000 for p in seq.points], seq.timestamps)
+    back = read_sequence(write_sequence(tmp_path / "mm.npz", mm), units="mm", stream=True)
+    np.testing.assert_allclose(back.points[2], seq.points[2], atol=1e-6)
+
+
+def test_streamed_reading_validates_every_frame(tmp_path):
+    seq = make_seq((30, 30, 30))
+    seq.points[2][4] = np.nan
+    folder = write_sequence(tmp_path / "nan", seq, format="ply")
+    with pytest.raises(PrimocapError, match=r"frame 2 \(frame_00002.ply\) has 1 points with NaN"):
+        read_sequence(folder, stream=True)
+    big = sequence_from_arrays([p * 1000 for p in make_seq((30, 30)).points], [0.0, 0.1])
+    with pytest.raises(PrimocapError, match="pass --units mm"):
+        read_sequence(write_sequence(tmp_path / "big.npz", big), stream=True)
+    # a stored npz whose 'points' member is cut short is refused up front
+    pts, lengths = make_seq((30, 30)).packed()
+    path = _npz(tmp_path / "short.npz", points=pts, lengths=np.array([30, 31]), timestamps=np.array([0.0, 0.1]))
+    with pytest.raises(PrimocapError, match="'lengths' sums to 61 but 'points' has 60 rows"):
+        read_sequence(path, stream=True)
+
+
+def test_lazy_frames_api():
+    calls = []
+    frames = LazyFrames(3, lambda i: calls.append(i) or np.full((i + 1, 3), float(i), np.float32), np.array([1, 2, 3]))
+    seq = PointCloudSequence(frames, np.array([0.0, 0.1, 0.2]))
+    np.testing.assert_array_equal(seq.lengths, [1, 2, 3])
+    assert calls == []  # known lengths need no reads
+    assert seq.points[-1].shape == (3, 3) and calls == [2]
+    assert seq.points.scaled(2.0)[1][0, 0] == 2.0
+    assert [len(p) for p in frames] == [1, 2, 3]
+
+
 def test_ply_folder_round_trip(tmp_path):
     seq = make_seq((40, 75, 52))
     seq.timestamps = np.array([0.0, 0.0333333333333, 0.07])
@@ -405,7 +469,9 @@ def _npz(path, **arrays):
     return path
 
 
-def test_npz_errors(tmp_path):
+@pytest.mark.parametrize("stream", [False, True], ids=["eager", "stream"])
+def test_npz_errors(tmp_path, stream):
+    read_sequence = functools.partial(pc.read_sequence, stream=stream)
     p3 = np.concatenate([person_cloud(10), person_cloud(12)])
     good = dict(points=p3, lengths=np.array([10, 12]), timestamps=np.array([0.0, 0.1]))
     read_sequence(_npz(tmp_path / "ok.npz", **good))
@@ -444,7 +510,9 @@ def test_npz_errors(tmp_path):
         read_sequence(tmp_path / "obj.npz")
 
 
-def test_corrupt_npz(tmp_path):
+@pytest.mark.parametrize("stream", [False, True], ids=["eager", "stream"])
+def test_corrupt_npz(tmp_path, stream):
+    read_sequence = functools.partial(pc.read_sequence, stream=stream)
     f = write_sequence(tmp_path / "s.npz", make_seq())
     data = f.read_bytes()
     (tmp_path / "trunc.npz").write_bytes(data[: len(data) // 2])

@@ -17,6 +17,7 @@ Several tests are regressions for bugs this suite found (their names say which c
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import struct
@@ -640,7 +641,11 @@ def _only_primocap_errors(fn, path: Path) -> None:
         pass
 
 
-@pytest.mark.parametrize("bases,reader", [(SEQ_BASES, read_sequence), (MOTION_BASES, Motion.load)], ids=["read_sequence", "motion_load"])
+_read_streamed = functools.partial(read_sequence, stream=True)
+
+
+@pytest.mark.parametrize("bases,reader", [(SEQ_BASES, read_sequence), (SEQ_BASES, _read_streamed), (MOTION_BASES, Motion.load)],
+                         ids=["read_sequence", "read_sequence_stream", "motion_load"])  # fmt: skip
 def test_fuzz_npz_mutated_bytes(bases, reader, tmp_path_factory):
     path = tmp_path_factory.mktemp("fuzz_npz_bytes") / "data.npz"
 
@@ -653,7 +658,8 @@ def test_fuzz_npz_mutated_bytes(bases, reader, tmp_path_factory):
     check()
 
 
-def test_fuzz_read_sequence_arrays(tmp_path_factory):
+@pytest.mark.parametrize("reader", [read_sequence, _read_streamed], ids=["eager", "stream"])
+def test_fuzz_read_sequence_arrays(reader, tmp_path_factory):
     path = tmp_path_factory.mktemp("fuzz_seq_arrays") / "seq.npz"
 
     @FUZZ
@@ -661,7 +667,7 @@ def test_fuzz_read_sequence_arrays(tmp_path_factory):
     def check(arrays):
         np.savez(path, **arrays)
         with np.errstate(all="ignore"):
-            _only_primocap_errors(read_sequence, path)
+            _only_primocap_errors(reader, path)
 
     check()
 

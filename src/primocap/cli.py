@@ -245,7 +245,8 @@ class CaptureCmd:
 
             if not torch.cuda.is_available():
                 raise PrimocapError("--device cuda: no CUDA device is available")
-        seq = read_sequence(self.input, input_fps=self.input_fps, units=self.units)
+        # streamed: frames are read from disk window by window, so memory does not grow with the input
+        seq = read_sequence(self.input, input_fps=self.input_fps, units=self.units, stream=True)
         t_file = None
         if self.timestamps is not None:
             try:

@@ -43,9 +43,14 @@ class CaptureSettings:
     lr_shape: float = 0.02
     lr_offset: float = 0.005
     lr_yaw: float = 0.01
+    """Learning rate of a global turn about the vertical (radians), beyond the paper."""
     headings: int = 4
     """Global turns tried before optimising (the best by Chamfer is kept); 1 to disable."""
-    """Learning rate of a global turn about the vertical (radians), beyond the paper."""
+    flip_probe_iters: int = 20
+    """Beyond the paper: the latent fit is started twice, with the body as decoded and turned
+    half-way round about its own vertical axis (its trajectory kept), for this many iterations
+    each; the lower Chamfer goes on. Guards against front/back flips, e.g. a person walking
+    backwards that the encoder reads as walking forwards (0 to disable)."""
     window_s: float = 4.0
     """Window length for long inputs, seconds."""
     overlap_s: float = 1.0
@@ -137,6 +142,7 @@ class WindowFit:
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
         self.offset = torch.zeros(3, requires_grad=True)
         self.yaw = torch.zeros(1, requires_grad=True)  # global turn about the vertical through the centre
+        self.flip = 0.0  # fixed turn (radians) of the body about its own vertical axis (root joint)
         # residual on knots (used by the refinement stage only)
         dt = float(np.median(np.diff(seq.timestamps[idx]))) if n > 1 else self.dur
         k = max(2, int(math.ceil(self.dur / max(s.knot_s, dt, 1e-3) - 1e-6)) + 1)
@@ -158,10 +164,9 @@ class WindowFit:
         if self.use_residual:
             p6 = rotmat_to_6d(sixd_to_rotmat(p6) @ axis_angle_to_rotmat(knot_interp(self.dpose, t_norm)))
         R = full_rotations(p6, self.body.modelled_indices, self.body.num_joints)
-        c, s_ = torch.cos(self.yaw[0]), torch.sin(self.yaw[0])
-        z, o = torch.zeros_like(c), torch.ones_like(c)
-        Ry = torch.stack([c, -s_, z, s_, c, z, z, z, o]).reshape(3, 3)
-        R = torch.cat([(Ry @ R[:, 0])[:, None], R[:, 1:]], dim=1)
+        Ry = _turn_z(self.yaw[0])
+        root = Ry @ R[:, 0] if self.flip == 0.0 else Ry @ _turn_z(torch.tensor(self.flip)) @ R[:, 0]
+        R = torch.cat([root[:, None], R[:, 1:]], dim=1)
         T = (dec.trans[0] * self.norm.trans_scale) @ Ry.T + self.center + self.offset
         if self.use_residual:
             T = T + 0.1 * knot_interp(self.dtrans, t_norm)
@@ -205,7 +210,8 @@ class WindowFit:
         self.yaw.fill_(best_yaw)
 
     def optimise(self, iters: int, bar=None, refine_iters: int = 0):
-        """``iters`` steps on (z, beta, offset, yaw), then ``refine_iters`` with the residual too."""
+        """``iters`` steps on (z, beta, offset, yaw), then ``refine_iters`` with the residual too;
+        with ``flip_probe_iters``, the first of them are run from both front/back hypotheses."""
         groups = [
             {"params": [self.z], "lr": self.s.lr},
             {"params": [self.beta], "lr": self.s.lr_shape},
@@ -213,13 +219,43 @@ class WindowFit:
             {"params": [self.yaw], "lr": self.s.lr_yaw},
         ]  # fmt: skip
         gen = torch.Generator().manual_seed(self.s.seed)
-        self.pick_heading(self.s.headings, gen)
-        hist = self._run(torch.optim.Adam(groups), iters, gen, bar)
+        probe = min(self.s.flip_probe_iters, iters)
+        if probe > 0:
+            hist, opt = self._probe_flips(groups, probe, gen, bar)
+        else:
+            self.pick_heading(self.s.headings, gen)
+            hist, opt = [], torch.optim.Adam(groups)
+        hist += self._run(opt, iters - probe, gen, bar)
         if refine_iters > 0:
             self.use_residual = True
             groups.append({"params": [self.dpose, self.dtrans], "lr": self.s.lr_residual})
             hist += self._run(torch.optim.Adam(groups), refine_iters, gen, bar)
         return hist
+
+    def _variables(self) -> list[torch.Tensor]:
+        return [self.z, self.beta, self.offset, self.yaw]
+
+    def _probe_flips(self, groups, iters: int, gen, bar):
+        """Fit ``iters`` steps from the decoded body and from it turned by pi about its root;
+        keep the hypothesis with the lower mean Chamfer over its last steps (history, optimiser)."""
+        start = [v.detach().clone() for v in self._variables()]
+        best = None
+        for flip in (0.0, math.pi):
+            with torch.no_grad():
+                for v, v0 in zip(self._variables(), start):
+                    v.copy_(v0)
+            self.flip = flip
+            self.pick_heading(self.s.headings, gen)
+            opt = torch.optim.Adam(groups)
+            h = self._run(opt, iters, gen, bar)
+            score = float(np.mean(h[-3:]))
+            if best is None or score < best[0]:
+                best = (score, flip, [v.detach().clone() for v in self._variables()], opt, h)
+        _, self.flip, values, opt, h = best
+        with torch.no_grad():
+            for v, v1 in zip(self._variables(), values):
+                v.copy_(v1)
+        return h, opt
 
     def _run(self, opt, iters: int, gen, bar) -> list[float]:
         hist = []
@@ -233,6 +269,13 @@ class WindowFit:
                 bar.update()
                 bar.set_postfix(chamfer_mm=f"{hist[-1]:.1f}")
         return hist
+
+
+def _turn_z(angle: torch.Tensor) -> torch.Tensor:
+    """(3, 3) rotation by ``angle`` (radians, 0-d tensor) about the vertical (+z) axis."""
+    c, s_ = torch.cos(angle), torch.sin(angle)
+    z, o = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([c, -s_, z, s_, c, z, z, z, o]).reshape(3, 3)
 
 
 def knot_interp(values: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -278,8 +321,11 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
     for (a, b), idx in zip(windows, frames):  # check every window before spending time on any
         if len(idx) < 2:
             raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time")
+    if s.flip_probe_iters < 0:
+        raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
     total_iters = s.iters + s.refine_iters
-    bar = tqdm(total=len(windows) * total_iters, desc="capture", unit="it", disable=not progress or total_iters == 0)
+    bar_iters = total_iters + min(s.flip_probe_iters, s.iters)  # the probe runs its steps twice
+    bar = tqdm(total=len(windows) * bar_iters, desc="capture", unit="it", disable=not progress or total_iters == 0)
     gen = torch.Generator().manual_seed(s.seed)
     fits, init, final, hist = [], [], [], []
     # one window at a time: its points are dropped once it is fitted, so what capture adds to

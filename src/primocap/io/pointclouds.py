@@ -39,6 +39,12 @@ frame (at least 2 are needed); or the points look like the wrong unit: if the la
 per-frame bounding-box diagonal exceeds 20 m (millimetres or centimetres suspected) or
 is below 5 cm.
 
+**Streaming.** ``read_sequence(..., stream=True)`` (what ``primocap capture`` uses) keeps no
+points in memory: ``seq.points`` is then a :class:`LazyFrames`, and ``seq.points[i]`` reads
+frame i from its file (a frame file, or rows of the ``.npz``'s ``points`` array: read in
+place when the member is stored, from an anonymous temporary copy when it is compressed).
+The checks above still run on the whole input before anything else, one frame at a time.
+
 ``primocap`` writes sequences in either layout: ``.npz`` as above, or a folder of binary
 PLY files ``frame_00000.ply, frame_00001.ply, ...`` with ``timestamps.txt``.
 """
@@ -49,8 +55,14 @@ import csv
 import dataclasses
 import io
 import math
+import operator
 import re
-from collections.abc import Sequence
+import shutil
+import struct
+import tempfile
+import weakref
+import zipfile
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +73,7 @@ from primocap.io.ply import POINT_FILE_SUFFIXES, _ply_bytes, read_vertices
 
 __all__ = [
     "PointCloudSequence",
+    "LazyFrames",
     "UNIT_SCALES",
     "read_sequence",
     "write_sequence",
@@ -88,11 +101,47 @@ def natural_sort_key(name: str) -> tuple:
     return tuple(int(p) if i % 2 else p.lower() for i, p in enumerate(parts)), name
 
 
+class LazyFrames(Sequence):
+    """T frames read on demand: ``frames[i]`` calls ``load(i)`` -> (N_i, 3) float32 metres and
+    keeps nothing, so a sequence far larger than memory can be visited window by window.
+
+    ``lengths`` (optional, (T,) int64) gives the point counts without reading the frames."""
+
+    def __init__(self, count: int, load: Callable[[int], np.ndarray], lengths: np.ndarray | None = None):
+        self._count, self._load = int(count), load
+        self.known_lengths = None if lengths is None else np.asarray(lengths, np.int64)
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(self._count))]
+        i = operator.index(i)
+        if i < 0:
+            i += self._count
+        if not 0 <= i < self._count:
+            raise IndexError(f"frame {i} out of range for {self._count} frames")
+        return self._load(i)
+
+    def select(self, indices: np.ndarray) -> LazyFrames:
+        """The frames at ``indices`` (int array), still lazy."""
+        idx = np.asarray(indices, np.int64)
+        lengths = None if self.known_lengths is None else self.known_lengths[idx]
+        return LazyFrames(len(idx), lambda k: self._load(int(idx[k])), lengths)
+
+    def scaled(self, factor: float) -> LazyFrames:
+        """The frames multiplied by ``factor`` on reading (unit conversion)."""
+        return LazyFrames(self._count, lambda k: (self._load(k).astype(np.float64) * factor).astype(np.float32),
+                          self.known_lengths)
+
+
 @dataclasses.dataclass
 class PointCloudSequence:
     """T frames of unordered points (metres) with timestamps (seconds).
 
-    ``points[i]`` is an (N_i, 3) float32 array; ``timestamps`` is (T,) float64;
+    ``points[i]`` is an (N_i, 3) float32 array (``points`` is a list, or a :class:`LazyFrames`
+    that reads each frame from disk when indexed); ``timestamps`` is (T,) float64;
     ``source`` says where the sequence came from (a path, or ``<memory>``);
     ``frame_names`` (optional) names each frame in error messages, e.g. its file name.
     """
@@ -108,6 +157,8 @@ class PointCloudSequence:
 
     @property
     def lengths(self) -> np.ndarray:
+        if isinstance(self.points, LazyFrames) and self.points.known_lengths is not None:
+            return self.points.known_lengths.copy()
         return np.array([len(p) for p in self.points], dtype=np.int64)
 
     @property
@@ -145,7 +196,7 @@ class PointCloudSequence:
         idx = np.atleast_1d(idx)
         names = None if self.frame_names is None else [self.frame_names[i] for i in idx]
         return PointCloudSequence(
-            points=[self.points[i] for i in idx],
+            points=self.points.select(idx) if isinstance(self.points, LazyFrames) else [self.points[i] for i in idx],
             timestamps=np.asarray(self.timestamps, np.float64)[idx].copy(),
             source=self.source,
             frame_names=names,
@@ -153,24 +204,24 @@ class PointCloudSequence:
 
     def extent(self) -> float:
         """Largest per-frame bounding-box diagonal, in metres (0 for no points)."""
-        best = 0.0
-        for p in self.points:
-            if len(p) >= 2:
-                d = float(np.linalg.norm(p.max(axis=0).astype(np.float64) - p.min(axis=0)))
-                best = max(best, d)
-        return best
+        return max((_diagonal(p) for p in self.points), default=0.0)
 
     def validate(self, min_points: int = 1, allow_single_frame: bool = False,
                  check_units: bool = True, units: str = "m") -> PointCloudSequence:
         """Raise :class:`PrimocapError` on a sequence primocap cannot use; return self."""
         src = self.source
-        _check_structure(self)
+        lazy = isinstance(self.points, LazyFrames)
+        if not lazy:
+            _check_structure(self)
         t = self.timestamps
         if self.num_frames == 0:
             raise PrimocapError("the sequence has no frames", src)
         if self.num_frames == 1 and not allow_single_frame:
             raise PrimocapError("the sequence has a single frame; primocap needs at least 2 frames", src)
+        ext = 0.0  # largest per-frame diagonal, found in the same pass (one read of a lazy input)
         for i, p in enumerate(self.points):
+            if lazy:
+                _check_frame(self, i, p)
             if len(p) == 0:
                 raise PrimocapError(f"{self.frame_label(i)} has no points", src)
             if len(p) < min_points:
@@ -181,6 +232,7 @@ class PointCloudSequence:
             if not np.isfinite(p).all():
                 bad = int((~np.isfinite(p).all(axis=1)).sum())
                 raise PrimocapError(f"{self.frame_label(i)} has {bad} points with NaN or infinite coordinates", src)
+            ext = max(ext, _diagonal(p))
         if not np.isfinite(t).all():
             i = int(np.flatnonzero(~np.isfinite(t))[0])
             raise PrimocapError(f"the timestamp of {self.frame_label(i)} is {t[i]}, not a finite number", src)
@@ -198,16 +250,28 @@ class PointCloudSequence:
                     msg = f"timestamps are not increasing: {b} is at {t[i + 1]} s, before {a} at {t[i]} s"
                 raise PrimocapError(msg, src, hint="timestamps must be strictly increasing")
         if check_units:
-            _check_units(self, units)
+            _check_units(self, units, ext)
         return self
+
+
+def _diagonal(p: np.ndarray) -> float:
+    """Bounding-box diagonal of one frame, metres (0 below 2 points)."""
+    if len(p) < 2:
+        return 0.0
+    return float(np.linalg.norm(p.max(axis=0).astype(np.float64) - p.min(axis=0)))
+
+
+def _check_frame(seq: PointCloudSequence, i: int, p) -> None:
+    if not isinstance(p, np.ndarray) or p.ndim != 2 or p.shape[1] != 3:
+        shape = getattr(p, "shape", type(p).__name__)
+        raise PrimocapError(f"{seq.frame_label(i)}: points must have shape (N, 3), got {shape}", seq.source)
 
 
 def _check_structure(seq: PointCloudSequence) -> None:
     src = seq.source
-    for i, p in enumerate(seq.points):
-        if not isinstance(p, np.ndarray) or p.ndim != 2 or p.shape[1] != 3:
-            shape = getattr(p, "shape", type(p).__name__)
-            raise PrimocapError(f"{seq.frame_label(i)}: points must have shape (N, 3), got {shape}", src)
+    if not isinstance(seq.points, LazyFrames):  # lazy frames are checked as they are read
+        for i, p in enumerate(seq.points):
+            _check_frame(seq, i, p)
     t = np.asarray(seq.timestamps)
     if t.ndim != 1 or len(t) != len(seq.points):
         raise PrimocapError(
@@ -215,8 +279,8 @@ def _check_structure(seq: PointCloudSequence) -> None:
         )
 
 
-def _check_units(seq: PointCloudSequence, units: str) -> None:
-    ext = seq.extent()
+def _check_units(seq: PointCloudSequence, units: str, ext: float) -> None:
+    """``ext``: the largest per-frame bounding-box diagonal (:meth:`PointCloudSequence.extent`)."""
     if ext > MAX_EXTENT_M:
         if units == "m":
             guess = "mm" if ext > 300 else "cm"
@@ -227,7 +291,7 @@ def _check_units(seq: PointCloudSequence, units: str) -> None:
         raise PrimocapError(
             f"the cloud spans {ext:.1f} m even with --units {units}: check the units of the points", seq.source
         )
-    if 0 < ext < MIN_EXTENT_M or (ext == 0 and any(len(p) >= 2 for p in seq.points)):
+    if 0 < ext < MIN_EXTENT_M or (ext == 0 and (seq.lengths >= 2).any()):
         raise PrimocapError(
             f"the cloud spans only {ext:.4f} m, too small for a person: coordinates are expected in "
             f"metres (read with --units {units}); are they in another unit?",
@@ -271,8 +335,11 @@ def _units_scale(units: str) -> float:
 
 def read_sequence(path: str | Path, input_fps: float | None = None, units: str = "m",
                   min_points: int = 1, allow_single_frame: bool = False,
-                  check_units: bool = True) -> PointCloudSequence:
-    """Read and validate a point-cloud sequence (a folder of frame files or one ``.npz``)."""
+                  check_units: bool = True, stream: bool = False) -> PointCloudSequence:
+    """Read and validate a point-cloud sequence (a folder of frame files or one ``.npz``).
+
+    ``stream=True`` keeps no points in memory (``points`` is a :class:`LazyFrames`); the input
+    is still validated, frame by frame, before this returns."""
     path = Path(path)
     scale = _units_scale(units)
     if input_fps is not None:
@@ -286,16 +353,19 @@ def read_sequence(path: str | Path, input_fps: float | None = None, units: str =
         raise PrimocapError("input does not exist", path,
                             hint="expected a folder of frame files or a .npz sequence")
     if path.is_dir():
-        seq = _read_folder(path, input_fps)
+        seq = _read_folder(path, input_fps, stream)
     elif path.suffix.lower() in POINT_FILE_SUFFIXES:
         raise PrimocapError("this is a single frame file; pass the folder that holds all the frame files",
                             path)
     else:
         if input_fps is not None:
             raise PrimocapError("a .npz sequence has its own timestamps; do not pass --input-fps", path)
-        seq = _read_npz(path)
+        seq = _read_npz_lazy(path) if stream else _read_npz(path)
     if scale != 1.0:
-        seq.points = [(p.astype(np.float64) * scale).astype(np.float32) for p in seq.points]
+        if isinstance(seq.points, LazyFrames):
+            seq.points = seq.points.scaled(scale)
+        else:
+            seq.points = [(p.astype(np.float64) * scale).astype(np.float32) for p in seq.points]
     return seq.validate(min_points=min_points, allow_single_frame=allow_single_frame,
                         check_units=check_units, units=units)
 
@@ -312,7 +382,7 @@ def _frame_files(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: natural_sort_key(p.name))
 
 
-def _read_folder(folder: Path, input_fps: float | None) -> PointCloudSequence:
+def _read_folder(folder: Path, input_fps: float | None, stream: bool = False) -> PointCloudSequence:
     files = _frame_files(folder)
     names = [p.name for p in files]
     ts_file, csv_file = folder / TIMESTAMPS_FILE, folder / FRAMES_CSV
@@ -336,7 +406,10 @@ def _read_folder(folder: Path, input_fps: float | None) -> PointCloudSequence:
             "'file,timestamp', one row per frame file), or --input-fps for evenly spaced frames",
             folder,
         )
-    points = [read_vertices(p).astype(np.float32) for p in files]
+    if stream:
+        points = LazyFrames(len(files), lambda i: read_vertices(files[i]).astype(np.float32))
+    else:
+        points = [read_vertices(p).astype(np.float32) for p in files]
     return PointCloudSequence(points, t, str(folder), names)
 
 
@@ -394,7 +467,7 @@ def _read_frames_csv(path: Path, names: list[str]) -> np.ndarray:
     return np.asarray([mapping[n] for n in names], np.float64)
 
 
-def _read_npz(path: Path) -> PointCloudSequence:
+def _open_npz_check(path: Path) -> None:
     try:
         with open(path, "rb") as f:
             magic = f.read(4)
@@ -402,25 +475,24 @@ def _read_npz(path: Path) -> PointCloudSequence:
         raise PrimocapError(f"cannot read file: {e.strerror or e}", path) from None
     if magic[:2] != b"PK":
         raise PrimocapError("not a .npz (zip) file; expected a folder of frame files or a .npz sequence", path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in NPZ_KEYS if k not in z.files]
-            if missing:
-                raise PrimocapError(
-                    f"the .npz has no {', '.join(repr(k) for k in missing)} array"
-                    f"{'s' if len(missing) > 1 else ''} (it needs points, lengths and timestamps; "
-                    f"found: {', '.join(z.files) or 'nothing'})",
-                    path,
-                )
-            arrays = {k: z[k] for k in NPZ_KEYS}
-    except PrimocapError:
-        raise
-    except Exception as e:  # noqa: BLE001 - any failure means a corrupt file
-        raise PrimocapError(f"cannot read the .npz (corrupt or not numpy data): {e}", path) from None
-    pts, lengths, t = arrays["points"], arrays["lengths"], arrays["timestamps"]
-    if pts.dtype.kind not in "iuf" or pts.ndim != 2 or pts.shape[1] != 3:
-        raise PrimocapError(f"'points' must be a float array of shape (N, 3), got shape {pts.shape} "
-                            f"dtype {pts.dtype}", path)
+
+
+def _missing_keys(path: Path, files: list[str]) -> None:
+    missing = [k for k in NPZ_KEYS if k not in files]
+    if missing:
+        raise PrimocapError(
+            f"the .npz has no {', '.join(repr(k) for k in missing)} array"
+            f"{'s' if len(missing) > 1 else ''} (it needs points, lengths and timestamps; "
+            f"found: {', '.join(files) or 'nothing'})",
+            path,
+        )
+
+
+def _check_npz_arrays(path: Path, pts_shape: tuple, pts_dtype: np.dtype, lengths: np.ndarray, t: np.ndarray) -> None:
+    """The structural checks of a .npz sequence (``points`` known by its shape and dtype only)."""
+    if pts_dtype.kind not in "iuf" or len(pts_shape) != 2 or pts_shape[1] != 3:
+        raise PrimocapError(f"'points' must be a float array of shape (N, 3), got shape {pts_shape} "
+                            f"dtype {pts_dtype}", path)
     if lengths.dtype.kind not in "iu" or lengths.ndim != 1:
         raise PrimocapError(f"'lengths' must be a 1-D integer array, got shape {lengths.shape} "
                             f"dtype {lengths.dtype}", path)
@@ -431,12 +503,102 @@ def _read_npz(path: Path) -> PointCloudSequence:
         i = int(np.flatnonzero(lengths < 0)[0])
         raise PrimocapError(f"'lengths' has a negative value {lengths[i]} for frame {i}", path)
     total = int(lengths.astype(np.int64).sum()) if len(lengths) else 0
-    if total != len(pts):
-        raise PrimocapError(f"'lengths' sums to {total} but 'points' has {len(pts)} rows", path)
+    if total != pts_shape[0]:
+        raise PrimocapError(f"'lengths' sums to {total} but 'points' has {pts_shape[0]} rows", path)
     if len(t) != len(lengths):
         raise PrimocapError(f"'timestamps' has {len(t)} entries but 'lengths' has {len(lengths)} frames", path)
+
+
+def _read_npz(path: Path) -> PointCloudSequence:
+    _open_npz_check(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            _missing_keys(path, z.files)
+            arrays = {k: z[k] for k in NPZ_KEYS}
+    except PrimocapError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any failure means a corrupt file
+        raise PrimocapError(f"cannot read the .npz (corrupt or not numpy data): {e}", path) from None
+    pts, lengths, t = arrays["points"], arrays["lengths"], arrays["timestamps"]
+    _check_npz_arrays(path, pts.shape, pts.dtype, lengths, t)
     splits = np.cumsum(lengths.astype(np.int64))[:-1]
     frames = [np.ascontiguousarray(p, dtype=np.float32) for p in np.split(pts, splits)] if len(lengths) else []
+    return PointCloudSequence(frames, t.astype(np.float64), str(path), None)
+
+
+class _NpyRows:
+    """Row reads of the 2-D array in one .npz member, without loading the array: in place when
+    the member is stored, else from an anonymous temporary copy (deleted when this is collected)."""
+
+    def __init__(self, path: Path, member: zipfile.ZipInfo, zf: zipfile.ZipFile):
+        self.path = path
+        if member.compress_type == zipfile.ZIP_STORED:
+            f = open(path, "rb")
+            f.seek(member.header_offset)
+            head = f.read(30)
+            if len(head) < 30 or head[:4] != b"PK\x03\x04":
+                f.close()
+                raise PrimocapError("corrupt .npz: bad local header of 'points'", path)
+            n_name, n_extra = struct.unpack("<HH", head[26:30])
+            f.seek(member.header_offset + 30 + n_name + n_extra)
+            size = member.file_size
+        else:
+            f = tempfile.TemporaryFile()
+            try:
+                with zf.open(member) as src:  # checks the CRC at the end
+                    shutil.copyfileobj(src, f, 1 << 24)
+            except Exception:
+                f.close()
+                raise
+            f.seek(0)
+            size = member.file_size
+        self._finalizer = weakref.finalize(self, f.close)
+        self.file, start = f, f.tell()
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        else:
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        self.shape, self.fortran, self.dtype, self.data = tuple(shape), fortran, dtype, f.tell()
+        self.row_bytes = dtype.itemsize * (int(np.prod(shape[1:])) if len(shape) > 1 else 1)
+        if dtype.hasobject:
+            raise PrimocapError("cannot read the .npz: 'points' holds Python objects (only numeric arrays are loaded)", path)
+        need = self.data - start + self.row_bytes * (shape[0] if shape else 0)
+        if need > size:
+            raise PrimocapError(f"corrupt .npz: 'points' needs {need} bytes but the member has {size}", path)
+
+    def rows(self, a: int, b: int) -> np.ndarray:
+        """Rows [a, b) as a new float32 array."""
+        self.file.seek(self.data + a * self.row_bytes)
+        buf = self.file.read((b - a) * self.row_bytes)
+        if len(buf) != (b - a) * self.row_bytes:
+            raise PrimocapError(f"the .npz is truncated: rows {a}..{b} of 'points' cannot be read", self.path)
+        return np.frombuffer(buf, dtype=self.dtype).reshape(b - a, *self.shape[1:]).astype(np.float32)
+
+
+def _read_npz_lazy(path: Path) -> PointCloudSequence:
+    """Like :func:`_read_npz`, but the points stay on disk (``points`` is a :class:`LazyFrames`)."""
+    _open_npz_check(path)
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = {n[:-4] if n.endswith(".npy") else n: n for n in zf.namelist()}
+            _missing_keys(path, list(names))
+            small = {}
+            for k in ("lengths", "timestamps"):
+                with zf.open(names[k]) as f:
+                    small[k] = np.lib.format.read_array(f, allow_pickle=False)
+            rows = _NpyRows(path, zf.getinfo(names["points"]), zf)
+    except PrimocapError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any failure means a corrupt file
+        raise PrimocapError(f"cannot read the .npz (corrupt or not numpy data): {e}", path) from None
+    lengths, t = small["lengths"], small["timestamps"]
+    _check_npz_arrays(path, rows.shape, rows.dtype, lengths, t)
+    if rows.fortran:  # column-major rows cannot be read one frame at a time
+        return _read_npz(path)
+    ends = np.cumsum(lengths.astype(np.int64))
+    starts = ends - lengths.astype(np.int64)
+    frames = LazyFrames(len(lengths), lambda i: rows.rows(int(starts[i]), int(ends[i])), lengths.astype(np.int64))
     return PointCloudSequence(frames, t.astype(np.float64), str(path), None)
 
 
