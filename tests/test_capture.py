@@ -237,6 +237,73 @@ def test_refinement_fits_what_the_prior_cannot(_dec, _full):
     assert refined.chamfer_mm < 0.7 * paper.chamfer_mm
 
 
+def _static_motion(body, root_yaw: float, T: int = 11):
+    from primocap.data.motion import Motion
+    from primocap.geometry.rotations import axis_angle_to_rotmat
+
+    R = np.broadcast_to(np.eye(3, dtype=np.float32), (T, body.num_joints, 3, 3)).copy()
+    R[:, 0] = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, root_yaw])).numpy()
+    return Motion(np.arange(T) / 10.0, R, np.tile([0.3, -0.2, 0.95], (T, 1)).astype(np.float32), np.zeros(body.shape_dim, np.float32),
+                  body.body_id, list(body.joint_names), source="test")  # fmt: skip
+
+
+def _root_yaw_error_deg(res, gt) -> float:
+    import roma
+
+    d = roma.rotmat_geodesic_distance(torch.as_tensor(res.rotations[:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float())
+    return float(d.mean()) * 57.2958
+
+
+def test_flip_probe_turns_a_body_seen_from_behind(_dec):
+    """Clouds of the prior's own start (z = 0) turned half-way round about the root: without the
+    probe (and with one heading) the fit stays turned away; the front/back probe turns it round."""
+    from dataclasses import replace
+
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.geometry.rotations import axis_angle_to_rotmat
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    motion = _static_motion(_dec, 0.0)
+    seq0, _ = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
+    norm, none = Normalisation(), CaptureSettings(iters=0, refine_iters=0, headings=1)
+    start = capture(seq0, prior, None, norm, _dec, _dec, none, motion.timestamps, progress=False)
+    R = start.rotations.copy()
+    R[:, 0] = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, np.pi])).numpy() @ R[:, 0]
+    turned = replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32))
+    seq, gt = synthesize(turned, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))
+    base = dict(surface_samples=600, fit_points=300, headings=1, iters=30, refine_iters=0)
+    plain = capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=0, **base), gt["timestamps"], progress=False)
+    probed = capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=10, **base), gt["timestamps"], progress=False)
+    print(f"root error without probe {_root_yaw_error_deg(plain, gt):.0f} deg, with {_root_yaw_error_deg(probed, gt):.0f} deg")
+    assert _root_yaw_error_deg(plain, gt) > 120
+    assert _root_yaw_error_deg(probed, gt) < 30
+    assert probed.chamfer_mm < 0.5 * plain.chamfer_mm
+    with pytest.raises(PrimocapError, match="flip_probe_iters must be >= 0"):
+        capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=-1), seq.timestamps, progress=False)
+
+
+def test_capture_of_a_streamed_file_equals_in_memory(models, _dec, tmp_path):
+    """read_sequence(stream=True) (what the CLI uses) gives the same capture as the whole input in memory."""
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.io.pointclouds import LazyFrames, read_sequence, write_sequence
+
+    prior, enc, norm, _ = models
+    seq, _ = synthesize(_static_motion(_dec, 0.5, T=31), _dec, SynthSettings(points=200, fps=10.0, start=0.0, duration=3.0, seed=1))
+    path = write_sequence(tmp_path / "s.npz", seq)
+    lazy = read_sequence(path, stream=True)
+    assert isinstance(lazy.points, LazyFrames)
+    s = CaptureSettings(iters=3, refine_iters=2, flip_probe_iters=1, surface_samples=300, fit_points=100, window_s=1.5, overlap_s=0.5)
+    a = capture(read_sequence(path), prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
+    b = capture(lazy, prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
+    assert len(a.window_starts) > 1
+    np.testing.assert_allclose(b.rotations, a.rotations, atol=1e-6)
+    np.testing.assert_allclose(b.trans, a.trans, atol=1e-6)
+    assert b.chamfer_mm == pytest.approx(a.chamfer_mm)
+
+
 def test_knot_interp_matches_numpy():
     from primocap.capture.capture import knot_interp
 

@@ -14,6 +14,9 @@ whose results are cross-faded, so the cost is linear in the length):
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import functools
 import json
 import math
 import time
@@ -61,6 +64,9 @@ class CaptureSettings:
     """Points per frame used in the Chamfer fit (random subset of larger clouds)."""
     surface_samples: int = 2000
     """Area-uniform samples on the decimated body per frame."""
+    report_points: int = 5000
+    """Points per frame (random subset of larger clouds) and samples on the full body per frame
+    behind the reported Chamfer before and after the fit (``chamfer_mm_init``, ``chamfer_mm``)."""
     robust: str | None = None
     """None, 'trim' (keep the 90% closest pairs per direction) or 'huber' (2 cm)."""
     latent_weight: float = 1e-3
@@ -109,6 +115,24 @@ def plan_windows(t: np.ndarray, window_s: float, overlap_s: float) -> list[tuple
     return [(t0 + i * step, t0 + i * step + window_s) for i in range(k)]
 
 
+@functools.cache
+def _libc_malloc_trim():
+    """glibc's ``malloc_trim`` (None elsewhere: macOS, Windows, musl)."""
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+def return_freed_memory() -> None:
+    """Hand memory freed by the last window back to the OS. Without this, glibc keeps the freed
+    arenas of each window's tensors fragmented, and resident memory grew ~9 MB per window
+    (benchmarks/bench_memory.py); with it, resident memory stays flat over a long input."""
+    trim = _libc_malloc_trim()
+    if trim is not None:
+        trim(0)
+
+
 def _subsample(points: list[np.ndarray], k: int, rng) -> list[np.ndarray]:
     return [p if len(p) <= k else p[rng.choice(len(p), k, replace=False)] for p in points]
 
@@ -150,7 +174,7 @@ class WindowFit:
         self.dtrans = torch.zeros(k, 3, requires_grad=True)
         self.use_residual = False
         self.fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
-        self.all_pts = [torch.as_tensor(p) for p in pts]
+        self.all_pts = [torch.as_tensor(p) for p in _subsample(pts, s.report_points, rng)]
 
     def release(self) -> None:
         """Drop the window's points (the fitted variables stay, for decoding)."""
@@ -193,7 +217,7 @@ class WindowFit:
 
     @torch.no_grad()
     def chamfer_mm(self, body_full, gen) -> float:
-        S = self.surface(body_full, self.t_in, gen, 10000)
+        S = self.surface(body_full, self.t_in, gen, self.s.report_points)
         return float(chamfer_distance(self.all_pts, S)) * 1000
 
     @torch.no_grad()
@@ -338,6 +362,7 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
         final.append(f.chamfer_mm(body_full, gen) if total_iters else init[-1])
         f.release()
         fits.append(f)
+        return_freed_memory()
     bar.close()
     nfr = np.array([len(f.idx) for f in fits], dtype=np.float64)
     shape = torch.stack([f.beta.detach() for f in fits]).mul(torch.as_tensor(nfr / nfr.sum(), dtype=torch.float32)[:, None]).sum(0)
