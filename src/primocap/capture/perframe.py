@@ -77,7 +77,7 @@ def fit_perframe(seq: PointCloudSequence, pose_vae, body, body_full, out_timesta
         cd, zk, rk, tk, bk = fit(z, root6, cent - rest_root, beta, pick_iters if headings > 1 else 0)
         if best is None or float(cd.mean()) < float(best[0].mean()):
             best = [cd, zk, rk, tk, bk]
-    _, z, root6, trans, beta = fit(*best[1:4], beta, iters)
+    _, z, root6, trans, beta = fit(*best[1:], iters)  # from the heading fit, its shape included
     with torch.no_grad():
         R = rotations(z, root6)
         allp = [torch.as_tensor(p) for p in seq.points]
