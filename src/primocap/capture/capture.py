@@ -189,8 +189,7 @@ class WindowFit:
             p6 = rotmat_to_6d(sixd_to_rotmat(p6) @ axis_angle_to_rotmat(knot_interp(self.dpose, t_norm)))
         R = full_rotations(p6, self.body.modelled_indices, self.body.num_joints)
         Ry = _turn_z(self.yaw[0])
-        root = Ry @ R[:, 0] if self.flip == 0.0 else Ry @ _turn_z(torch.tensor(self.flip)) @ R[:, 0]
-        R = torch.cat([root[:, None], R[:, 1:]], dim=1)
+        R = torch.cat([(_turn_z(self.yaw[0] + self.flip) @ R[:, 0])[:, None], R[:, 1:]], dim=1)  # the flip turns the body only
         T = (dec.trans[0] * self.norm.trans_scale) @ Ry.T + self.center + self.offset
         if self.use_residual:
             T = T + 0.1 * knot_interp(self.dtrans, t_norm)
@@ -259,15 +258,18 @@ class WindowFit:
     def _variables(self) -> list[torch.Tensor]:
         return [self.z, self.beta, self.offset, self.yaw]
 
+    @torch.no_grad()
+    def _set_variables(self, values: list[torch.Tensor]) -> None:
+        for v, x in zip(self._variables(), values):
+            v.copy_(x)
+
     def _probe_flips(self, groups, iters: int, gen, bar):
         """Fit ``iters`` steps from the decoded body and from it turned by pi about its root;
         keep the hypothesis with the lower mean Chamfer over its last steps (history, optimiser)."""
         start = [v.detach().clone() for v in self._variables()]
         best = None
         for flip in (0.0, math.pi):
-            with torch.no_grad():
-                for v, v0 in zip(self._variables(), start):
-                    v.copy_(v0)
+            self._set_variables(start)
             self.flip = flip
             self.pick_heading(self.s.headings, gen)
             opt = torch.optim.Adam(groups)
@@ -276,9 +278,7 @@ class WindowFit:
             if best is None or score < best[0]:
                 best = (score, flip, [v.detach().clone() for v in self._variables()], opt, h)
         _, self.flip, values, opt, h = best
-        with torch.no_grad():
-            for v, v1 in zip(self._variables(), values):
-                v.copy_(v1)
+        self._set_variables(values)
         return h, opt
 
     def _run(self, opt, iters: int, gen, bar) -> list[float]:
@@ -337,6 +337,8 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
         raise PrimocapError(f"--iters must be >= 0, got {s.iters}")
     if s.refine_iters < 0:
         raise PrimocapError(f"--refine-iters must be >= 0, got {s.refine_iters}")
+    if s.flip_probe_iters < 0:
+        raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
     torch.manual_seed(s.seed)
     for p in list(prior.parameters()) + (list(encoder.parameters()) if encoder is not None else []):
         p.requires_grad_(False)
@@ -345,8 +347,6 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
     for (a, b), idx in zip(windows, frames):  # check every window before spending time on any
         if len(idx) < 2:
             raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time")
-    if s.flip_probe_iters < 0:
-        raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
     total_iters = s.iters + s.refine_iters
     bar_iters = total_iters + min(s.flip_probe_iters, s.iters)  # the probe runs its steps twice
     bar = tqdm(total=len(windows) * bar_iters, desc="capture", unit="it", disable=not progress or total_iters == 0)

@@ -44,6 +44,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from primocap.errors import PrimocapError
+from primocap.geometry.sampling import triangle_areas
 
 __all__ = [
     "nearest_neighbors_kdtree",
@@ -488,8 +489,7 @@ def vertex_areas(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
         ``(..., V)``; sums to the mesh's surface area.
     """
     faces = torch.as_tensor(faces, dtype=torch.long, device=vertices.device)
-    a, b, c = (vertices[..., faces[:, k], :] for k in range(3))
-    area = 0.5 * torch.linalg.cross(b - a, c - a, dim=-1).norm(dim=-1)  # (..., F)
+    area = triangle_areas(vertices, faces)  # (..., F)
     out = torch.zeros(*vertices.shape[:-1], dtype=vertices.dtype, device=vertices.device)
     share = (area / 3).unsqueeze(-1).expand(*area.shape, 3).reshape(*area.shape[:-1], -1)
     return out.index_add_(out.dim() - 1, faces.reshape(-1), share)

@@ -211,8 +211,7 @@ class PointCloudSequence:
         """Raise :class:`PrimocapError` on a sequence primocap cannot use; return self."""
         src = self.source
         lazy = isinstance(self.points, LazyFrames)
-        if not lazy:
-            _check_structure(self)
+        _check_structure(self)  # the frames of a lazy sequence are checked below, as they are read
         t = self.timestamps
         if self.num_frames == 0:
             raise PrimocapError("the sequence has no frames", src)
@@ -541,7 +540,6 @@ class _NpyRows:
                 raise PrimocapError("corrupt .npz: bad local header of 'points'", path)
             n_name, n_extra = struct.unpack("<HH", head[26:30])
             f.seek(member.header_offset + 30 + n_name + n_extra)
-            size = member.file_size
         else:
             f = tempfile.TemporaryFile()
             try:
@@ -551,7 +549,7 @@ class _NpyRows:
                 f.close()
                 raise
             f.seek(0)
-            size = member.file_size
+        size = member.file_size
         self._finalizer = weakref.finalize(self, f.close)
         self.file, start = f, f.tell()
         version = np.lib.format.read_magic(f)
