@@ -1,7 +1,7 @@
 """Peak memory of capturing a long, dense sequence from a file (streamed, window by window).
 
     python benchmarks/bench_memory.py [--minutes 10] [--fps 30] [--points 10000] [--iters 2 --refine-iters 2]
-                                      [--input SEQ.npz] [--eager] [--keep FILE]
+                                      [--input SEQ.npz] [--eager] [--no-trim] [--keep FILE]
 
 Writes a ``--minutes`` long sequence of ``--points`` points per frame at ``--fps`` (the shipped
 sample clip looped back and forth) to an uncompressed ``.npz`` in a child process, so this
@@ -9,7 +9,8 @@ process never holds it; then reads it as ``primocap capture`` does (``read_seque
 stream=True)``), captures it with the shipped models on CPU and prints the input size, the
 peak resident memory (RSS) before and after capture, the resident memory at every 10th
 window, the number of windows and the wall time. ``--eager`` reads the whole input into
-memory instead (the old behaviour), for comparison.
+memory instead (the old behaviour), for comparison; ``--no-trim`` skips handing freed memory
+back to the OS after each window (``capture.return_freed_memory``), to show the growth it stops.
 
 Memory does not depend on the iteration count (every window is fitted and released in turn),
 so the default runs 2 + 2 iterations per window to keep the benchmark short; the time column
@@ -73,6 +74,7 @@ def main():
     ap.add_argument("--input", type=Path, help="an existing .npz sequence (default: build one)")
     ap.add_argument("--keep", type=Path, help="build the sequence into this file and keep it")
     ap.add_argument("--eager", action="store_true", help="read the whole input into memory")
+    ap.add_argument("--no-trim", action="store_true", help="do not hand freed memory back after each window")
     ap.add_argument("--build", type=Path, help=argparse.SUPPRESS)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -110,6 +112,8 @@ def run(path: Path, a) -> None:
             trace.append((count[0], rss_mb()))
 
     C.WindowFit.release = traced_release
+    if a.no_trim:
+        C.return_freed_memory = lambda: None
     t0 = time.time()
     res = C.capture(seq, prior, enc, norm, body, body_full, C.CaptureSettings(iters=a.iters, refine_iters=a.refine_iters),
                     C.output_timestamps(seq, 30.0, None), progress=True)  # fmt: skip
