@@ -126,8 +126,8 @@ def _libc_malloc_trim():
 
 def return_freed_memory() -> None:
     """Hand memory freed by the last window back to the OS. Without this, glibc keeps the freed
-    arenas of each window's tensors fragmented, and resident memory grew ~9 MB per window
-    (benchmarks/bench_memory.py); with it, resident memory stays flat over a long input."""
+    arenas of each window's tensors fragmented, and resident memory grew ~5 MB per window
+    (``benchmarks/bench_memory.py --no-trim``); with it, resident memory stays flat over a long input."""
     trim = _libc_malloc_trim()
     if trim is not None:
         trim(0)
