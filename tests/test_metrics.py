@@ -105,6 +105,28 @@ def test_ragged_kdtree_dense_naive_agree(directions):
     np.testing.assert_allclose(dense_1.numpy(), expect, rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("workers", [2, 3, -1])
+def test_kdtree_threads_agree_with_serial_and_naive(workers):
+    """Frames split over threads give the serial values and gradients (ragged frames too)."""
+    rng = np.random.default_rng(4)
+    P = ragged(rng, 7, 3, 50)
+    Q = [q.requires_grad_(True) for q in ragged(rng, 7, 2, 70)]
+    expect = naive_chamfer(P, [q.detach() for q in Q], "both", reduction="none")
+    serial = chamfer_distance(P, Q, method="kdtree", reduction="none")
+    (gs,) = torch.autograd.grad(serial.sum(), Q[3])
+    got = chamfer_distance(P, Q, method="kdtree", reduction="none", workers=workers)
+    (gt,) = torch.autograd.grad(got.sum(), Q[3])
+    np.testing.assert_allclose(got.detach().numpy(), expect, rtol=0, atol=1e-9)
+    torch.testing.assert_close(gt, gs, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("workers", [0, -2, 1.5, True])
+def test_bad_workers_refused(workers):
+    p = torch.zeros(1, 4, 3)
+    with pytest.raises(PrimocapError, match="workers"):
+        chamfer_distance(p, p, workers=workers)
+
+
 @settings(max_examples=25, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),

@@ -197,9 +197,9 @@ class CaptureCmd:
     """Output frame rate."""
     timestamps: Path | None = None
     """Text file of output timestamps (seconds, one per line) instead of --fps."""
-    iters: int = 60
+    iters: int = 40
     """Adam iterations per window on the latent primitives and shape (the paper's fit)."""
-    refine_iters: int = 60
+    refine_iters: int = 140
     """Further iterations that also fit a temporally smooth residual on the decoded motion
     (beyond the paper; 0 for the paper's fit only; --iters 0 --refine-iters 0: encoder only)."""
     input_fps: float | None = None
@@ -299,9 +299,9 @@ class BenchmarkCmd:
     """Use at most this many motions, evenly spaced through the list (for quick runs)."""
     methods: str = "primocap,primocap-paper,encoder-only,perframe-slerp,single-code"
     """Comma-separated: primocap, primocap-paper, encoder-only, perframe-slerp, single-code."""
-    iters: int = 60
+    iters: int = 40
     """Latent iterations of primocap; every optimising method gets iters + refine_iters steps."""
-    refine_iters: int = 60
+    refine_iters: int = 140
     """primocap's refinement iterations (latent + smooth residual)."""
     noise_mm: float = 0.0
     views: int = 0
@@ -409,9 +409,9 @@ class DemoCmd:
     views: int = 3
     """Virtual cameras (partial clouds); 0 for full clouds."""
     duration: float = 4.0
-    iters: int = 60
+    iters: int = 40
     """Latent iterations per window."""
-    refine_iters: int = 60
+    refine_iters: int = 140
     """Latent + smooth-residual iterations per window (beyond the paper)."""
     seed: int = 0
     force: bool = False

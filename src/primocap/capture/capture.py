@@ -39,7 +39,7 @@ from primocap.train.prior import full_rotations
 class CaptureSettings:
     """Options of :func:`capture`."""
 
-    iters: int = 60
+    iters: int = 40
     """Adam iterations per window on (z, beta) (0 with refine_iters 0: encoder initialisation only)."""
     lr: float = 0.03
     """Learning rate for the latent primitives."""
@@ -71,7 +71,7 @@ class CaptureSettings:
     """None, 'trim' (keep the 90% closest pairs per direction) or 'huber' (2 cm)."""
     latent_weight: float = 1e-3
     """Weight of ||z - z_init||^2 / (m D) keeping the fit near the prior's manifold."""
-    refine_iters: int = 60
+    refine_iters: int = 140
     """Beyond the paper: after the latent fit, this many Adam iterations that also optimise a
     temporally smooth residual (per-joint rotation vectors and a root offset on knots every
     ``knot_s`` seconds, linearly interpolated) on top of the decoded motion (0: the paper's fit)."""
@@ -204,7 +204,7 @@ class WindowFit:
     def loss(self, gen):
         S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
         robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust) if self.s.robust else None
-        cd = chamfer_distance(self.fit_pts, S, robust=robust)
+        cd = chamfer_distance(self.fit_pts, S, robust=robust, workers=torch.get_num_threads())
         reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
         if self.use_residual:
             reg = reg + self.s.residual_weight * self.dpose.pow(2).mean()
@@ -217,7 +217,7 @@ class WindowFit:
     @torch.no_grad()
     def chamfer_mm(self, body_full, gen) -> float:
         S = self.surface(body_full, self.t_in, gen, self.s.report_points)
-        return float(chamfer_distance(self.all_pts, S)) * 1000
+        return float(chamfer_distance(self.all_pts, S, workers=torch.get_num_threads())) * 1000
 
     @torch.no_grad()
     def pick_heading(self, candidates: int, gen) -> None:

@@ -58,7 +58,7 @@ class Models:
     """The m = 1 prior of the single-code baseline (None: that method is unavailable)."""
 
 
-def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, seed: int, refine_iters: int = 60) -> dict:
+def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, seed: int, refine_iters: int = 140) -> dict:
     """Run one method; ``iters`` latent steps then ``refine_iters`` refinement steps for
     primocap, the same total budget for the other optimising methods."""
     from primocap.capture.capture import CaptureSettings, capture
@@ -102,7 +102,7 @@ def score(result: dict, gt: dict, body_full) -> dict:
 
 def benchmark(motions: list, models: Models, points: list[int], fps: list[float], duration: float, methods: list[str],
               iters: int, noise_mm: float, views: int, seed: int, max_windows: int, shard: tuple[int, int],
-              refine_iters: int = 60) -> list[dict]:  # fmt: skip
+              refine_iters: int = 140) -> list[dict]:  # fmt: skip
     """-> one record per (motion window, cell, method)."""
     check_methods(methods)
     from primocap.data.synth import SynthSettings, synthesize

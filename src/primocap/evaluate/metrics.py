@@ -36,7 +36,9 @@ Other metrics: :func:`vertex_error` (mean per-vertex Euclidean distance, metres)
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -270,12 +272,21 @@ def _nn_kdtree(
     T = P_np.shape[0]
     idx_pq = np.zeros(P_np.shape[:2], np.int64) if need_pq else None
     idx_qp = np.zeros(Q_np.shape[:2], np.int64) if need_qp else None
-    for t in range(T):
+
+    def frame(t: int) -> None:  # each frame writes its own rows; cKDTree releases the GIL
         p, q = P_np[t, : lp[t]], Q_np[t, : lq[t]]
         if need_pq:
-            idx_pq[t, : lp[t]] = cKDTree(q).query(p, k=1, workers=workers)[1]
+            idx_pq[t, : lp[t]] = cKDTree(q).query(p, k=1)[1]
         if need_qp:
-            idx_qp[t, : lq[t]] = cKDTree(p).query(q, k=1, workers=workers)[1]
+            idx_qp[t, : lq[t]] = cKDTree(p).query(q, k=1)[1]
+
+    threads = min(T, (os.cpu_count() or 1) if workers < 0 else workers)
+    if threads > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(frame, range(T)))
+    else:
+        for t in range(T):
+            frame(t)
     dev = P.device
     return (
         None if idx_pq is None else torch.from_numpy(idx_pq).to(dev),
@@ -356,7 +367,8 @@ def chamfer_distance(
             smallest distances per frame and direction; metres) or
             ``dict(kind="huber", delta=0.02)`` (Huber penalty, delta in metres; result in
             square metres).
-        workers: cKDTree query threads (kdtree method).
+        workers: threads of the kdtree method, each building and querying the trees of a
+            share of the frames (``-1``: all cores; the result does not depend on it).
         dense_chunk_frames: frames per cdist chunk (dense method; default from the budget).
 
     Returns:
@@ -377,6 +389,8 @@ def chamfer_distance(
         )
     if method not in ("auto", "kdtree", "dense"):
         raise PrimocapError(f"method must be 'auto', 'kdtree' or 'dense', got {method!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or not (workers >= 1 or workers == -1):
+        raise PrimocapError(f"workers must be a positive int or -1 (all cores), got {workers!r}")
     kind, param = _parse_robust(robust)
 
     P, lp = _as_padded(points, lengths, "points")
