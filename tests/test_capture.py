@@ -161,6 +161,35 @@ def test_capture_negative_iters_refused(models, seq, _dec, _full):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(refine_iters=-1), output_timestamps(seq, 30.0, None), progress=False)
 
 
+@pytest.mark.parametrize("w", [0.0, 1.0, -0.2, 1.5])
+def test_capture_points_weight_out_of_range_refused(models, seq, _dec, _full, w):
+    prior, enc, norm, _ = models
+    with pytest.raises(PrimocapError, match="points_weight"):
+        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(points_weight=w), output_timestamps(seq, 30.0, None), progress=False)
+
+
+def test_window_loss_weights_the_two_chamfer_directions(models, seq, _dec):
+    """points_weight w fits w * (points -> body) + (1 - w) * (body -> points); 0.5 is eq. 6."""
+    from primocap.capture.capture import WindowFit
+    from primocap.evaluate.metrics import chamfer_distance
+
+    prior, enc, norm, _ = models
+    idx = np.arange(seq.num_frames)
+
+    def fit_and_loss(w):
+        f = WindowFit(prior, enc, _dec, norm, seq, idx, float(seq.timestamps[0]), float(seq.timestamps[-1]), CaptureSettings(points_weight=w, surface_samples=300))
+        cd, _ = f.loss(torch.Generator().manual_seed(3))
+        with torch.no_grad():
+            S = f.surface(_dec, f.t_in, torch.Generator().manual_seed(3), 300)
+        one_way = [float(chamfer_distance(f.fit_pts, S, directions=d)) for d in ("points_to_surface", "surface_to_points")]
+        return float(cd), one_way
+
+    for w in (0.5, 0.8, 0.2):
+        cd, (a, b) = fit_and_loss(w)
+        assert a != pytest.approx(b, rel=1e-3)  # the two directions differ, so the test can tell w apart
+        assert cd == pytest.approx(w * a + (1 - w) * b, rel=1e-5)
+
+
 def test_capture_sparse_frames(models, seq, _dec, _full):
     """Frames with only ~20 points (different counts per frame) work."""
     prior, enc, norm, _ = models

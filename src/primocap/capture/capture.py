@@ -69,6 +69,9 @@ class CaptureSettings:
     behind the reported Chamfer before and after the fit (``chamfer_mm_init``, ``chamfer_mm``)."""
     robust: str | None = None
     """None, 'trim' (keep the 90% closest pairs per direction) or 'huber' (2 cm)."""
+    points_weight: float = 0.5
+    """Share of the input-points-to-body direction in the fitted Chamfer, in (0, 1); the
+    body-to-points direction gets the rest (0.5: the symmetric Chamfer of eq. 6)."""
     latent_weight: float = 1e-3
     """Weight of ||z - z_init||^2 / (m D) keeping the fit near the prior's manifold."""
     refine_iters: int = 140
@@ -204,7 +207,12 @@ class WindowFit:
     def loss(self, gen):
         S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
         robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust) if self.s.robust else None
-        cd = chamfer_distance(self.fit_pts, S, robust=robust, workers=torch.get_num_threads())
+        workers, w = torch.get_num_threads(), self.s.points_weight
+        if w == 0.5:
+            cd = chamfer_distance(self.fit_pts, S, robust=robust, workers=workers)
+        else:
+            cd = w * chamfer_distance(self.fit_pts, S, robust=robust, workers=workers, directions="points_to_surface")
+            cd = cd + (1 - w) * chamfer_distance(self.fit_pts, S, robust=robust, workers=workers, directions="surface_to_points")
         reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
         if self.use_residual:
             reg = reg + self.s.residual_weight * self.dpose.pow(2).mean()
@@ -339,6 +347,8 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
         raise PrimocapError(f"--refine-iters must be >= 0, got {s.refine_iters}")
     if s.flip_probe_iters < 0:
         raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
+    if not 0.0 < s.points_weight < 1.0:
+        raise PrimocapError(f"points_weight must be in (0, 1), got {s.points_weight}")
     torch.manual_seed(s.seed)
     for p in list(prior.parameters()) + (list(encoder.parameters()) if encoder is not None else []):
         p.requires_grad_(False)
