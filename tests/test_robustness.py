@@ -313,6 +313,10 @@ def _case_iters_negative(d):
     return write_seq_npz(d / "ok2.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10), ["--iters", "-1"], ["--iters", ">= 0", "-1"]
 
 
+def _case_points_weight_one(d):
+    return write_seq_npz(d / "ok4.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10), ["--points-weight", "1"], ["points_weight", "(0, 1)"]
+
+
 def _case_units_unknown(d):
     return write_seq_npz(d / "ok3.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10), ["--units", "km"], ["'km'", "units"]
 

@@ -208,6 +208,8 @@ class CaptureCmd:
     """Units of the input points: m, cm or mm."""
     robust: Literal["none", "trim", "huber"] = "none"
     """Robust Chamfer for noisy or partial clouds."""
+    points_weight: float = 0.85
+    """Share of the points-to-body direction in the fitted Chamfer, in (0, 1) (0.5: the paper's symmetric Chamfer)."""
     checkpoint: Path | None = None
     """Motion-prior checkpoint (default: the shipped one)."""
     encoder: Path | None = None
@@ -259,7 +261,8 @@ class CaptureCmd:
         enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
         norm = Normalisation(**meta["normalisation"])
         body_full = load_body("anny", "full")
-        s = CaptureSettings(iters=self.iters, refine_iters=self.refine_iters, robust=None if self.robust == "none" else self.robust, seed=self.seed)
+        s = CaptureSettings(iters=self.iters, refine_iters=self.refine_iters, robust=None if self.robust == "none" else self.robust,
+                            points_weight=self.points_weight, seed=self.seed)  # fmt: skip
         res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
         arrays = result_arrays(res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None)
         save_npz_atomic(self.out, force=self.force, **arrays)

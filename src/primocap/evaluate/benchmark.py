@@ -67,9 +67,10 @@ def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, 
     total = iters + refine_iters
     settings = {
         "primocap": CaptureSettings(iters=iters, refine_iters=refine_iters, seed=seed),
-        "primocap-paper": CaptureSettings(iters=total, refine_iters=0, seed=seed),
+        # the paper's fit: the symmetric Chamfer of eq. 6, latent only
+        "primocap-paper": CaptureSettings(iters=total, refine_iters=0, points_weight=0.5, seed=seed),
         "encoder-only": CaptureSettings(iters=0, refine_iters=0, seed=seed),
-        "single-code": CaptureSettings(iters=total, refine_iters=0, seed=seed),
+        "single-code": CaptureSettings(iters=total, refine_iters=0, points_weight=0.5, seed=seed),
     }
     if method in settings:
         prior, encoder = models.prior, models.encoder
