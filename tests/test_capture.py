@@ -190,6 +190,18 @@ def test_window_loss_weights_the_two_chamfer_directions(models, seq, _dec):
         assert cd == pytest.approx(w * a + (1 - w) * b, rel=1e-5)
 
 
+def test_cli_capture_defaults_are_the_capture_settings():
+    """The CLI repeats CaptureSettings' defaults as literals (importing capture at CLI start-up
+    would cost ~0.2 s); this keeps the copies equal."""
+    from primocap.cli import BenchmarkCmd, CaptureCmd, DemoCmd
+
+    s = CaptureSettings()
+    for cmd in (CaptureCmd, BenchmarkCmd, DemoCmd):
+        fields = cmd.__dataclass_fields__
+        assert (fields["iters"].default, fields["refine_iters"].default) == (s.iters, s.refine_iters), cmd.__name__
+    assert CaptureCmd.__dataclass_fields__["points_weight"].default == s.points_weight
+
+
 def test_capture_sparse_frames(models, seq, _dec, _full):
     """Frames with only ~20 points (different counts per frame) work."""
     prior, enc, norm, _ = models

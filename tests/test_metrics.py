@@ -120,6 +120,25 @@ def test_kdtree_threads_agree_with_serial_and_naive(workers):
     torch.testing.assert_close(gt, gs, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("method", ["kdtree", "dense"])
+def test_points_weight_mixes_the_two_directions(method):
+    rng = np.random.default_rng(5)
+    P, Q = ragged(rng, 4, 3, 40), ragged(rng, 4, 2, 60)
+    a, b = (chamfer_distance(P, Q, method=method, directions=d, reduction="none") for d in ("points_to_surface", "surface_to_points"))
+    assert not torch.allclose(a, b)  # so that a wrong weighting shows
+    for w in (0.5, 0.85, 0.1):
+        got = chamfer_distance(P, Q, method=method, reduction="none", points_weight=w)
+        torch.testing.assert_close(got, w * a + (1 - w) * b, rtol=1e-12, atol=0)
+    torch.testing.assert_close(chamfer_distance(P, Q, method=method, reduction="none"), 0.5 * (a + b), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("w", [0.0, 1.0, -0.5, 2.0])
+def test_bad_points_weight_refused(w):
+    p = torch.zeros(1, 4, 3)
+    with pytest.raises(PrimocapError, match="points_weight"):
+        chamfer_distance(p, p, points_weight=w)
+
+
 @pytest.mark.parametrize("workers", [0, -2, 1.5, True])
 def test_bad_workers_refused(workers):
     p = torch.zeros(1, 4, 3)

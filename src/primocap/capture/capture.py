@@ -209,12 +209,7 @@ class WindowFit:
     def loss(self, gen):
         S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
         robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust) if self.s.robust else None
-        workers, w = torch.get_num_threads(), self.s.points_weight
-        if w == 0.5:
-            cd = chamfer_distance(self.fit_pts, S, robust=robust, workers=workers)
-        else:
-            cd = w * chamfer_distance(self.fit_pts, S, robust=robust, workers=workers, directions="points_to_surface")
-            cd = cd + (1 - w) * chamfer_distance(self.fit_pts, S, robust=robust, workers=workers, directions="surface_to_points")
+        cd = chamfer_distance(self.fit_pts, S, robust=robust, workers=torch.get_num_threads(), points_weight=self.s.points_weight)
         reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
         if self.use_residual:
             reg = reg + self.s.residual_weight * self.dpose.pow(2).mean()

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from primocap.capture.capture import CaptureSettings
 from primocap.errors import PrimocapError
 
 #: the paper's Table 1 (Chamfer, mm): {method: {(points, fps): value}}
@@ -58,10 +59,10 @@ class Models:
     """The m = 1 prior of the single-code baseline (None: that method is unavailable)."""
 
 
-def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, seed: int, refine_iters: int = 140) -> dict:
+def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, seed: int, refine_iters: int = CaptureSettings.refine_iters) -> dict:
     """Run one method; ``iters`` latent steps then ``refine_iters`` refinement steps for
     primocap, the same total budget for the other optimising methods."""
-    from primocap.capture.capture import CaptureSettings, capture
+    from primocap.capture.capture import capture
     from primocap.capture.perframe import fit_perframe
 
     total = iters + refine_iters
@@ -103,7 +104,7 @@ def score(result: dict, gt: dict, body_full) -> dict:
 
 def benchmark(motions: list, models: Models, points: list[int], fps: list[float], duration: float, methods: list[str],
               iters: int, noise_mm: float, views: int, seed: int, max_windows: int, shard: tuple[int, int],
-              refine_iters: int = 140) -> list[dict]:  # fmt: skip
+              refine_iters: int = CaptureSettings.refine_iters) -> list[dict]:  # fmt: skip
     """-> one record per (motion window, cell, method)."""
     check_methods(methods)
     from primocap.data.synth import SynthSettings, synthesize

@@ -343,6 +343,7 @@ def chamfer_distance(
     robust: dict | None = None,
     workers: int = 1,
     dense_chunk_frames: int | None = None,
+    points_weight: float = 0.5,
 ) -> torch.Tensor:
     """Chamfer distance between point clouds and surface samples (definition: module docstring).
 
@@ -370,6 +371,9 @@ def chamfer_distance(
         workers: threads of the kdtree method, each building and querying the trees of a
             share of the frames (``-1``: all cores; the result does not depend on it).
         dense_chunk_frames: frames per cdist chunk (dense method; default from the budget).
+        points_weight: with ``directions="both"``, the weight ``w`` of the points-to-surface
+            mean, the surface-to-points mean getting ``1 - w``; in (0, 1). The default 0.5 is
+            the symmetric CD (the halved sum).
 
     Returns:
         Scalar ``()`` or ``(T,)`` tensor in metres (not squared; square metres for huber), in
@@ -391,6 +395,8 @@ def chamfer_distance(
         raise PrimocapError(f"method must be 'auto', 'kdtree' or 'dense', got {method!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or not (workers >= 1 or workers == -1):
         raise PrimocapError(f"workers must be a positive int or -1 (all cores), got {workers!r}")
+    if not 0.0 < points_weight < 1.0:
+        raise PrimocapError(f"points_weight must be in (0, 1), got {points_weight}")
     kind, param = _parse_robust(robust)
 
     P, lp = _as_padded(points, lengths, "points")
@@ -421,7 +427,7 @@ def chamfer_distance(
     if need_qp:
         d_q = _safe_norm(Q - _gather_points(P, idx_qp))  # (T, M)
         terms.append(_reduce_direction(d_q, lq, kind, param))
-    per_frame = terms[0] if len(terms) == 1 else 0.5 * (terms[0] + terms[1])
+    per_frame = terms[0] if len(terms) == 1 else points_weight * terms[0] + (1 - points_weight) * terms[1]
     return per_frame.mean() if reduction == "mean" else per_frame
 
 
