@@ -451,3 +451,67 @@ def test_output_timestamps_explicit():
     for bad in (np.array([]), np.array([0.1, np.nan]), np.zeros((2, 2))):
         with pytest.raises(PrimocapError):
             output_timestamps(s, 30.0, bad)
+
+
+def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
+    """Clouds of a body with the left forearm straight and the right one bent; the fit starts
+    with the left forearm folded back (through the residual) and the right one as in the clouds:
+    the unfold probe straightens the left and keeps the right."""
+    import roma
+
+    from dataclasses import replace
+
+    from primocap.capture.capture import WindowFit
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_axis_angle
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    for p in prior.parameters():
+        p.requires_grad_(False)
+    motion = _static_motion(_dec, 0.0)
+    norm = Normalisation()
+    seq0, _ = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
+    start = capture(seq0, prior, None, norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0, headings=1), motion.timestamps, progress=False)
+    left, right = _dec.joint_names.index("LeftForeArm"), _dec.joint_names.index("RightForeArm")
+    bent = axis_angle_to_rotmat(torch.tensor([0.0, 1.4, 0.0]))
+    fold = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, 2.8]))
+    R = start.rotations.copy()
+    R[:, left], R[:, right] = np.eye(3, dtype=np.float32), bent.numpy()
+    seq, gt = synthesize(replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32)), _dec,
+                         SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))  # fmt: skip
+    s = CaptureSettings(surface_samples=600, fit_points=300, headings=1)
+    f = WindowFit(prior, None, _dec, norm, seq, np.arange(seq.num_frames), float(seq.timestamps[0]), float(seq.timestamps[-1]), s)
+    mod = _dec.modelled_indices
+    jl, jr = mod.index(left), mod.index(right)
+    assert f._unfold_joints() == sorted([jl, jr])
+    with torch.no_grad():  # the fit's start: left forearm folded, right as in the clouds
+        tk = torch.linspace(0, 1, len(f.dpose))
+        Rk = prior.decoder(f.z[None], f.beta[None], tk[None]).rotations[0]
+        f.dpose[:, jl] = rotmat_to_axis_angle(Rk[:, jl].transpose(-1, -2) @ fold)
+        f.dpose[:, jr] = rotmat_to_axis_angle(Rk[:, jr].transpose(-1, -2) @ bent)
+    f.use_residual = True
+
+    def err(j, target):
+        with torch.no_grad():
+            Rf, _ = f.decode(f.t_in)
+        return float(roma.rotmat_geodesic_distance(Rf[:, j], target.expand_as(Rf[:, j])).max()) * 57.2958
+
+    assert err(left, torch.eye(3)) > 150 and err(right, bent) < 5  # the start is as described
+    groups = [{"params": [f.z], "lr": 0.0}, {"params": [f.dpose, f.dtrans], "lr": 0.0}]
+    hist, _ = f._probe_unfold(groups, 0, torch.Generator().manual_seed(0), None)
+    assert hist == []
+    assert err(left, torch.eye(3)) < 5, "the folded left forearm was not straightened"
+    assert err(right, bent) < 5, "the bent right forearm that matches the clouds was not kept"
+
+
+def test_unfold_settings_refused(models, seq, _dec, _full):
+    prior, enc, norm, _ = models
+    with pytest.raises(PrimocapError, match="unfold_probe_iters must be >= 0"):
+        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_probe_iters=-1), seq.timestamps, progress=False)
+    with pytest.raises(PrimocapError, match="unfold_group_s must be > 0"):
+        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_group_s=0.0), seq.timestamps, progress=False)
+    with pytest.raises(PrimocapError, match="unknown unfold label 'l_elbow'"):
+        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold=("l_elbow",)), seq.timestamps, progress=False)

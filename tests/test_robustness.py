@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import io
+import json
 import os
 import struct
 import subprocess
@@ -744,3 +745,12 @@ def test_export_encrypted_npz_is_refused(tmp_path, capsys):
     out = tmp_path / "e.glb"
     rc, err = run_main(capsys, "export", src, "--out", out)
     assert_refused(rc, err, "export", [src], out)
+
+
+@pytest.mark.parametrize("flag, expect", [([], ["l_forearm", "r_forearm"]), (["--no-unfold"], [])])
+def test_cli_capture_unfold_flag_reaches_the_settings(flag, expect, files, tmp_path, capsys):
+    out = tmp_path / "r.npz"
+    rc, err = run_main(capsys, "capture", files.good_seq, "--out", out, "--iters", "1", "--refine-iters", "1", *flag)
+    assert rc == 0, err
+    with np.load(out) as z:
+        assert json.loads(str(z["settings"]))["unfold"] == expect

@@ -210,6 +210,9 @@ class CaptureCmd:
     """Robust Chamfer for noisy or partial clouds."""
     points_weight: float = 0.85
     """Share of the points-to-body direction in the fitted Chamfer, in (0, 1) (0.5: the paper's symmetric Chamfer)."""
+    unfold: bool = True
+    """At the start of the refinement, also try each forearm straightened and keep, per half second, what fits best
+    (guards against a forearm folded back onto the upper arm; --no-unfold: off)."""
     checkpoint: Path | None = None
     """Motion-prior checkpoint (default: the shipped one)."""
     encoder: Path | None = None
@@ -262,7 +265,8 @@ class CaptureCmd:
         norm = Normalisation(**meta["normalisation"])
         body_full = load_body("anny", "full")
         s = CaptureSettings(iters=self.iters, refine_iters=self.refine_iters, robust=None if self.robust == "none" else self.robust,
-                            points_weight=self.points_weight, seed=self.seed)  # fmt: skip
+                            points_weight=self.points_weight, seed=self.seed,
+                            **({} if self.unfold else {"unfold": ()}))  # fmt: skip
         res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
         arrays = result_arrays(res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None)
         save_npz_atomic(self.out, force=self.force, **arrays)

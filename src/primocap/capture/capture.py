@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from primocap.errors import PrimocapError
 from primocap.evaluate.metrics import chamfer_distance
-from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_6d, sixd_to_rotmat
+from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_6d, rotmat_to_axis_angle, sixd_to_rotmat
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
@@ -88,6 +88,18 @@ class CaptureSettings:
     """Weight of the mean squared residual rotation (rad^2)."""
     smooth_weight: float = 1e-3
     """Weight of the mean squared second difference of the residual between knots."""
+    unfold: tuple[str, ...] = ("l_forearm", "r_forearm")
+    """Beyond the paper: at the start of the refinement, each of these joints (semantic labels,
+    see :class:`primocap.body.base.BodyModel`) is tried both as fitted and straightened (its
+    rotation set to the rest pose over the whole window, through the residual); every
+    combination runs ``unfold_probe_iters`` steps and, per stretch of ``unfold_group_s``, the one
+    with the lowest Chamfer over its frames goes on. Guards
+    against a forearm folded back onto the upper arm while the real one hangs or points out
+    (empty: off)."""
+    unfold_probe_iters: int = 10
+    """Steps each unfold combination runs (on the residual alone) before they are compared."""
+    unfold_group_s: float = 0.5
+    """The unfold combinations are compared, and the best kept, per stretch of this many seconds."""
     seed: int = 0
 
 
@@ -206,10 +218,15 @@ class WindowFit:
         fi, bw = sample_surface_barycentric(V, body.faces(), samples, gen)
         return interpolate_barycentric(V, body.faces(), torch.stack(fi), torch.stack(bw))
 
-    def loss(self, gen):
+    def chamfer_per_frame(self, gen, reduction: str = "none") -> torch.Tensor:
+        """The fitted (weighted, optionally robust) Chamfer of each input frame (n,), metres."""
         S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
         robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust) if self.s.robust else None
-        cd = chamfer_distance(self.fit_pts, S, robust=robust, workers=torch.get_num_threads(), points_weight=self.s.points_weight)
+        return chamfer_distance(self.fit_pts, S, robust=robust, workers=torch.get_num_threads(), points_weight=self.s.points_weight,
+                                reduction=reduction)  # fmt: skip
+
+    def loss(self, gen):
+        cd = self.chamfer_per_frame(gen, reduction="mean")
         reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
         if self.use_residual:
             reg = reg + self.s.residual_weight * self.dpose.pow(2).mean()
@@ -257,15 +274,63 @@ class WindowFit:
         if refine_iters > 0:
             self.use_residual = True
             groups.append({"params": [self.dpose, self.dtrans], "lr": self.s.lr_residual})
-            hist += self._run(torch.optim.Adam(groups), refine_iters, gen, bar)
+            h, opt = self._probe_unfold(groups, min(self.s.unfold_probe_iters, refine_iters), gen, bar)
+            hist += h + self._run(opt, refine_iters - len(h), gen, bar)
         return hist
 
-    def _variables(self) -> list[torch.Tensor]:
-        return [self.z, self.beta, self.offset, self.yaw]
+    def _unfold_joints(self) -> list[int]:
+        """Indices (into the modelled joints) of the joints named by ``unfold`` labels."""
+        labels = set(self.s.unfold)
+        names = [self.body.joint_names[i] for i in self.body.modelled_indices]
+        return [k for k, n in enumerate(names) if self.body.semantic.get(n) in labels]
+
+    def _probe_unfold(self, groups, iters: int, gen, bar):
+        """Try each combination of the ``unfold`` joints kept or straightened (through the
+        residual, at every knot) for ``iters`` steps on the residual alone, then keep, for each
+        stretch of ``unfold_group_s`` seconds, the residual of the combination with the lowest
+        Chamfer over its frames. -> (history of the best combination overall, a fresh optimiser)."""
+        joints = self._unfold_joints()
+        if not joints:
+            return [], torch.optim.Adam(groups)
+        with torch.no_grad():
+            tk = torch.linspace(0, 1, len(self.dpose))
+            R = sixd_to_rotmat(self.prior.decoder(self.z[None], self.beta[None], tk[None]).pose6d[0])  # (K, J, 3, 3)
+            straight = rotmat_to_axis_angle(R[:, joints].transpose(-1, -2))  # R @ exp(straight) = I
+        start = [v.detach().clone() for v in (self.dpose, self.dtrans)]
+        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))
+        tried = []
+        for combo in range(2 ** len(joints)):
+            with torch.no_grad():
+                self.dpose.copy_(start[0])
+                self.dtrans.copy_(start[1])
+                for b, j in enumerate(joints):
+                    if combo >> b & 1:
+                        self.dpose[:, j] = straight[:, b]
+            # only the residual moves, so the combinations share everything else and can be merged
+            opt = torch.optim.Adam([{"params": [self.dpose, self.dtrans], "lr": self.s.lr_residual}])
+            h = self._run(opt, iters, torch.Generator().manual_seed(seed), bar)
+            with torch.no_grad():  # the same surface samples for every combination
+                per_frame = self.chamfer_per_frame(torch.Generator().manual_seed(seed))
+            tried.append((per_frame, self.dpose.detach().clone(), self.dtrans.detach().clone(), h))
+        cost = torch.stack([t[0] for t in tried])  # (C, n)
+        K = len(self.dpose)
+        group_of_knot = torch.floor(tk * self.dur / max(self.s.unfold_group_s, 1e-6) - 1e-6).clamp(min=0).long()
+        group_of_frame = group_of_knot[torch.round(self.t_in.clamp(0, 1) * (K - 1)).long()]
+        with torch.no_grad():
+            for g in group_of_knot.unique():
+                sel = group_of_frame == g
+                c = int(cost[:, sel].sum(1).argmin()) if bool(sel.any()) else 0
+                knots = group_of_knot == g
+                self.dpose[knots] = tried[c][1][knots]
+                self.dtrans[knots] = tried[c][2][knots]
+        return tried[int(cost.sum(1).argmin())][3], torch.optim.Adam(groups)
+
+    def _variables(self, residual: bool = False) -> list[torch.Tensor]:
+        return [self.z, self.beta, self.offset, self.yaw] + ([self.dpose, self.dtrans] if residual else [])
 
     @torch.no_grad()
-    def _set_variables(self, values: list[torch.Tensor]) -> None:
-        for v, x in zip(self._variables(), values):
+    def _set_variables(self, values: list[torch.Tensor], residual: bool = False) -> None:
+        for v, x in zip(self._variables(residual), values):
             v.copy_(x)
 
     def _probe_flips(self, groups, iters: int, gen, bar):
@@ -346,6 +411,14 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
         raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
     if not 0.0 < s.points_weight < 1.0:
         raise PrimocapError(f"points_weight must be in (0, 1), got {s.points_weight}")
+    if s.unfold_probe_iters < 0:
+        raise PrimocapError(f"unfold_probe_iters must be >= 0, got {s.unfold_probe_iters}")
+    if not s.unfold_group_s > 0:
+        raise PrimocapError(f"unfold_group_s must be > 0 seconds, got {s.unfold_group_s}")
+    labels = set(body.semantic.values())
+    for lab in s.unfold:
+        if lab not in labels:
+            raise PrimocapError(f"unknown unfold label {lab!r}; the body's labels are {', '.join(sorted(labels))}")
     torch.manual_seed(s.seed)
     for p in list(prior.parameters()) + (list(encoder.parameters()) if encoder is not None else []):
         p.requires_grad_(False)
@@ -355,7 +428,9 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
         if len(idx) < 2:
             raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time")
     total_iters = s.iters + s.refine_iters
-    bar_iters = total_iters + min(s.flip_probe_iters, s.iters)  # the probe runs its steps twice
+    n_unfold = sum(body.semantic.get(body.joint_names[i]) in set(s.unfold) for i in body.modelled_indices)
+    unfold_extra = (2**n_unfold - 1) * min(s.unfold_probe_iters, s.refine_iters) if n_unfold else 0
+    bar_iters = total_iters + min(s.flip_probe_iters, s.iters) + unfold_extra  # the probes run their steps more than once
     bar = tqdm(total=len(windows) * bar_iters, desc="capture", unit="it", disable=not progress or total_iters == 0)
     gen = torch.Generator().manual_seed(s.seed)
     fits, init, final, hist = [], [], [], []
