@@ -7,8 +7,9 @@ from dataclasses import replace
 import numpy as np
 
 
-def shipped_models():
-    """-> (decimated body, full body, prior, point-cloud encoder, normalisation), as shipped."""
+def shipped_models(encoder=None):
+    """-> (decimated body, full body, prior, point-cloud encoder, normalisation), as shipped
+    (``encoder``: another point-cloud encoder checkpoint for the shipped prior)."""
     from primocap.body.registry import load_body
     from primocap.model.checkpoint import load_prior
     from primocap.model.config import Normalisation
@@ -17,7 +18,7 @@ def shipped_models():
 
     body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
     prior, meta = load_prior(shipped_prior_path(), body)
-    enc, _ = load_encoder(shipped_encoder_path(), body)
+    enc, _ = load_encoder(encoder or shipped_encoder_path(), body)
     return body, body_full, prior, enc, Normalisation(**meta["normalisation"])
 
 

@@ -1,6 +1,6 @@
 """Capture settings compared on validation clips (the split used for tuning; never the test split).
 
-    python benchmarks/capture_val.py --data CACHE [--clips 3] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
+    python benchmarks/capture_val.py --data CACHE [--clips 3] [--encoder CKPT] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
 
 For each named set of :class:`primocap.capture.capture.CaptureSettings` overrides, captures
 4 s of ``--clips`` validation motions (evenly spaced through the split) synthesized at
@@ -26,6 +26,7 @@ def main():
     ap.add_argument("--perframe", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--per-clip", action="store_true", help="also print one row per clip and cell")
+    ap.add_argument("--encoder", default=None, help="point-cloud encoder checkpoint (default: the shipped one)")
     ap.add_argument("--cells", default="1000x10,100x5", help="points x fps cells")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -41,7 +42,7 @@ def main():
     from primocap.train.pose_vae import load_pose_vae
 
     cells = [(int(c.split("x")[0]), float(c.split("x")[1])) for c in a.cells.split(",")]
-    body, body_full, prior, enc, norm = shipped_models()
+    body, body_full, prior, enc, norm = shipped_models(a.encoder)
     cache = MotionCache.load(a.data)
     ids = cache.clip_indices("val")
     motions = [cache.motion(ids[int(k)]) for k in np.linspace(0, len(ids) - 1, a.clips).round()]

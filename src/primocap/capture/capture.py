@@ -96,7 +96,7 @@ class CaptureSettings:
     with the lowest Chamfer over its frames goes on. Guards
     against a forearm folded back onto the upper arm while the real one hangs or points out
     (empty: off)."""
-    unfold_probe_iters: int = 10
+    unfold_probe_iters: int = 6
     """Steps each unfold combination runs (on the residual alone) before they are compared."""
     unfold_group_s: float = 0.5
     """The unfold combinations are compared, and the best kept, per stretch of this many seconds."""
