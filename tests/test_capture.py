@@ -515,3 +515,22 @@ def test_unfold_settings_refused(models, seq, _dec, _full):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_group_s=0.0), seq.timestamps, progress=False)
     with pytest.raises(PrimocapError, match="unknown unfold label 'l_elbow'"):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold=("l_elbow",)), seq.timestamps, progress=False)
+
+
+def test_capture_on_a_body_without_forearm_labels_skips_the_unfold_probe():
+    """The default unfold labels are skipped on a body that has no such joints (no error)."""
+    from primocap.body.synthetic import make_tiny_body
+    from primocap.capture.capture import WindowFit
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    body = make_tiny_body()
+    body.semantic = {k: v for k, v in body.semantic.items() if "forearm" not in v}
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(body.modelled_indices), shape_dim=body.shape_dim)).eval()
+    rng = np.random.default_rng(0)
+    seq = sequence_from_arrays([rng.normal(size=(60, 3)).astype(np.float32) * 0.3 for _ in range(6)], np.arange(6) / 10.0)
+    s = CaptureSettings(iters=2, refine_iters=2, headings=1, surface_samples=100, fit_points=60, report_points=60)
+    assert WindowFit(prior, None, body, Normalisation(), seq, np.arange(6), 0.0, 0.5, s)._unfold_joints() == []
+    res = capture(seq, prior, None, Normalisation(), body, body, s, seq.timestamps, progress=False)
+    assert np.isfinite(res.chamfer_mm) and len(res.history[0]) == 4

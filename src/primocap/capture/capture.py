@@ -90,7 +90,7 @@ class CaptureSettings:
     """Weight of the mean squared second difference of the residual between knots."""
     unfold: tuple[str, ...] = ("l_forearm", "r_forearm")
     """Beyond the paper: at the start of the refinement, each of these joints (semantic labels,
-    see :class:`primocap.body.base.BodyModel`) is tried both as fitted and straightened (its
+    see :class:`primocap.body.base.BodyModel`; labels the body lacks are skipped) is tried both as fitted and straightened (its
     rotation set to the rest pose over the whole window, through the residual); every
     combination runs ``unfold_probe_iters`` steps and, per stretch of ``unfold_group_s``, the one
     with the lowest Chamfer over its frames goes on. Guards
@@ -415,10 +415,11 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
         raise PrimocapError(f"unfold_probe_iters must be >= 0, got {s.unfold_probe_iters}")
     if not s.unfold_group_s > 0:
         raise PrimocapError(f"unfold_group_s must be > 0 seconds, got {s.unfold_group_s}")
-    labels = set(body.semantic.values())
-    for lab in s.unfold:
-        if lab not in labels:
-            raise PrimocapError(f"unknown unfold label {lab!r}; the body's labels are {', '.join(sorted(labels))}")
+    from primocap.data.jointmaps import SEMANTIC_LABELS
+
+    for lab in s.unfold:  # a body without one of these joints just has nothing to unfold there
+        if lab not in SEMANTIC_LABELS:
+            raise PrimocapError(f"unknown unfold label {lab!r}; the semantic labels are {', '.join(SEMANTIC_LABELS)}")
     torch.manual_seed(s.seed)
     for p in list(prior.parameters()) + (list(encoder.parameters()) if encoder is not None else []):
         p.requires_grad_(False)
