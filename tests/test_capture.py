@@ -513,6 +513,8 @@ def test_unfold_settings_refused(models, seq, _dec, _full):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_probe_iters=-1), seq.timestamps, progress=False)
     with pytest.raises(PrimocapError, match="unfold_group_s must be > 0"):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_group_s=0.0), seq.timestamps, progress=False)
+    with pytest.raises(PrimocapError, match="at most 4 unfold labels"):
+        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold=("l_forearm", "r_forearm", "l_shin", "r_shin", "l_hand")), seq.timestamps, progress=False)
     with pytest.raises(PrimocapError, match="unknown unfold label 'l_elbow'"):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold=("l_elbow",)), seq.timestamps, progress=False)
 

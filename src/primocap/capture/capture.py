@@ -90,12 +90,12 @@ class CaptureSettings:
     """Weight of the mean squared second difference of the residual between knots."""
     unfold: tuple[str, ...] = ("l_forearm", "r_forearm")
     """Beyond the paper: at the start of the refinement, each of these joints (semantic labels,
-    see :class:`primocap.body.base.BodyModel`; labels the body lacks are skipped) is tried both as fitted and straightened (its
-    rotation set to the rest pose over the whole window, through the residual); every
-    combination runs ``unfold_probe_iters`` steps and, per stretch of ``unfold_group_s``, the one
-    with the lowest Chamfer over its frames goes on. Guards
-    against a forearm folded back onto the upper arm while the real one hangs or points out
-    (empty: off)."""
+    see :class:`primocap.body.base.BodyModel`; labels the body lacks are skipped; at most 4) is
+    tried both as fitted and straightened (its rotation set to the rest pose at every knot,
+    through the residual); each of the 2^k combinations runs ``unfold_probe_iters`` steps and,
+    per stretch of ``unfold_group_s`` seconds, the one with the lowest Chamfer over its frames
+    goes on. Guards against a forearm folded back onto the upper arm while the real one hangs
+    or points away (empty: off)."""
     unfold_probe_iters: int = 6
     """Steps each unfold combination runs (on the residual alone) before they are compared."""
     unfold_group_s: float = 0.5
@@ -279,10 +279,7 @@ class WindowFit:
         return hist
 
     def _unfold_joints(self) -> list[int]:
-        """Indices (into the modelled joints) of the joints named by ``unfold`` labels."""
-        labels = set(self.s.unfold)
-        names = [self.body.joint_names[i] for i in self.body.modelled_indices]
-        return [k for k, n in enumerate(names) if self.body.semantic.get(n) in labels]
+        return unfold_joints(self.body, self.s.unfold)
 
     def _probe_unfold(self, groups, iters: int, gen, bar):
         """Try each combination of the ``unfold`` joints kept or straightened (through the
@@ -325,12 +322,12 @@ class WindowFit:
                 self.dtrans[knots] = tried[c][2][knots]
         return tried[int(cost.sum(1).argmin())][3], torch.optim.Adam(groups)
 
-    def _variables(self, residual: bool = False) -> list[torch.Tensor]:
-        return [self.z, self.beta, self.offset, self.yaw] + ([self.dpose, self.dtrans] if residual else [])
+    def _variables(self) -> list[torch.Tensor]:
+        return [self.z, self.beta, self.offset, self.yaw]
 
     @torch.no_grad()
-    def _set_variables(self, values: list[torch.Tensor], residual: bool = False) -> None:
-        for v, x in zip(self._variables(residual), values):
+    def _set_variables(self, values: list[torch.Tensor]) -> None:
+        for v, x in zip(self._variables(), values):
             v.copy_(x)
 
     def _probe_flips(self, groups, iters: int, gen, bar):
@@ -363,6 +360,13 @@ class WindowFit:
                 bar.update()
                 bar.set_postfix(chamfer_mm=f"{hist[-1]:.1f}")
         return hist
+
+
+def unfold_joints(body, labels) -> list[int]:
+    """Indices, into the body's modelled joints, of the joints whose semantic label is in ``labels``."""
+    labels = set(labels)
+    names = [body.joint_names[i] for i in body.modelled_indices]
+    return [k for k, n in enumerate(names) if body.semantic.get(n) in labels]
 
 
 def _turn_z(angle: torch.Tensor) -> torch.Tensor:
@@ -420,6 +424,8 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
     for lab in s.unfold:  # a body without one of these joints just has nothing to unfold there
         if lab not in SEMANTIC_LABELS:
             raise PrimocapError(f"unknown unfold label {lab!r}; the semantic labels are {', '.join(SEMANTIC_LABELS)}")
+    if len(set(s.unfold)) > 4:
+        raise PrimocapError(f"at most 4 unfold labels (2^k combinations are tried), got {len(set(s.unfold))}")
     torch.manual_seed(s.seed)
     for p in list(prior.parameters()) + (list(encoder.parameters()) if encoder is not None else []):
         p.requires_grad_(False)
@@ -429,7 +435,7 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
         if len(idx) < 2:
             raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time")
     total_iters = s.iters + s.refine_iters
-    n_unfold = sum(body.semantic.get(body.joint_names[i]) in set(s.unfold) for i in body.modelled_indices)
+    n_unfold = len(unfold_joints(body, s.unfold))
     unfold_extra = (2**n_unfold - 1) * min(s.unfold_probe_iters, s.refine_iters) if n_unfold else 0
     bar_iters = total_iters + min(s.flip_probe_iters, s.iters) + unfold_extra  # the probes run their steps more than once
     bar = tqdm(total=len(windows) * bar_iters, desc="capture", unit="it", disable=not progress or total_iters == 0)
