@@ -1,6 +1,6 @@
 """Capture settings compared on validation clips (the split used for tuning; never the test split).
 
-    python benchmarks/capture_val.py --data CACHE [--clips 3] [--encoder CKPT] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
+    python benchmarks/capture_val.py --data CACHE [--clips 3 | --names a,b] [--split val] [--encoder CKPT] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
 
 For each named set of :class:`primocap.capture.capture.CaptureSettings` overrides, captures
 4 s of ``--clips`` validation motions (evenly spaced through the split) synthesized at
@@ -26,6 +26,8 @@ def main():
     ap.add_argument("--perframe", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--per-clip", action="store_true", help="also print one row per clip and cell")
+    ap.add_argument("--split", default="val", help="split of the clips (val; other splits for diagnosis only, never for choices)")
+    ap.add_argument("--names", default=None, help="comma-separated substrings of clip names (instead of --clips evenly spaced)")
     ap.add_argument("--encoder", default=None, help="point-cloud encoder checkpoint (default: the shipped one)")
     ap.add_argument("--cells", default="1000x10,100x5", help="points x fps cells")
     a = ap.parse_args()
@@ -44,8 +46,14 @@ def main():
     cells = [(int(c.split("x")[0]), float(c.split("x")[1])) for c in a.cells.split(",")]
     body, body_full, prior, enc, norm = shipped_models(a.encoder)
     cache = MotionCache.load(a.data)
-    ids = cache.clip_indices("val")
-    motions = [cache.motion(ids[int(k)]) for k in np.linspace(0, len(ids) - 1, a.clips).round()]
+    ids = cache.clip_indices(a.split)
+    if a.names:
+        picked = [c for c in ids if any(k in cache.clips[c]["name"] for k in a.names.split(","))]
+        if not picked:
+            raise SystemExit(f"no {a.split} clip matches {a.names!r}")
+    else:
+        picked = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, a.clips).round()]
+    motions = [cache.motion(c) for c in picked]
     runs = {name: (lambda seq, t, kw=kw: capture(seq, prior, enc, norm, body, body_full, CaptureSettings(**kw), t, progress=False))
             for name, kw in json.loads(a.configs).items()}  # fmt: skip
     if a.perframe:
