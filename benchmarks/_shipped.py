@@ -22,6 +22,15 @@ def shipped_models(encoder=None):
     return body, body_full, prior, enc, Normalisation(**meta["normalisation"])
 
 
+def clips_named(cache, split: str, names: str) -> list[int]:
+    """Clip indices of ``split`` whose file name contains one of the comma-separated ``names``."""
+    wanted = names.split(",")
+    picked = [c for c in cache.clip_indices(split) if any(k in cache.clips[c]["name"] for k in wanted)]
+    if not picked:
+        raise SystemExit(f"no {split} clip matches {names!r}")
+    return picked
+
+
 def looped_sample(body, seconds: float):
     """The shipped sample clip on ``body``, played back and forth (ping-pong) to last ``seconds``."""
     from primocap.cli import load_motion_any

@@ -33,7 +33,7 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     import roma
-    from _shipped import shipped_models
+    from _shipped import clips_named, shipped_models
 
     from primocap.capture.capture import CaptureSettings, capture
     from primocap.capture.perframe import fit_perframe
@@ -46,12 +46,10 @@ def main():
     cells = [(int(c.split("x")[0]), float(c.split("x")[1])) for c in a.cells.split(",")]
     body, body_full, prior, enc, norm = shipped_models(a.encoder)
     cache = MotionCache.load(a.data)
-    ids = cache.clip_indices(a.split)
     if a.names:
-        picked = [c for c in ids if any(k in cache.clips[c]["name"] for k in a.names.split(","))]
-        if not picked:
-            raise SystemExit(f"no {a.split} clip matches {a.names!r}")
+        picked = clips_named(cache, a.split, a.names)
     else:
+        ids = cache.clip_indices(a.split)
         picked = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, a.clips).round()]
     motions = [cache.motion(c) for c in picked]
     runs = {name: (lambda seq, t, kw=kw: capture(seq, prior, enc, norm, body, body_full, CaptureSettings(**kw), t, progress=False))

@@ -41,7 +41,7 @@ def main():
     ap.add_argument("--fps", type=float, default=10.0)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    from _shipped import shipped_models
+    from _shipped import clips_named, shipped_models
 
     from primocap.capture.capture import CaptureSettings, capture
     from primocap.data.prepare import MotionCache
@@ -52,13 +52,10 @@ def main():
     idx, w = body_full.skinning()
     dominant = idx[torch.arange(len(idx)), w.argmax(1)]
     parts = np.array([part_of(body_full.joint_names[int(j)]) for j in dominant])
-    wanted = a.clips.split(",")
     print("| clip | all | " + " | ".join(PARTS) + " |")
     print("|---|---:|" + "---:|" * len(PARTS))
-    for c in cache.clip_indices("val"):
+    for c in clips_named(cache, "val", a.clips):
         name = cache.clips[c]["name"]
-        if not any(k in name for k in wanted):
-            continue
         m = cache.motion(c)
         seq, gt = synthesize(m, body_full, SynthSettings(points=a.points, fps=a.fps, duration=min(4.0, m.duration - 0.05)))
         r = capture(seq, prior, enc, norm, body, body_full, CaptureSettings(), gt["timestamps"], progress=False)

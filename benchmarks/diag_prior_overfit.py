@@ -12,6 +12,7 @@ the means. ``--kl 0 --no-sample`` makes it a plain autoencoder.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import torch
@@ -35,8 +36,8 @@ def main():
     from primocap.model.config import Normalisation, preset
     from primocap.model.prior import MotionPrior
     from primocap.train.data import WindowSampler
-    from primocap.train.losses import LossWeights, prior_losses
-    from primocap.train.prior import _float, mpjpe_batch, vertex_loss
+    from primocap.train.losses import LossWeights
+    from primocap.train.prior import mpjpe_batch, training_step
 
     torch.manual_seed(0)
     body = load_body("anny", resolution="decimated")
@@ -52,16 +53,9 @@ def main():
     t0 = time.time()
     print("| step | seconds | pose loss | segment loss | KL | MPJPE (mm) |")
     print("|---:|---:|---:|---:|---:|---:|")
+    net = functools.partial(model, sample=not a.no_sample)
     for step in range(1, a.steps + 1):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=not a.fp32):
-            dec, mu, lv = model(b.pose6d, b.trans, b.t, b.beta, sample=not a.no_sample)
-        dec = _float(dec)
-        vt = vertex_loss(body, dec, b, mod, norm, 64, gen) if a.vertex else None
-        L = prior_losses(dec, mu.float(), lv.float(), b.pose6d, b.trans, w, step, vt)
-        opt.zero_grad(set_to_none=True)
-        L["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        L = training_step(net, model, opt, b, body, mod, norm, w, step, 64 if a.vertex else 0, gen, bf16=not a.fp32)
         L = {k: float(v.detach()) for k, v in L.items()}
         if step % 100 == 0 or step == 1:
             model.eval()

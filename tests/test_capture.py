@@ -461,7 +461,7 @@ def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
 
     from dataclasses import replace
 
-    from primocap.capture.capture import WindowFit
+    from primocap.capture.capture import WindowFit, unfold_joints
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_axis_angle
     from primocap.model.config import preset
@@ -486,7 +486,7 @@ def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
     f = WindowFit(prior, None, _dec, norm, seq, np.arange(seq.num_frames), float(seq.timestamps[0]), float(seq.timestamps[-1]), s)
     mod = _dec.modelled_indices
     jl, jr = mod.index(left), mod.index(right)
-    assert f._unfold_joints() == sorted([jl, jr])
+    assert unfold_joints(_dec, s.unfold) == sorted([jl, jr])
     with torch.no_grad():  # the fit's start: left forearm folded, right as in the clouds
         tk = torch.linspace(0, 1, len(f.dpose))
         Rk = prior.decoder(f.z[None], f.beta[None], tk[None]).rotations[0]
@@ -522,7 +522,7 @@ def test_unfold_settings_refused(models, seq, _dec, _full):
 def test_capture_on_a_body_without_forearm_labels_skips_the_unfold_probe():
     """The default unfold labels are skipped on a body that has no such joints (no error)."""
     from primocap.body.synthetic import make_tiny_body
-    from primocap.capture.capture import WindowFit
+    from primocap.capture.capture import unfold_joints
     from primocap.model.config import preset
     from primocap.model.prior import MotionPrior
 
@@ -533,6 +533,6 @@ def test_capture_on_a_body_without_forearm_labels_skips_the_unfold_probe():
     rng = np.random.default_rng(0)
     seq = sequence_from_arrays([rng.normal(size=(60, 3)).astype(np.float32) * 0.3 for _ in range(6)], np.arange(6) / 10.0)
     s = CaptureSettings(iters=2, refine_iters=2, headings=1, surface_samples=100, fit_points=60, report_points=60)
-    assert WindowFit(prior, None, body, Normalisation(), seq, np.arange(6), 0.0, 0.5, s)._unfold_joints() == []
+    assert unfold_joints(body, s.unfold) == []
     res = capture(seq, prior, None, Normalisation(), body, body, s, seq.timestamps, progress=False)
     assert np.isfinite(res.chamfer_mm) and len(res.history[0]) == 4

@@ -265,8 +265,7 @@ class CaptureCmd:
         norm = Normalisation(**meta["normalisation"])
         body_full = load_body("anny", "full")
         s = CaptureSettings(iters=self.iters, refine_iters=self.refine_iters, robust=None if self.robust == "none" else self.robust,
-                            points_weight=self.points_weight, seed=self.seed,
-                            **({} if self.unfold else {"unfold": ()}))  # fmt: skip
+                            points_weight=self.points_weight, seed=self.seed, unfold=CaptureSettings.unfold if self.unfold else ())  # fmt: skip
         res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
         arrays = result_arrays(res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None)
         save_npz_atomic(self.out, force=self.force, **arrays)

@@ -278,15 +278,12 @@ class WindowFit:
             hist += h + self._run(opt, refine_iters - len(h), gen, bar)
         return hist
 
-    def _unfold_joints(self) -> list[int]:
-        return unfold_joints(self.body, self.s.unfold)
-
     def _probe_unfold(self, groups, iters: int, gen, bar):
         """Try each combination of the ``unfold`` joints kept or straightened (through the
         residual, at every knot) for ``iters`` steps on the residual alone, then keep, for each
         stretch of ``unfold_group_s`` seconds, the residual of the combination with the lowest
         Chamfer over its frames. -> (history of the best combination overall, a fresh optimiser)."""
-        joints = self._unfold_joints()
+        joints = unfold_joints(self.body, self.s.unfold)
         if not joints:
             return [], torch.optim.Adam(groups)
         with torch.no_grad():
@@ -435,8 +432,7 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
         if len(idx) < 2:
             raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time")
     total_iters = s.iters + s.refine_iters
-    n_unfold = len(unfold_joints(body, s.unfold))
-    unfold_extra = (2**n_unfold - 1) * min(s.unfold_probe_iters, s.refine_iters) if n_unfold else 0
+    unfold_extra = (2 ** len(unfold_joints(body, s.unfold)) - 1) * min(s.unfold_probe_iters, s.refine_iters)
     bar_iters = total_iters + min(s.flip_probe_iters, s.iters) + unfold_extra  # the probes run their steps more than once
     bar = tqdm(total=len(windows) * bar_iters, desc="capture", unit="it", disable=not progress or total_iters == 0)
     gen = torch.Generator().manual_seed(s.seed)

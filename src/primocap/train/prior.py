@@ -183,15 +183,8 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg)
         gen = torch.Generator().manual_seed(cfg.seed * 1000003 + step)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            dec, mu, logvar = net(batch.pose6d, batch.trans, batch.t, batch.beta)
-        dec = _float(dec)
-        vt = vertex_loss(body, dec, batch, modelled, norm, cfg.vertex_frames, gen) if cfg.vertex_frames else None
-        losses = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, cfg.weights, step, vt)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
+        losses = training_step(net, model, opt, batch, body, modelled, norm, cfg.weights, step, cfg.vertex_frames, gen,
+                               bf16=cfg.bf16, grad_clip=cfg.grad_clip)  # fmt: skip
         step += 1
         bar.update()
         if info.main and (step % cfg.log_every == 0 or step % cfg.val_every == 0 or step == cfg.steps):
@@ -222,6 +215,23 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
     D.barrier(info)
     D.teardown(info)
     return out
+
+
+def training_step(net, model, opt, batch: Batch, body, modelled, norm: Normalisation, weights: LossWeights, step: int,
+                  vertex_frames: int, gen: torch.Generator, bf16: bool = True, grad_clip: float = 1.0) -> dict[str, torch.Tensor]:
+    """One stage-1 step on ``batch``: forward (``net``, e.g. DDP-wrapped ``model``) under optional
+    bf16 autocast, the losses of eqs. (2)-(4) (per-vertex on ``vertex_frames`` random frames, 0:
+    none), backward, gradient clipping and the optimiser step. -> the loss terms."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        dec, mu, logvar = net(batch.pose6d, batch.trans, batch.t, batch.beta)
+    dec = _float(dec)
+    vt = vertex_loss(body, dec, batch, modelled, norm, vertex_frames, gen) if vertex_frames else None
+    losses = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, weights, step, vt)
+    opt.zero_grad(set_to_none=True)
+    losses["total"].backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    opt.step()
+    return losses
 
 
 def _float(dec):
