@@ -6,7 +6,7 @@ For each named set of :class:`primocap.capture.capture.CaptureSettings` override
 4 s of ``--clips`` validation motions (evenly spaced through the split) synthesized at
 1000 pts / 10 fps and 100 pts / 5 fps, and prints the mean Chamfer, per-vertex and
 area-weighted per-vertex errors against the 30-fps ground truth (mm), the root-orientation
-error (degrees) and seconds per sequence. ``--perframe`` adds the perframe-slerp baseline.
+error (degrees) and seconds per sequence, overall and per cell. ``--perframe`` adds the perframe-slerp baseline.
 """
 
 from __future__ import annotations
@@ -73,6 +73,10 @@ def main():
                     print(f"| {name} {m.source.rsplit('/', 1)[-1][:28]} {p}/{f:g} | " + " | ".join(f"{v:.1f}" for v in rows[-1]) + " |", flush=True)
         c = np.mean(rows, axis=0)
         print(f"| {name} | {c[0]:.1f} | {c[1]:.0f} | {c[2]:.0f} | {c[3]:.0f} | {c[4]:.1f} |", flush=True)
+        if len(cells) > 1:  # rows run clip by clip, cell by cell
+            for k, (p, f) in enumerate(cells):
+                c = np.mean(rows[k :: len(cells)], axis=0)
+                print(f"| {name} at {p}/{f:g} | {c[0]:.1f} | {c[1]:.1f} | {c[2]:.1f} | {c[3]:.0f} | {c[4]:.1f} |", flush=True)
 
 
 if __name__ == "__main__":
