@@ -46,6 +46,22 @@ def check_motion(bvh, motion, body):
     assert np.isfinite(motion.trans).all() and np.isfinite(motion.shape).all()
 
 
+TRUNK = ("spine_low", "spine_mid", "chest", "neck", "neck_upper", "head", "l_collar", "r_collar")
+
+
+def check_trunk_untwisted(motion, body, max_deg=100.0):
+    """No spine, neck, head or collar joint turns past ``max_deg`` from its rest pose relative
+    to its parent. Bone directions alone cannot see a chest turned half-way round with the arms
+    turned back (the head then faces backwards): CMU's boxing skeleton, whose collars sit at the
+    neck, gave a 173-degree chest before the retargeting looked further down those branches."""
+    R = motion.rotations.astype(np.float64)
+    ang = np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))  # (F, J)
+    trunk = [j for j, n in enumerate(body.joint_names) if body.semantic.get(n) in TRUNK]
+    assert len(trunk) >= 5
+    worst = max(trunk, key=lambda j: ang[:, j].max())
+    assert ang[:, worst].max() < max_deg, f"{body.joint_names[worst]} turns {ang[:, worst].max():.0f} degrees"
+
+
 def check_ground_and_height(body, motion):
     rep = motion.meta["retarget"]
     assert 1.5 < rep.height_m < 2.0, rep.height_m
@@ -76,7 +92,15 @@ def test_retarget_cmu_dev(cmu_dev, anny_decimated, clip):
     ag = check_agreement(bvh, m, body)
     if rep.map_name == "cmu":  # one-to-one with Anny's cmu_mb rig
         assert min(ag.values()) > 0.99
+    check_trunk_untwisted(m, body)
     check_ground_and_height(body, m)
+
+
+def test_boxing_chest_untwisted_whole_clip(cmu_dev, anny_decimated):
+    """The whole clip (the rest alignment is fitted over it): its chest came out 173 degrees
+    turned, the head facing backwards, before the collars at the neck were looked past."""
+    bvh = read_bvh(cmu_dev / "Boxing_Toes.bvh")
+    check_trunk_untwisted(retarget_bvh(bvh, anny_decimated), anny_decimated)
 
 
 def test_retarget_bandai(bandai_files, anny_decimated):
@@ -91,6 +115,7 @@ def test_retarget_bandai(bandai_files, anny_decimated):
         assert m.licence == "CC-BY-NC-4.0"
         check_motion(bvh, m, body)
         check_agreement(bvh, m, body)
+        check_trunk_untwisted(m, body)
         check_ground_and_height(body, m)
 
 

@@ -205,10 +205,10 @@ def _retarget_bvh(
         if p >= 0:
             tchildren[p].append(j)
 
-    def branch_targets(j):
-        """First matched descendant per child branch, at least 1 cm away."""
+    def first_matched(j, roots):
+        """First matched descendant of ``j`` per branch starting at ``roots``, at least 1 cm from ``j``."""
         out = []
-        for c in tchildren[j]:
+        for c in roots:
             stack = [c]
             while stack:
                 k = stack.pop(0)
@@ -217,6 +217,24 @@ def _retarget_bvh(
                     break
                 stack = tchildren[k] + stack
         return out
+
+    def spread(V):
+        """Median over frames of the second singular value of the unit source vectors V (F,k,3)
+        relative to the first: near 0 when the vectors are collinear (no twist information)."""
+        s = torch.linalg.svdvals(_unit(V))
+        return float((s[:, 1] / s[:, 0].clamp_min(1e-9)).median())
+
+    def branch_targets(j):
+        """First matched descendant per child branch, at least 1 cm away; where the source
+        vectors to them are collinear (e.g. collars placed at the neck, as in CMU's boxing
+        skeleton), one matched joint further down each branch, so that the Kabsch fit below
+        gets the twist from the source instead of an arbitrary one (it was 173 degrees off at
+        the chest of ``Boxing_Toes.bvh``)."""
+        tg = first_matched(j, tchildren[j])
+        if len(tg) < 2 or spread(torch.stack([SCs[:, src_of[d]] - SCs[:, src_of[j]] for d in tg], 1)) > 0.05:
+            return tg
+        deeper = [(first_matched(j, tchildren[d]) or [d])[0] for d in tg]
+        return deeper if spread(torch.stack([SCs[:, src_of[d]] - SCs[:, src_of[j]] for d in deeper], 1)) > 0.05 else tg
 
     SCs = (C @ Ps.unsqueeze(-1)).squeeze(-1)  # source positions in primocap axes (F,Js,3)
     A = C @ Gs @ C.T  # source world rotations in primocap axes (F,Js,3,3)
@@ -233,7 +251,7 @@ def _retarget_bvh(
         U = torch.stack([rest_t[d] - rest_t[j] for d in tg]) if tg else torch.zeros(0, 3, dtype=torch.float64)
         if len(tg):
             V = torch.stack([SCs[:, src_of[d]] - SCs[:, src_of[j]] for d in tg], 1)
-        if len(tg) >= 2 and torch.linalg.matrix_rank(_unit(U), tol=0.05) >= 2:
+        if len(tg) >= 2 and torch.linalg.matrix_rank(_unit(U), tol=0.05) >= 2 and spread(V) > 0.05:
             Gpos = _kabsch(_unit(U), _unit(V), torch.ones(len(tg), dtype=torch.float64))
         elif len(tg) >= 1:
             u = (Gp @ U[0]).reshape(F, 3)
