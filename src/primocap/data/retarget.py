@@ -9,7 +9,10 @@ Method (rotation transfer with a per-bone alignment fitted on the clip):
 3. For every matched target joint a *positional* world rotation is built per frame from the
    source joint positions: pelvis and chest by Kabsch on the vectors to their matched
    descendants, limbs by the smallest swing from their parent's rotation onto the source bone
-   direction. It fixes bone directions but not twist.
+   direction. It fixes bone directions but not twist. Where the source vectors to the matched
+   descendants are collinear (CMU skeletons put the collars at the neck, or at the chest joint
+   itself), the matched joints one step further down each branch are used, and if those are
+   collinear too, the swing; a Kabsch fit on collinear vectors leaves the twist arbitrary.
 4. The source's own rotations carry the twist: the target world rotation is
    ``G_j(t) = C Gs_j(t) C^T B_j``, where the constant alignment ``B_j`` (the per-bone rest-pose
    alignment, source rest pose as written in the file against the target rig's rest pose) is
