@@ -1,11 +1,11 @@
 """How fast can the prior fit a fixed handful of training windows? (an optimisation-speed check)
 
     python benchmarks/diag_prior_overfit.py CACHE [--preset cpu] [--batch 16] [--steps 800] [--lr 3e-4]
-        [--kl 1e-4] [--no-sample] [--fp32]
+        [--kl 1e-4] [--no-sample] [--fp32] [--grad-clip 1.0]
 
 Trains a fresh prior of ``--preset`` on one fixed batch of ``--batch`` training windows (64
 frames each, the losses of ``primocap train prior``, KL without annealing) and prints, every 100
-steps, the pose loss, the per-segment loss, the KL and the MPJPE (mm) of the batch decoded from
+steps, the pose loss, the per-segment loss, the KL, the gradient norm (before clipping) and the MPJPE (mm) of the batch decoded from
 the means. ``--kl 0 --no-sample`` makes it a plain autoencoder.
 """
 
@@ -29,6 +29,7 @@ def main():
     ap.add_argument("--vertex", type=float, default=10.0, help="lambda_3D (0: no per-vertex loss)")
     ap.add_argument("--no-sample", action="store_true", help="decode the means (no reparametrisation noise)")
     ap.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    ap.add_argument("--grad-clip", type=float, default=1.0, help="gradient norm clip (as primocap train prior)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     from primocap.body.registry import load_body
@@ -51,11 +52,11 @@ def main():
     w = LossWeights(kl=a.kl, kl_anneal_steps=0, vertex=a.vertex)
     gen = torch.Generator().manual_seed(0)
     t0 = time.time()
-    print("| step | seconds | pose loss | segment loss | KL | MPJPE (mm) |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    print("| step | seconds | pose loss | segment loss | KL | gradient norm | MPJPE (mm) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     net = functools.partial(model, sample=not a.no_sample)
     for step in range(1, a.steps + 1):
-        L = training_step(net, model, opt, b, body, mod, norm, w, step, 64 if a.vertex else 0, gen, bf16=not a.fp32)
+        L = training_step(net, model, opt, b, body, mod, norm, w, step, 64 if a.vertex else 0, gen, bf16=not a.fp32, grad_clip=a.grad_clip)
         L = {k: float(v.detach()) for k, v in L.items()}
         if step % 100 == 0 or step == 1:
             model.eval()
@@ -63,7 +64,7 @@ def main():
                 d2, _, _ = model(b.pose6d, b.trans, b.t, b.beta, sample=False)
             model.train()
             print(f"| {step} | {time.time() - t0:.0f} | {L['rec_pose']:.4f} | {L['segment']:.4f} | "
-                  f"{L['kl']:.0f} | {mpjpe_batch(body, d2, b, mod, norm):.0f} |", flush=True)  # fmt: skip
+                  f"{L['kl']:.0f} | {L['grad_norm']:.2f} | {mpjpe_batch(body, d2, b, mod, norm):.0f} |", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

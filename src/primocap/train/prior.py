@@ -221,7 +221,8 @@ def training_step(net, model, opt, batch: Batch, body, modelled, norm: Normalisa
                   vertex_frames: int, gen: torch.Generator, bf16: bool = True, grad_clip: float = 1.0) -> dict[str, torch.Tensor]:
     """One stage-1 step on ``batch``: forward (``net``, e.g. DDP-wrapped ``model``) under optional
     bf16 autocast, the losses of eqs. (2)-(4) (per-vertex on ``vertex_frames`` random frames, 0:
-    none), backward, gradient clipping and the optimiser step. -> the loss terms."""
+    none), backward, gradient clipping and the optimiser step. -> the loss terms, and
+    ``grad_norm``, the gradient norm before clipping."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         dec, mu, logvar = net(batch.pose6d, batch.trans, batch.t, batch.beta)
     dec = _float(dec)
@@ -229,7 +230,7 @@ def training_step(net, model, opt, batch: Batch, body, modelled, norm: Normalisa
     losses = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, weights, step, vt)
     opt.zero_grad(set_to_none=True)
     losses["total"].backward()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    losses["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip).detach()  # before clipping
     opt.step()
     return losses
 
