@@ -69,6 +69,8 @@ def main():
     settings = CaptureSettings(**json.loads(a.settings))
     motions = [(cache.clips[c]["name"], cache.motion(c)) for c in (clips_named(cache, a.split, a.clips) if a.clips else [])]
     motions += [(Path(f).name, load_motion_any(Path(f), body_full)) for f in a.bvh]
+    if not motions:
+        raise SystemExit("nothing to capture: name --clips or --bvh files")
     for name, m in motions:
         seq, gt = synthesize(m, body_full, SynthSettings(points=a.points, fps=a.fps, duration=min(4.0, m.duration - 0.05)))
         r = capture(seq, prior, enc, norm, body, body_full, settings, gt["timestamps"], progress=False)
@@ -80,7 +82,7 @@ def main():
         print(f"| {name} | {e.mean():.0f} | " + " | ".join(f"{e[:, parts == p].mean():.0f}" for p in PARTS) + " |")
         print(f"|   per-frame mean, every 10th frame: {' '.join(f'{x:.0f}' for x in e.mean(1)[::10])} |", flush=True)
         if a.frames:
-            k = np.searchsorted(gt["timestamps"], seq.timestamps - 1e-6)  # output frames at the input times
+            k = np.abs(gt["timestamps"][None] - seq.timestamps[:, None]).argmin(1)  # output frames nearest the input times
             P = [torch.as_tensor(p).float() for p in seq.points]
             w = settings.points_weight
             cf = chamfer_distance(P, list(V[k]), reduction="none", points_weight=w).numpy() * 1000

@@ -97,10 +97,40 @@ def test_retarget_cmu_dev(cmu_dev, anny_decimated, clip):
 
 
 def test_boxing_chest_untwisted_whole_clip(cmu_dev, anny_decimated):
-    """The whole clip (the rest alignment is fitted over it): its chest came out 173 degrees
-    turned, the head facing backwards, before the collars at the neck were looked past."""
+    """The whole clip (the rest alignment is fitted over it). Before the collars at the neck
+    were looked past, the chest's twist was arbitrary (a Kabsch fit on collinear vectors): 173
+    degrees with the full-resolution body of the benchmark, within bounds by chance with this
+    one; the synthetic test below is the guard that fails without the fix."""
     bvh = read_bvh(cmu_dev / "Boxing_Toes.bvh")
     check_trunk_untwisted(retarget_bvh(bvh, anny_decimated), anny_decimated)
+
+
+def test_chest_twist_follows_the_source_with_collars_at_the_neck(boxing_text, anny_decimated):
+    """Boxing_Toes' skeleton (collars at the neck: the vectors from the chest to its children are
+    collinear) in its rest pose with the chest turned 0..60 degrees about the vertical: the
+    retargeted chest turns as much relative to the pelvis, and the head follows."""
+    header = boxing_text[: boxing_text.index("MOTION")]
+    names = re.findall(r"^\s*(?:ROOT|JOINT)\s+(\S+)", header, flags=re.M)
+    counts = [int(c) for c in re.findall(r"CHANNELS\s+(\d+)", header)]
+    assert counts[0] == 6 and set(counts[1:]) == {3}  # root: position + ZXY rotation, the rest: ZXY rotation
+    F = 31
+    yaw = np.linspace(0.0, 60.0, F)
+    motion = np.zeros((F, sum(counts)))
+    motion[:, 1] = 92.0  # hips height (cm)
+    chest = names.index("Chest")
+    motion[:, 6 + 3 * (chest - 1) + 2] = yaw  # Chest Yrotation (Y is up in the file)
+    text = header + f"MOTION\nFrames: {F}\nFrame Time: 0.033333\n" + "\n".join(" ".join(f"{v:.4f}" for v in row) for row in motion) + "\n"
+    body = anny_decimated
+    m = retarget_bvh(parse_bvh_text(text, "collars_at_neck.bvh"), body)
+    R, tr, sh = m.torch()
+    with torch.no_grad():
+        W = body(sh[None], R, tr).world_rotations.double()
+    inv = {v: k for k, v in body.semantic.items()}
+    pelvis, chest_t, head = (body.joint_names.index(inv[lab]) for lab in ("pelvis", "chest", "head"))
+    for j in (chest_t, head):
+        rel = W[:, pelvis].transpose(-1, -2) @ W[:, j]
+        twist = torch.rad2deg(torch.atan2(rel[:, 1, 0] - rel[:, 0, 1], rel[:, 0, 0] + rel[:, 1, 1]))  # about the vertical
+        np.testing.assert_allclose(twist.numpy(), yaw, atol=8.0, err_msg=body.joint_names[j])
 
 
 def test_retarget_bandai(bandai_files, anny_decimated):

@@ -233,11 +233,17 @@ def _retarget_bvh(
         skeleton), one matched joint further down each branch, so that the Kabsch fit below
         gets the twist from the source instead of an arbitrary one (it was 173 degrees off at
         the chest of ``Boxing_Toes.bvh``)."""
+        def vectors(ds):
+            return torch.stack([SCs[:, src_of[d]] - SCs[:, src_of[j]] for d in ds], 1)  # (F, k, 3)
+
         tg = first_matched(j, tchildren[j])
-        if len(tg) < 2 or spread(torch.stack([SCs[:, src_of[d]] - SCs[:, src_of[j]] for d in tg], 1)) > 0.05:
+        if len(tg) < 2 or spread(vectors(tg)) > 0.05:
             return tg
         deeper = [(first_matched(j, tchildren[d]) or [d])[0] for d in tg]
-        return deeper if spread(torch.stack([SCs[:, src_of[d]] - SCs[:, src_of[j]] for d in deeper], 1)) > 0.05 else tg
+        if spread(vectors(deeper)) > 0.05:
+            return deeper
+        # collinear either way: the swing below follows the first vector, so keep one that has a length
+        return deeper if bool((vectors(tg)[:, 0].norm(dim=-1).median() < 1e-9)) else tg
 
     SCs = (C @ Ps.unsqueeze(-1)).squeeze(-1)  # source positions in primocap axes (F,Js,3)
     A = C @ Gs @ C.T  # source world rotations in primocap axes (F,Js,3,3)
