@@ -61,8 +61,9 @@ class CaptureSettings:
     encoder_points: int = 1000
     """Points per frame given to the point-cloud encoder (random subset of larger clouds). The
     encoder was trained on 256 per frame, but reads more points better: on 8 validation clips at
-    1000 pts / 10 fps, per-vertex error 23.7 mm with 256 and 20.0 with 1000 (seed 1: 24 and 21;
-    the gain is the clip ``bow_happy``, 46 -> 19-22 mm, the others move by 1-2 mm either way)."""
+    1000 pts / 10 fps, per-vertex error 23.7 mm with 256 and 20.3 with 1000 (seed 1: 24 and 21;
+    the gain is the clip ``bow_happy``, 46 -> 19-22 mm, the others move by 1-2 mm either way;
+    previous point-cloud encoder)."""
     fit_points: int = 1000
     """Points per frame used in the Chamfer fit (random subset of larger clouds)."""
     surface_samples: int = 2000
