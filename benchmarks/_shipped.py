@@ -31,6 +31,11 @@ def clips_named(cache, split: str, names: str) -> list[int]:
     return picked
 
 
+def nearest_frames(t_out, t_in):
+    """Index, for each time of ``t_in`` (seconds), of the nearest time of ``t_out``."""
+    return np.abs(np.asarray(t_out)[None] - np.asarray(t_in)[:, None]).argmin(1)
+
+
 def looped_sample(body, seconds: float):
     """The shipped sample clip on ``body``, played back and forth (ping-pong) to last ``seconds``."""
     from primocap.cli import load_motion_any

@@ -26,7 +26,7 @@ def main():
     ap.add_argument("--encoder", default=None, help="point-cloud encoder checkpoint (default: the shipped one)")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    from _shipped import clips_named, shipped_models
+    from _shipped import clips_named, nearest_frames, shipped_models
     from scipy.spatial import cKDTree
 
     from primocap.capture.capture import CaptureSettings, capture
@@ -38,7 +38,7 @@ def main():
     m = cache.motion(clips_named(cache, "val", a.clip)[0])
     seq, gt = synthesize(m, body_full, SynthSettings(points=1000, fps=10, duration=min(4.0, m.duration - 0.05)))
     r = capture(seq, prior, enc, norm, body, body_full, CaptureSettings(**json.loads(a.settings)), seq.timestamps, progress=False)
-    gi = np.searchsorted(gt["timestamps"], seq.timestamps - 1e-6)
+    gi = nearest_frames(gt["timestamps"], seq.timestamps)
     with torch.no_grad():
         f = body_full(torch.as_tensor(r.shape)[None], torch.as_tensor(r.rotations), torch.as_tensor(r.trans))
         g = body_full(torch.as_tensor(gt["shape"]).float()[None], torch.as_tensor(gt["rotations"][gi]).float(),

@@ -51,7 +51,7 @@ def main():
     ap.add_argument("--frames", action="store_true", help="per input frame: per-vertex error, Chamfer of fit and ground truth")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    from _shipped import clips_named, shipped_models
+    from _shipped import clips_named, nearest_frames, shipped_models
 
     from primocap.capture.capture import CaptureSettings, capture
     from primocap.cli import load_motion_any
@@ -82,7 +82,7 @@ def main():
         print(f"| {name} | {e.mean():.0f} | " + " | ".join(f"{e[:, parts == p].mean():.0f}" for p in PARTS) + " |")
         print(f"|   per-frame mean, every 10th frame: {' '.join(f'{x:.0f}' for x in e.mean(1)[::10])} |", flush=True)
         if a.frames:
-            k = np.abs(gt["timestamps"][None] - seq.timestamps[:, None]).argmin(1)  # output frames nearest the input times
+            k = nearest_frames(gt["timestamps"], seq.timestamps)  # output frames at the input times
             P = [torch.as_tensor(p).float() for p in seq.points]
             w = settings.points_weight
             cf = chamfer_distance(P, list(V[k]), reduction="none", points_weight=w).numpy() * 1000

@@ -52,8 +52,9 @@ TRUNK = ("spine_low", "spine_mid", "chest", "neck", "neck_upper", "head", "l_col
 def check_trunk_untwisted(motion, body, max_deg=100.0):
     """No spine, neck, head or collar joint turns past ``max_deg`` from its rest pose relative
     to its parent. Bone directions alone cannot see a chest turned half-way round with the arms
-    turned back (the head then faces backwards): CMU's boxing skeleton, whose collars sit at the
-    neck, gave a 173-degree chest before the retargeting looked further down those branches."""
+    turned back (the head then faces backwards), as CMU's boxing skeleton, whose collars sit at
+    the neck, could give (173 degrees at the chest with the full-resolution body) before the
+    retargeting looked further down those branches; 01_03's collar reached 159 degrees."""
     R = motion.rotations.astype(np.float64)
     ang = np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))  # (F, J)
     trunk = [j for j, n in enumerate(body.joint_names) if body.semantic.get(n) in TRUNK]

@@ -227,23 +227,27 @@ def _retarget_bvh(
         s = torch.linalg.svdvals(_unit(V))
         return float((s[:, 1] / s[:, 0].clamp_min(1e-9)).median())
 
-    def branch_targets(j):
-        """First matched descendant per child branch, at least 1 cm away; where the source
-        vectors to them are collinear (e.g. collars placed at the neck, as in CMU's boxing
-        skeleton), one matched joint further down each branch, so that the Kabsch fit below
-        gets the twist from the source instead of an arbitrary one (it was 173 degrees off at
-        the chest of ``Boxing_Toes.bvh``)."""
-        def vectors(ds):
-            return torch.stack([SCs[:, src_of[d]] - SCs[:, src_of[j]] for d in ds], 1)  # (F, k, 3)
+    def source_vectors(j, ds):
+        """(F, k, 3) source vectors from the joint matched to target ``j`` to those matched to ``ds``."""
+        return torch.stack([SCs[:, src_of[d]] - SCs[:, src_of[j]] for d in ds], 1)
 
+    def branch_targets(j):
+        """-> (targets, spread): the first matched descendant per child branch, at least 1 cm
+        away; where the source vectors to them are collinear (e.g. collars placed at the neck,
+        as in CMU's boxing skeleton), one matched joint further down each branch, so that the
+        Kabsch fit below gets the twist from the source instead of an arbitrary one (it was 173
+        degrees off at the chest of ``Boxing_Toes.bvh``). ``spread``: whether the source vectors
+        to the targets are not collinear (at least two of them)."""
         tg = first_matched(j, tchildren[j])
-        if len(tg) < 2 or spread(vectors(tg)) > 0.05:
-            return tg
+        if len(tg) < 2:
+            return tg, False
+        if spread(source_vectors(j, tg)) > 0.05:
+            return tg, True
         deeper = [(first_matched(j, tchildren[d]) or [d])[0] for d in tg]
-        if spread(vectors(deeper)) > 0.05:
-            return deeper
+        if spread(source_vectors(j, deeper)) > 0.05:
+            return deeper, True
         # collinear either way: the swing below follows the first vector, so keep one that has a length
-        return deeper if bool((vectors(tg)[:, 0].norm(dim=-1).median() < 1e-9)) else tg
+        return (deeper if bool(source_vectors(j, tg)[:, 0].norm(dim=-1).median() < 1e-9) else tg), False
 
     SCs = (C @ Ps.unsqueeze(-1)).squeeze(-1)  # source positions in primocap axes (F,Js,3)
     A = C @ Gs @ C.T  # source world rotations in primocap axes (F,Js,3,3)
@@ -256,11 +260,11 @@ def _retarget_bvh(
         if src_of[j] < 0:
             G[j] = Gp
             continue
-        tg = branch_targets(j)
+        tg, spread_ok = branch_targets(j)
         U = torch.stack([rest_t[d] - rest_t[j] for d in tg]) if tg else torch.zeros(0, 3, dtype=torch.float64)
         if len(tg):
-            V = torch.stack([SCs[:, src_of[d]] - SCs[:, src_of[j]] for d in tg], 1)
-        if len(tg) >= 2 and torch.linalg.matrix_rank(_unit(U), tol=0.05) >= 2 and spread(V) > 0.05:
+            V = source_vectors(j, tg)
+        if spread_ok and torch.linalg.matrix_rank(_unit(U), tol=0.05) >= 2:
             Gpos = _kabsch(_unit(U), _unit(V), torch.ones(len(tg), dtype=torch.float64))
         elif len(tg) >= 1:
             u = (Gp @ U[0]).reshape(F, 3)
