@@ -13,11 +13,11 @@ def shipped_models(encoder=None):
     from primocap.body.registry import load_body
     from primocap.model.checkpoint import load_prior
     from primocap.model.config import Normalisation
-    from primocap.model.shipped import shipped_encoder_path, shipped_prior_path
+    from primocap.model.shipped import shipped_encoder_path, shipped_capture_prior_path
     from primocap.train.mapping import load_encoder
 
     body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
-    prior, meta = load_prior(shipped_prior_path(), body)
+    prior, meta = load_prior(shipped_capture_prior_path(), body)
     enc, _ = load_encoder(encoder or shipped_encoder_path(), body)
     return body, body_full, prior, enc, Normalisation(**meta["normalisation"])
 

@@ -1,6 +1,6 @@
 """Paper Fig. 5 at small scale: one latent code (m=1, D=256) vs four primitives (m=4, D=64),
-learned vs fixed segmentation, trained identically, then MPJPE vs sequence duration on the
-held-out split.
+learned vs fixed segmentation, trained identically (the ``primocap train prior`` recipe), then
+global and local MPJPE vs sequence duration on the held-out split.
 
     python benchmarks/bench_ablation.py --data CACHE --out runs/ablation [--steps 1500] [--minutes 15]
 
@@ -46,11 +46,12 @@ def main():
         model, meta = load_prior(run / "best.safetensors", body)
         results[name] = evaluate_prior(model, meta, motions, body, durations, max_windows=4)
     (a.out / "results.json").write_text(json.dumps(results, indent=1))
-    print("| preset | " + " | ".join(f"{d:g} s" for d in durations) + " |")
-    print("|---|" + "---:|" * len(durations))
-    for name, r in results.items():
-        print(f"| {name} | " + " | ".join(f"{e:.0f}" for e in r["mpjpe_mm"]) + " |")
-    print("\nMPJPE (mm) of auto-encoding held-out motions; training durations are 3-5 s.")
+    for key, what in (("mpjpe_mm", "global MPJPE"), ("local_mm", "local MPJPE (ground-truth root put back)")):
+        print(f"\n{what} (mm) of auto-encoding the {a.split} split; training durations are 3-5 s.\n")
+        print("| preset | " + " | ".join(f"{d:g} s" for d in durations) + " |")
+        print("|---|" + "---:|" * len(durations))
+        for name, r in results.items():
+            print(f"| {name} | " + " | ".join(f"{e:.0f}" for e in r[key]) + " |")
 
 
 if __name__ == "__main__":

@@ -1,53 +1,60 @@
-"""Split a prior's auto-encoding error on validation windows into global and local parts.
+"""Where a prior's auto-encoding error comes from, per split and per joint.
 
-    python benchmarks/diag_prior_errors.py CHECKPOINT CACHE [--split val]
+    python benchmarks/diag_prior_errors.py CHECKPOINT CACHE [--splits train,val,test] [--batch 64] [--joints]
 
-Prints global MPJPE, root position error, root-relative MPJPE and root orientation error.
+Decodes ``--batch`` random 3-5 s windows of each split (the training sampler without mirroring
+or time scaling, seed 1) from their posterior means and prints global MPJPE, local MPJPE
+(ground-truth root put back), root position and root orientation (see
+:mod:`primocap.body.metrics`); ``--joints`` adds each joint's local position error.
 """
+
+from __future__ import annotations
 
 import argparse
 
-import roma
 import torch
 
+from primocap.body.metrics import posed_joints
 from primocap.body.registry import load_body
 from primocap.data.prepare import MotionCache
 from primocap.model.checkpoint import load_prior
 from primocap.model.config import Normalisation
 from primocap.train.data import WindowSampler
-from primocap.train.prior import full_rotations
+from primocap.train.prior import batch_errors
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("checkpoint")
     ap.add_argument("cache")
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--splits", default="train,val,test")
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--joints", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(1)
     b = load_body("anny")
     c = MotionCache.load(a.cache)
     m, meta = load_prior(a.checkpoint, b)
     norm = Normalisation(**meta["normalisation"])
-    bt = WindowSampler(c, a.split, b.modelled_indices, norm, mirror=False, seed=1).batch(10_000_000, a.batch)
-    B, n = bt.t.shape
-    J = len(b.modelled_indices)
-    with torch.no_grad():
-        dec, _, _ = m(bt.pose6d, bt.trans, bt.t, bt.beta, sample=False)
-
-        def joints(p6, tr):
-            R = full_rotations(p6.reshape(B * n, J, 6), b.modelled_indices, b.num_joints)
-            return b(bt.beta.repeat_interleave(n, 0), R, (tr * norm.trans_scale).reshape(B * n, 3)).joints.reshape(B, n, -1, 3)
-
-        jp, jg = joints(dec.pose6d, dec.trans), joints(bt.pose6d, bt.trans)
-        rel = (jp - jp[:, :, :1]) - (jg - jg[:, :, :1])
-        Rp = full_rotations(dec.pose6d, b.modelled_indices, b.num_joints)[:, :, 0]
-        Rg = full_rotations(bt.pose6d, b.modelled_indices, b.num_joints)[:, :, 0]
-    print(f"global MPJPE        {float((jp - jg).norm(dim=-1).mean()) * 1000:.1f} mm")
-    print(f"root position error {float((jp[:, :, 0] - jg[:, :, 0]).norm(dim=-1).mean()) * 1000:.1f} mm")
-    print(f"root-relative MPJPE {float(rel.norm(dim=-1).mean()) * 1000:.1f} mm")
-    print(f"root orientation    {float(roma.rotmat_geodesic_distance(Rp, Rg).mean()) * 57.2958:.1f} deg")
+    print("| split | MPJPE (mm) | local (mm) | root position (mm) | root orientation (deg) |")
+    print("|---|---:|---:|---:|---:|")
+    per_joint = {}
+    for split in a.splits.split(","):
+        bt = WindowSampler(c, split, b.modelled_indices, norm, mirror=False, seed=1).batch(10_000_000, a.batch)
+        with torch.no_grad():
+            dec, _, _ = m(bt.pose6d, bt.trans, bt.t, bt.beta, sample=False)
+            e = batch_errors(b, dec, bt, norm)
+            s = norm.trans_scale
+            local6d = torch.cat([bt.pose6d[..., :1, :], dec.pose6d[..., 1:, :]], dim=-2)
+            jl = posed_joints(b, local6d, bt.trans * s, bt.beta)
+            jg = posed_joints(b, bt.pose6d, bt.trans * s, bt.beta)
+            per_joint[split] = (jl - jg).norm(dim=-1).mean((0, 1)) * 1000
+        print(f"| {split} | {e['mpjpe_mm']:.1f} | {e['local_mm']:.1f} | {e['root_mm']:.1f} | {e['root_deg']:.1f} |")
+    if a.joints:
+        print("\n| joint | " + " | ".join(per_joint) + " |")
+        print("|---|" + "---:|" * len(per_joint))
+        for j, name in enumerate(b.joint_names):
+            print(f"| {name} | " + " | ".join(f"{float(v[j]):.0f}" for v in per_joint.values()) + " |")
 
 
 if __name__ == "__main__":

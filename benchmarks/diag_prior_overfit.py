@@ -1,70 +1,108 @@
-"""How fast can the prior fit a fixed handful of training windows? (an optimisation-speed check)
+"""How fast does the prior fit a fixed handful of training windows? What does each part of the recipe buy?
 
-    python benchmarks/diag_prior_overfit.py CACHE [--preset cpu] [--batch 16] [--steps 800] [--lr 3e-4]
-        [--kl 1e-4] [--no-sample] [--fp32] [--grad-clip 1.0]
+    python benchmarks/diag_prior_overfit.py CACHE [--recipes shipped,new,...] [--steps 400] [--every 100]
+        [--batch 16] [--vae] [--threads 1]
 
-Trains a fresh prior of ``--preset`` on one fixed batch of ``--batch`` training windows (64
-frames each, the losses of ``primocap train prior``, KL without annealing) and prints, every 100
-steps, the pose loss, the per-segment loss, the KL, the gradient norm (before clipping) and the MPJPE (mm) of the batch decoded from
-the means. ``--kl 0 --no-sample`` makes it a plain autoencoder.
+Trains a fresh prior on one fixed batch of ``--batch`` training windows (64 frames each, seed 5)
+as a plain auto-encoder (decoding the means, no KL; ``--vae`` adds the KL of ``primocap train
+prior`` and sampling) and prints, for each recipe, a table row every ``--every`` steps: global
+MPJPE, root position, local MPJPE (ground-truth root put back), root orientation (see
+:mod:`primocap.body.metrics`), the 6D pose loss and the gradient norm before clipping.
+
+Recipes: ``shipped`` is the first prior's recipe (``cpu-v1`` preset, random yaw per window,
+per-vertex term on 64 frames, lr 3e-4); ``new`` is ``primocap train prior``'s defaults with the
+``cpu`` preset; ``new-X`` is ``new`` with one part switched back (see :data:`RECIPES`).
+Dropout and time-scaling are off in every recipe: they regularise, they do not speed fitting.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import time
 
 import torch
+
+# name -> (preset overrides, training overrides), applied on top of the new recipe
+SHIPPED_MODEL = dict(query_time_bias=False, encoder_norm=False, encoder_time_frequencies=None, segment_time=False, time_frequencies=8)
+RECIPES = {
+    "shipped": (SHIPPED_MODEL, dict(canonical=False, vertex_frames=64, joints=0.0, lr=3e-4)),
+    "new": ({}, {}),
+    "new-vertex64": ({}, dict(vertex_frames=64, joints=0.0)),
+    "new-random-yaw": ({}, dict(canonical=False)),
+    "new-no-query-bias": (dict(query_time_bias=False), {}),
+    "new-no-encoder-norm": (dict(encoder_norm=False), {}),
+    "new-shipped-time-encoding": (dict(encoder_time_frequencies=None, segment_time=False, time_frequencies=8), {}),
+    "new-lr3e-4": ({}, dict(lr=3e-4)),
+    "new-joints1": ({}, dict(joints=1.0)),
+    "new-no-3d": ({}, dict(joints=0.0)),
+    "new-clip10": ({}, dict(clip=10.0)),
+    "new-joints3": ({}, dict(joints=3.0)),
+    "new-j1-trans10": ({}, dict(joints=1.0, trans=10.0)),
+}
+
+
+def run(cache, body, name: str, a) -> list[dict]:
+    from primocap.model.config import Normalisation, preset
+    from primocap.model.prior import MotionPrior
+    from primocap.train.data import WindowSampler
+    from primocap.train.losses import LossWeights
+    from primocap.train.prior import TrainPriorConfig, batch_errors, training_step
+
+    model_over, train_over = RECIPES[name]
+    defaults = TrainPriorConfig(data=a.cache, out=a.cache)
+    tr = dict(canonical=defaults.canonical_heading, vertex_frames=defaults.vertex_frames, joints=LossWeights().joints, lr=defaults.lr,
+              clip=defaults.grad_clip, trans=LossWeights().trans)
+    tr.update(train_over)
+    torch.manual_seed(0)
+    mod = body.modelled_indices
+    norm = Normalisation(frames=64, canonical_heading=tr["canonical"])
+    model = MotionPrior(preset("cpu", num_joints=len(mod), shape_dim=body.shape_dim, dropout=0.0, **model_over))
+    opt = torch.optim.AdamW(model.parameters(), lr=tr["lr"])
+    b = WindowSampler(cache, "train", mod, norm, mirror=False, seed=5).batch(0, a.batch)
+    w = LossWeights(kl=1e-4 if a.vae else 0.0, kl_anneal_steps=0, joints=tr["joints"], trans=tr["trans"])
+    gen = torch.Generator().manual_seed(0)
+    net = lambda *x: model(*x, sample=a.vae)  # noqa: E731
+    rows, t0 = [], time.time()
+    for step in range(1, a.steps + 1):
+        L = training_step(net, model, opt, b, body, mod, norm, w, step, tr["vertex_frames"], gen, grad_clip=tr["clip"])
+        if step % a.every == 0 or step == a.steps:
+            model.eval()
+            with torch.no_grad():
+                d2, _, _ = model(b.pose6d, b.trans, b.t, b.beta, sample=False)
+            model.train()
+            r = {"recipe": name, "step": step, "s": time.time() - t0, **batch_errors(body, d2, b, norm)}
+            r.update(pose=float(L["rec_pose"].detach()), grad=float(L["grad_norm"]))
+            rows.append(r)
+            print(f"| {name} | {step} | {r['s']:.0f} | {r['mpjpe_mm']:.0f} | {r['root_mm']:.0f} | {r['local_mm']:.0f} | "
+                  f"{r['root_deg']:.1f} | {r['pose']:.4f} | {r['grad']:.2f} |", flush=True)  # fmt: skip
+    return rows
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("cache")
-    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--recipes", default=",".join(RECIPES), help=f"comma-separated, of: {', '.join(RECIPES)}")
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--every", type=int, default=100)
     ap.add_argument("--batch", type=int, default=16)
-    ap.add_argument("--steps", type=int, default=800)
-    ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--kl", type=float, default=1e-4)
-    ap.add_argument("--vertex", type=float, default=10.0, help="lambda_3D (0: no per-vertex loss)")
-    ap.add_argument("--no-sample", action="store_true", help="decode the means (no reparametrisation noise)")
-    ap.add_argument("--fp32", action="store_true", help="no bf16 autocast")
-    ap.add_argument("--grad-clip", type=float, default=1.0, help="gradient norm clip (as primocap train prior)")
+    ap.add_argument("--vae", action="store_true", help="KL 1e-4 and sampled codes instead of a plain auto-encoder")
+    ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(a.threads)
     from primocap.body.registry import load_body
     from primocap.data.prepare import MotionCache
-    from primocap.model.config import Normalisation, preset
-    from primocap.model.prior import MotionPrior
-    from primocap.train.data import WindowSampler
-    from primocap.train.losses import LossWeights
-    from primocap.train.prior import mpjpe_batch, training_step
 
-    torch.manual_seed(0)
+    names = [n for n in a.recipes.split(",") if n]
+    bad = [n for n in names if n not in RECIPES]
+    if bad:
+        raise SystemExit(f"unknown recipe {', '.join(bad)}; choose from {', '.join(RECIPES)}")
     body = load_body("anny", resolution="decimated")
     cache = MotionCache.load(a.cache)
-    mod = body.modelled_indices
-    norm = Normalisation(frames=64)
-    model = MotionPrior(preset(a.preset, num_joints=len(mod), shape_dim=body.shape_dim))
-    print(f"{a.preset}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters, {a.batch} fixed windows")
-    opt = torch.optim.AdamW(model.parameters(), lr=a.lr)
-    b = WindowSampler(cache, "train", mod, norm, mirror=False, seed=5).batch(0, a.batch)
-    w = LossWeights(kl=a.kl, kl_anneal_steps=0, vertex=a.vertex)
-    gen = torch.Generator().manual_seed(0)
-    t0 = time.time()
-    print("| step | seconds | pose loss | segment loss | KL | gradient norm | MPJPE (mm) |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
-    net = functools.partial(model, sample=not a.no_sample)
-    for step in range(1, a.steps + 1):
-        L = training_step(net, model, opt, b, body, mod, norm, w, step, 64 if a.vertex else 0, gen, bf16=not a.fp32, grad_clip=a.grad_clip)
-        L = {k: float(v.detach()) for k, v in L.items()}
-        if step % 100 == 0 or step == 1:
-            model.eval()
-            with torch.no_grad():
-                d2, _, _ = model(b.pose6d, b.trans, b.t, b.beta, sample=False)
-            model.train()
-            print(f"| {step} | {time.time() - t0:.0f} | {L['rec_pose']:.4f} | {L['segment']:.4f} | "
-                  f"{L['kl']:.0f} | {L['grad_norm']:.2f} | {mpjpe_batch(body, d2, b, mod, norm):.0f} |", flush=True)  # fmt: skip
+    print(f"{a.batch} fixed training windows, {'VAE' if a.vae else 'plain auto-encoder'}, one seed, {a.threads} thread(s)\n")
+    print("| recipe | step | seconds | MPJPE (mm) | root pos (mm) | local (mm) | root (deg) | 6D pose loss | grad norm |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for n in names:
+        run(cache, body, n, a)
 
 
 if __name__ == "__main__":

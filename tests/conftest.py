@@ -96,3 +96,13 @@ def sliding_body(anny_decimated):
             return anny_decimated(torch.zeros(6), anny_decimated.identity_pose(T), tr).vertices.numpy()
 
     return make
+
+
+@pytest.fixture(scope="session")
+def sample_cache(tmp_path_factory) -> Path:
+    """A motion cache of the shipped sample clip (no shared data needed), split "train"."""
+    from primocap.data.prepare import prepare_cache
+    from primocap.model.shipped import ASSETS
+
+    root = tmp_path_factory.mktemp("sample-cache")
+    return prepare_cache([ASSETS / "samples" / "01_03.bvh"], root / "cache", workers=1)

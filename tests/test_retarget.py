@@ -26,13 +26,42 @@ CMU_CLIPS = {"01_01.bvh": "cmu", "01_03.bvh": "cmu", "Boxing_Toes.bvh": "boxing"
 
 
 def check_agreement(bvh, motion, body, mean_min=0.95, each_min=0.9):
+    """Bone directions agree, except the pelvis' offsets to the hip sockets and the lower back: the
+    pelvis follows the hip axis and the trunk (the same convention from every skeleton), so those
+    short offsets, which say where a skeleton puts its joints, keep the target's own geometry;
+    the hip axis itself must agree."""
     ag = bone_direction_agreement(bvh, motion, body)
-    assert len(ag) >= 15, ag  # spine, neck, both arms and legs
+    pelvis = next(n for n, lab in body.semantic.items() if lab == "pelvis")
+    ag = {k: v for k, v in ag.items() if not k.startswith(f"{pelvis}->")}
+    check_hip_axis(bvh, motion, body)
+    assert len(ag) >= 13, ag  # spine, neck, both arms and legs
     vals = np.array(list(ag.values()))
     worst = min(ag, key=ag.get)
     assert vals.mean() > mean_min, ag
     assert vals.min() > each_min, f"{worst}: {ag[worst]:.3f}"
     return ag
+
+
+def check_hip_axis(bvh, motion, body, min_cos=0.97):
+    """The posed body's hip axis (right -> left thigh joint) follows the source's."""
+    rep = motion.meta["retarget"]
+    names = list(bvh.names)
+    src = {lab: names.index(n) for n, lab in rep.mapping.items()}
+    tgt = {lab: body.joint_names.index(n) for n, lab in body.semantic.items()}
+    _, Ps = bvh.forward_kinematics()
+    up = np.zeros(3)
+    up["XYZ".index(rep.up_axis[1])] = 1.0 if rep.up_axis[0] == "+" else -1.0
+    from primocap.geometry.rotations import rotation_between
+
+    C = rotation_between(torch.as_tensor(up), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).round().numpy()
+    P = Ps @ C.T
+    R, tr, sh = motion.torch()
+    with torch.no_grad():
+        J = body(sh[None], R, tr).joints.double().numpy()
+    a = J[:, tgt["l_thigh"]] - J[:, tgt["r_thigh"]]
+    b = P[:, src["l_thigh"]] - P[:, src["r_thigh"]]
+    cos = (a * b).sum(-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    assert cos.mean() > min_cos, cos.mean()
 
 
 def check_motion(bvh, motion, body):
@@ -91,8 +120,8 @@ def test_retarget_cmu_dev(cmu_dev, anny_decimated, clip):
     assert rep.units == ("cmu" if clip.startswith("01_") else "cm")
     check_motion(bvh, m, body)
     ag = check_agreement(bvh, m, body)
-    if rep.map_name == "cmu":  # one-to-one with Anny's cmu_mb rig
-        assert min(ag.values()) > 0.99
+    if rep.map_name == "cmu":  # one-to-one with Anny's cmu_mb rig (but its passive joints: mid spine, upper neck)
+        assert min(ag.values()) > 0.98
     check_trunk_untwisted(m, body)
     check_ground_and_height(body, m)
 

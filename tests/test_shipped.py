@@ -3,7 +3,7 @@
 import numpy as np
 
 from primocap.model.checkpoint import load_prior
-from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_prior_path
+from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_capture_prior_path
 from primocap.train.mapping import load_encoder
 from primocap.train.pose_vae import load_pose_vae
 
@@ -14,7 +14,7 @@ def test_shipped_models_load_and_capture(anny_decimated, anny_full):
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.config import Normalisation
 
-    prior, meta = load_prior(shipped_prior_path(), anny_decimated)
+    prior, meta = load_prior(shipped_capture_prior_path(), anny_decimated)
     enc, emeta = load_encoder(shipped_encoder_path(), anny_decimated)
     load_pose_vae(ASSETS / "pose_vae_anny.safetensors", anny_decimated)
     assert "CC-BY-NC-4.0" in meta["licence"] and "CC-BY-NC-4.0" in emeta["licence"]

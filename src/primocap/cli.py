@@ -180,9 +180,9 @@ class EvaluatePriorCmd:
         if self.json:
             print(json.dumps(res))
         else:
-            print("duration_s  mpjpe_mm  windows")
-            for d, e, n in zip(res["durations"], res["mpjpe_mm"], res["windows"]):
-                print(f"{d:>10.1f}  {e:>8.1f}  {n:>7d}")
+            print("duration_s  mpjpe_mm  local_mm  root_mm  root_deg  windows")
+            for d, e, lo, r, rd, n in zip(*(res[k] for k in ("durations", "mpjpe_mm", "local_mm", "root_mm", "root_deg", "windows"))):
+                print(f"{d:>10.1f}  {e:>8.1f}  {lo:>8.1f}  {r:>7.1f}  {rd:>8.1f}  {n:>7d}")
 
 
 @dataclass
@@ -214,7 +214,7 @@ class CaptureCmd:
     """At the start of the refinement, also try each forearm straightened and keep, per half second, what fits best
     (guards against a forearm folded back onto the upper arm; --no-unfold: off)."""
     checkpoint: Path | None = None
-    """Motion-prior checkpoint (default: the shipped one)."""
+    """Motion-prior checkpoint (default: the shipped prior the shipped encoder maps into, prior_anny_v1)."""
     encoder: Path | None = None
     """Point-cloud encoder checkpoint (default: the shipped one)."""
     device: Literal["cpu", "cuda"] = "cpu"
@@ -236,7 +236,7 @@ class CaptureCmd:
         from primocap.io.pointclouds import read_sequence
         from primocap.model.checkpoint import load_prior
         from primocap.model.config import Normalisation
-        from primocap.model.shipped import shipped_encoder_path, shipped_prior_path
+        from primocap.model.shipped import shipped_capture_prior_path, shipped_encoder_path
         from primocap.train.mapping import load_encoder
 
         check_output_path(self.out, self.force)
@@ -260,7 +260,7 @@ class CaptureCmd:
                 raise PrimocapError(f"cannot read timestamps ({e})", self.timestamps) from None
         t_out = output_timestamps(seq, self.fps, t_file)
         body = load_body("anny", "decimated")
-        prior, meta = load_prior(self.checkpoint or shipped_prior_path(), body)
+        prior, meta = load_prior(self.checkpoint or shipped_capture_prior_path(), body)
         enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
         norm = Normalisation(**meta["normalisation"])
         body_full = load_body("anny", "full")
@@ -315,6 +315,7 @@ class BenchmarkCmd:
     shard: str = "0/1"
     """i/n: run every n-th job starting at i (merge shards with `primocap benchmark merge`)."""
     checkpoint: Path | None = None
+    """Motion-prior checkpoint (default: the shipped prior the shipped encoder maps into, prior_anny_v1)."""
     encoder: Path | None = None
     pose_vae: Path | None = None
     """Per-frame pose VAE for perframe-slerp (default: the shipped one)."""
@@ -328,7 +329,7 @@ class BenchmarkCmd:
         from primocap.io.atomic import check_output_path
         from primocap.model.checkpoint import load_prior
         from primocap.model.config import Normalisation
-        from primocap.model.shipped import asset_path, shipped_encoder_path, shipped_prior_path
+        from primocap.model.shipped import asset_path, shipped_capture_prior_path, shipped_encoder_path
         from primocap.train.mapping import load_encoder
         from primocap.train.pose_vae import load_pose_vae
 
@@ -348,7 +349,7 @@ class BenchmarkCmd:
         if self.iters < 0 or self.refine_iters < 0:
             raise PrimocapError("--iters and --refine-iters must be >= 0")
         body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
-        prior, meta = load_prior(self.checkpoint or shipped_prior_path(), body)
+        prior, meta = load_prior(self.checkpoint or shipped_capture_prior_path(), body)
         enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
         pv = None
         if "perframe-slerp" in methods:
@@ -434,7 +435,7 @@ class DemoCmd:
         from primocap.io.atomic import atomic_path, check_output_path
         from primocap.model.checkpoint import load_prior
         from primocap.model.config import Normalisation
-        from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_prior_path
+        from primocap.model.shipped import ASSETS, shipped_capture_prior_path, shipped_encoder_path
         from primocap.train.mapping import load_encoder
         from primocap.viz.html import write_viewer
         from primocap.viz.render import plot_per_frame, render_frames, write_gif, write_mp4
@@ -442,7 +443,7 @@ class DemoCmd:
         check_output_path(self.out, self.force)
         clip = ASSETS / "samples" / "01_03.bvh"
         body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
-        prior, meta = load_prior(shipped_prior_path(), body)
+        prior, meta = load_prior(shipped_capture_prior_path(), body)
         enc, _ = load_encoder(shipped_encoder_path(), body)
         norm = Normalisation(**meta["normalisation"])
         print(f"1/4 synthesizing {self.points} points/frame at {self.fps:g} fps from {clip.name} ({self.views} views)")

@@ -87,6 +87,9 @@ MODELLED_JOINTS = [
     "RightShoulder", "RightArm", "RightForeArm", "RightHand", "RightUpLeg", "RightLeg", "RightFoot",
 ]  # fmt: skip
 
+#: joints only some source skeletons have (CMU's ASF: yes; Bandai Namco: no): never driven
+PASSIVE_LABELS = frozenset({"l_hipjoint", "r_hipjoint", "spine_mid", "neck_upper"})
+
 SEMANTIC = {
     "Hips": "pelvis", "LowerBack": "spine_low", "Spine": "spine_mid", "Spine1": "chest",
     "Neck": "neck", "Neck1": "neck_upper", "Head": "head",
@@ -154,6 +157,7 @@ class AnnyBody(BodyModel):
         self.shape_dim = len(PHENOTYPE_LABELS)
         self.modelled_joints = list(MODELLED_JOINTS)
         self.semantic = {n: SEMANTIC[n] for n in self.joint_names if n in SEMANTIC}
+        self.passive_labels = PASSIVE_LABELS
         self.register_buffer("_faces", model.get_triangular_faces().long(), persistent=False)
 
     @property

@@ -47,6 +47,10 @@ class BodyModel(nn.Module):
             (``pelvis``, ``spine_low``, ``spine_mid``, ``chest``, ``neck``, ``head``,
             ``l_collar``, ``l_upperarm``, ``l_forearm``, ``l_hand``, ``l_thigh``, ``l_shin``,
             ``l_foot``, ``l_toe`` and the ``r_`` twins).
+        passive_labels: semantic labels of joints that retargeting never drives: they keep their
+            rest pose relative to their parent, and the joints below keep their world rotations.
+            Every source skeleton then gives the same representation (Anny: the hip joints, the
+            mid spine and the upper neck, which only some skeletons have).
     """
 
     body_id: str
@@ -55,6 +59,7 @@ class BodyModel(nn.Module):
     modelled_joints: list[str]
     shape_dim: int
     semantic: dict[str, str]
+    passive_labels: frozenset[str] = frozenset()
 
     @property
     def num_joints(self) -> int:

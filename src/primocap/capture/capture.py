@@ -28,11 +28,11 @@ from tqdm import tqdm
 
 from primocap.errors import PrimocapError
 from primocap.evaluate.metrics import chamfer_distance
-from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_6d, rotmat_to_axis_angle, sixd_to_rotmat
+from primocap.geometry.rotations import axis_angle_to_rotmat, rotation_z, rotmat_to_6d, rotmat_to_axis_angle, sixd_to_rotmat
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
-from primocap.train.prior import full_rotations
+from primocap.body.metrics import full_rotations
 
 
 @dataclass
@@ -209,8 +209,8 @@ class WindowFit:
         if self.use_residual:
             p6 = rotmat_to_6d(sixd_to_rotmat(p6) @ axis_angle_to_rotmat(knot_interp(self.dpose, t_norm)))
         R = full_rotations(p6, self.body.modelled_indices, self.body.num_joints)
-        Ry = _turn_z(self.yaw[0])
-        R = torch.cat([(_turn_z(self.yaw[0] + self.flip) @ R[:, 0])[:, None], R[:, 1:]], dim=1)  # the flip turns the body only
+        Ry = rotation_z(self.yaw[0])
+        R = torch.cat([(rotation_z(self.yaw[0] + self.flip) @ R[:, 0])[:, None], R[:, 1:]], dim=1)  # the flip turns the body only
         T = (dec.trans[0] * self.norm.trans_scale) @ Ry.T + self.center + self.offset
         if self.use_residual:
             T = T + 0.1 * knot_interp(self.dtrans, t_norm)
@@ -368,13 +368,6 @@ def unfold_joints(body, labels) -> list[int]:
     labels = set(labels)
     names = [body.joint_names[i] for i in body.modelled_indices]
     return [k for k, n in enumerate(names) if body.semantic.get(n) in labels]
-
-
-def _turn_z(angle: torch.Tensor) -> torch.Tensor:
-    """(3, 3) rotation by ``angle`` (radians, 0-d tensor) about the vertical (+z) axis."""
-    c, s_ = torch.cos(angle), torch.sin(angle)
-    z, o = torch.zeros_like(c), torch.ones_like(c)
-    return torch.stack([c, -s_, z, s_, c, z, z, z, o]).reshape(3, 3)
 
 
 def knot_interp(values: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

@@ -7,8 +7,11 @@ Method (rotation transfer with a per-bone alignment fitted on the clip):
 2. The source world is turned into primocap's (Z up) by a fixed axis change ``C`` found from
    the data (the mean pelvis->head direction, snapped to a signed axis; Y for most BVH files).
 3. For every matched target joint a *positional* world rotation is built per frame from the
-   source joint positions: pelvis and chest by Kabsch on the vectors to their matched
-   descendants, limbs by the smallest swing from their parent's rotation onto the source bone
+   source joint positions: the pelvis from the hip axis (right -> left thigh) and the trunk
+   direction (hips' midpoint -> chest), which every skeleton places alike, so that a person
+   standing upright gets an upright pelvis from any source (the vectors to the pelvis'
+   own children depend on where each skeleton puts its lower-back joint); the chest by Kabsch
+   on the vectors to its matched descendants, limbs by the smallest swing from their parent's rotation onto the source bone
    direction. It fixes bone directions but not twist. Where the source vectors to the matched
    descendants are collinear (CMU skeletons put the collars at the neck, or at the chest joint
    itself), the matched joints one step further down each branch are used, and if those are
@@ -19,7 +22,8 @@ Method (rotation transfer with a per-bone alignment fitted on the clip):
    the rotation closest, over the clip, to the positional rotations of step 3 (orthogonal
    Procrustes). This absorbs T-pose vs A-pose, foreign bone axes (e.g. Bandai Namco's rest pose
    with every bone along X) and antiparallel rest bones, without guessing.
-5. Unmatched target joints keep their rest pose relative to their parent; the root translation
+5. Unmatched target joints, and the body's ``passive_labels`` (joints only some skeletons
+   have), keep their rest pose relative to their parent; the root translation
    is the source pelvis trajectory scaled by the leg-length ratio; the body's height is
    estimated from the source leg length; finally the motion is shifted vertically so the
    feet touch the ground (z = 0).
@@ -202,7 +206,8 @@ def _retarget_bvh(
     tparents = body.parents
     tnames = body.joint_names
     Jt = len(tnames)
-    src_of = [label_src.get(body.semantic.get(n, ""), -1) for n in tnames]
+    passive = getattr(body, "passive_labels", frozenset())
+    src_of = [-1 if body.semantic.get(n) in passive else label_src.get(body.semantic.get(n, ""), -1) for n in tnames]
     tchildren = [[] for _ in range(Jt)]
     for j, p in enumerate(tparents):
         if p >= 0:
@@ -249,6 +254,18 @@ def _retarget_bvh(
         # collinear either way: the swing below follows the first vector, so keep one that has a length
         return (deeper if bool(source_vectors(j, tg)[:, 0].norm(dim=-1).median() < 1e-9) else tg), False
 
+    tlab = {lab: tnames.index(n) for n, lab in body.semantic.items() if n in tnames}
+    trunk = next((lab for lab in ("chest", "neck", "head") if lab in label_src and lab in tlab), None)
+    hips_ok = all(lab in label_src and lab in tlab for lab in ("l_thigh", "r_thigh")) and trunk is not None
+
+    def pelvis_frame(P, ix):
+        """(..., 2, 3) orthonormal (lateral, up): hip sockets right -> left, and the trunk from
+        their midpoint towards ``trunk``, orthogonalised."""
+        lat = _unit(P[..., ix["l_thigh"], :] - P[..., ix["r_thigh"], :])
+        up = P[..., ix[trunk], :] - 0.5 * (P[..., ix["l_thigh"], :] + P[..., ix["r_thigh"], :])
+        up = _unit(up - (up * lat).sum(-1, keepdim=True) * lat)
+        return torch.stack([lat, up], -2)
+
     SCs = (C @ Ps.unsqueeze(-1)).squeeze(-1)  # source positions in primocap axes (F,Js,3)
     A = C @ Gs @ C.T  # source world rotations in primocap axes (F,Js,3,3)
     eye = torch.eye(3, dtype=torch.float64).expand(F, 3, 3)
@@ -264,7 +281,9 @@ def _retarget_bvh(
         U = torch.stack([rest_t[d] - rest_t[j] for d in tg]) if tg else torch.zeros(0, 3, dtype=torch.float64)
         if len(tg):
             V = source_vectors(j, tg)
-        if spread_ok and torch.linalg.matrix_rank(_unit(U), tol=0.05) >= 2:
+        if j == 0 and hips_ok:  # the pelvis: hip axis and trunk direction, whatever the skeleton's pelvis joints
+            Gpos = _kabsch(pelvis_frame(rest_t, tlab), pelvis_frame(SCs, label_src), torch.ones(2, dtype=torch.float64))
+        elif spread_ok and torch.linalg.matrix_rank(_unit(U), tol=0.05) >= 2:
             Gpos = _kabsch(_unit(U), _unit(V), torch.ones(len(tg), dtype=torch.float64))
         elif len(tg) >= 1:
             u = (Gp @ U[0]).reshape(F, 3)
@@ -334,7 +353,8 @@ def bone_direction_agreement(bvh, motion: Motion, body: BodyModel) -> dict[str, 
         J = body(sh[None], R, tr).joints.double().numpy()
     rest = body.rest_joints(sh[None])[0].detach().double().numpy()
     tnames = body.joint_names
-    src_of = [label_src.get(body.semantic.get(n, ""), -1) for n in tnames]
+    passive = getattr(body, "passive_labels", frozenset())
+    src_of = [-1 if body.semantic.get(n) in passive else label_src.get(body.semantic.get(n, ""), -1) for n in tnames]
     out = {}
     for j, n in enumerate(tnames):
         if src_of[j] < 0:

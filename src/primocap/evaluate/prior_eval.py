@@ -15,50 +15,60 @@ import torch
 from primocap.data.motion import Motion
 from primocap.geometry.rotations import rotmat_to_6d
 from primocap.model.config import Normalisation
-from primocap.train.prior import full_rotations
+from primocap.body.metrics import motion_errors
 
 DEFAULT_DURATIONS = (0.2, 0.5, 1, 2, 3, 4, 5, 6, 8)
 
 
 def window_batch(motion: Motion, start: float, duration: float, modelled: list[int], norm: Normalisation):
-    """One window of a motion as model inputs: pose6d (1,n,J,6), trans (1,n,3), t (1,n), beta (1,S), center (3,)."""
+    """One window of a motion as model inputs: pose6d (1,n,J,6), trans (1,n,3), t (1,n), beta (1,S),
+    normalised by ``norm`` (:meth:`Normalisation.window`), and the frame indices."""
     t = motion.timestamps - motion.timestamps[0]
     idx = np.nonzero((t >= start - 1e-9) & (t <= start + duration + 1e-9))[0]
     R = torch.as_tensor(motion.rotations[idx][:, modelled])
-    tr = torch.as_tensor(motion.trans[idx])
-    center = torch.cat([tr[:, :2].mean(0), torch.zeros(1)])
+    root, trn, _, _ = norm.window(R[:, 0], torch.as_tensor(motion.trans[idx]))
+    R = torch.cat([root[:, None], R[:, 1:]], dim=1)
     tn = torch.as_tensor(((t[idx] - t[idx[0]]) / duration).astype(np.float32))
     beta = torch.as_tensor(motion.shape)
-    return rotmat_to_6d(R)[None], ((tr - center) / norm.trans_scale)[None], tn[None], beta[None], center, idx
+    return rotmat_to_6d(R)[None], trn[None], tn[None], beta[None], idx
+
+
+def window_starts(motion: Motion, duration: float, max_windows: int) -> tuple[np.ndarray, float]:
+    """Starts of the non-overlapping windows of ``duration`` s, and the duration to use: a clip
+    at most one frame interval shorter than ``duration`` gives one window, the whole clip."""
+    d = duration
+    if motion.duration + 1e-6 < d:
+        dt = float(np.median(np.diff(motion.timestamps))) if motion.num_frames > 1 else 0.0
+        if motion.duration + dt + 1e-6 < d:
+            return np.zeros(0), d
+        d = motion.duration
+    return np.arange(0, motion.duration - d + 1e-6, d)[:max_windows], d
 
 
 @torch.no_grad()
 def evaluate_prior(model, meta: dict, motions: list[Motion], body, durations=DEFAULT_DURATIONS, max_windows: int = 8) -> dict:
-    """-> {"durations": [...], "mpjpe_mm": [...], "windows": [...]} (NaN where no motion is long enough)."""
+    """-> {"durations", "mpjpe_mm", "local_mm", "root_mm", "root_deg", "windows"}: one entry per
+    duration, each error the mean over windows (NaN where no motion is long enough); see
+    :func:`primocap.body.metrics.motion_errors`."""
     norm = Normalisation(**{k: v for k, v in meta["normalisation"].items()})
     modelled = body.modelled_indices
-    res = {"durations": [], "mpjpe_mm": [], "windows": []}
+    keys = ("mpjpe_mm", "local_mm", "root_mm", "root_deg")
+    res = {"durations": [], **{k: [] for k in keys}, "windows": []}
     for d in durations:
-        errs = []
+        rows = []
         for m in motions:
-            if m.duration + 1e-6 < d:
-                continue
-            starts = np.arange(0, m.duration - d + 1e-6, d)[:max_windows]
+            starts, dm = window_starts(m, float(d), max_windows)
             for s in starts:
-                p6, tr, t, beta, center, idx = window_batch(m, float(s), float(d), modelled, norm)
+                p6, tr, t, beta, idx = window_batch(m, float(s), dm, modelled, norm)
                 if p6.shape[1] < 2:
                     continue
                 dec, _, _ = model(p6, tr, t, beta, sample=False)
-                Rp = full_rotations(dec.pose6d[0], modelled, body.num_joints)
-                Tp = dec.trans[0] * norm.trans_scale + center
-                Rg = full_rotations(p6[0], modelled, body.num_joints)
-                Tg = tr[0] * norm.trans_scale + center
-                jp = body(beta, Rp, Tp).joints
-                jg = body(beta, Rg, Tg).joints
-                errs.append(float((jp - jg).norm(dim=-1).mean() * 1000))
+                sc = norm.trans_scale
+                rows.append(motion_errors(body, dec.pose6d, dec.trans * sc, p6, tr * sc, beta))
         res["durations"].append(float(d))
-        res["mpjpe_mm"].append(float(np.mean(errs)) if errs else float("nan"))
-        res["windows"].append(len(errs))
+        for k in keys:
+            res[k].append(float(np.mean([r[k] for r in rows])) if rows else float("nan"))
+        res["windows"].append(len(rows))
     return res
 
 

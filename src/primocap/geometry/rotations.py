@@ -101,3 +101,29 @@ def slerp_rotmat(R0: torch.Tensor, R1: torch.Tensor, w: torch.Tensor) -> torch.T
     """Spherical interpolation between rotation matrices, (..., 3, 3) x2 and weight (...,) in [0, 1]."""
     rel = rotmat_to_axis_angle(R0.transpose(-1, -2) @ R1)
     return R0 @ axis_angle_to_rotmat(rel * w[..., None])
+
+
+def rotation_z(angle: torch.Tensor) -> torch.Tensor:
+    """(...,) angles (radians) -> (..., 3, 3) rotations about the vertical (+z) axis."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    z, o = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([c, -s, z, s, c, z, z, z, o], dim=-1).reshape(*angle.shape, 3, 3)
+
+
+def heading(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (...,) heading: the angle of the rotation's twist about +z (radians).
+
+    For ``R = rotation_z(a) @ X`` with X a swing about a horizontal axis, this is ``a``:
+    ``atan2(R10 - R01, R00 + R11)``.
+    """
+    return torch.atan2(R[..., 1, 0] - R[..., 0, 1], R[..., 0, 0] + R[..., 1, 1])
+
+
+def window_heading(R_root: torch.Tensor, min_resultant: float = 0.2) -> torch.Tensor:
+    """(n, 3, 3) root rotations of one window -> () its heading (radians): the circular mean of
+    the per-frame headings, or the first frame's where they cancel (a turn on the spot)."""
+    h = heading(R_root)
+    c, s = torch.cos(h).mean(), torch.sin(h).mean()
+    if float(torch.hypot(c, s)) < min_resultant:
+        return h[0]
+    return torch.atan2(s, c)

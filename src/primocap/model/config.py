@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import torch
+
+from primocap.geometry.rotations import rotation_z, window_heading
+
 
 @dataclass(frozen=True)
 class PriorConfig:
@@ -31,6 +35,14 @@ class PriorConfig:
     """Sinusoidal encoding of time with frequencies 2^k * pi, k < this."""
     fixed_segments: bool = False
     """Ablation: fixed durations d_i = 1/m instead of learned ones."""
+    query_time_bias: bool = False
+    """Tie decoder query i to its default segment: cross-attention logits get -((t - (i + 1/2)/m) m)^2."""
+    encoder_norm: bool = False
+    """A final LayerNorm on the frame encoder's output (before cross-attention)."""
+    encoder_time_frequencies: int | None = None
+    """Frequencies of the encoders' absolute-time encoding (None: ``time_frequencies``)."""
+    segment_time: bool = False
+    """Encode the decoder's local time t - tau_i in units of a default segment (times m)."""
     num_joints: int = 21
     """Modelled joints (set from the body model)."""
     shape_dim: int = 6
@@ -40,24 +52,33 @@ class PriorConfig:
     def frame_dim(self) -> int:
         return self.num_joints * 6 + 3
 
+    @property
+    def absolute_time_frequencies(self) -> int:
+        return self.time_frequencies if self.encoder_time_frequencies is None else self.encoder_time_frequencies
+
+
+# primitives anchored in time (the recipe of the trained presets; all off reproduces the first prior)
+ANCHORED = dict(query_time_bias=True, encoder_norm=True, encoder_time_frequencies=6, segment_time=True, time_frequencies=6)
+_CPU = dict(latent_dim=64, d_model=128, num_heads=4, encoder_layers=2, decoder_layers=2, ff_dim=256,
+            primitive_hidden=256, primitive_layers=3, segment_hidden=128, dropout=0.1, **ANCHORED)
+
 
 PRESETS: dict[str, PriorConfig] = {
     # the paper's sizes: m = 8 primitives of D = 256
-    "paper": PriorConfig(),
-    # trains on two CPU cores in about an hour
-    "cpu": PriorConfig(latent_dim=64, d_model=128, num_heads=4, encoder_layers=2, decoder_layers=2, ff_dim=256,
-                       primitive_hidden=256, primitive_layers=3, segment_hidden=128),
+    "paper": PriorConfig(dropout=0.1, **ANCHORED),
+    # trains on two CPU cores (the shipped prior)
+    "cpu": PriorConfig(**_CPU),
+    # the first shipped prior's architecture (no time anchoring, no dropout)
+    "cpu-v1": PriorConfig(**{**_CPU, "dropout": 0.0, **{k: PriorConfig.__dataclass_fields__[k].default for k in ANCHORED}}),
     # tiny, for tests
     "tiny": PriorConfig(num_primitives=4, latent_dim=8, d_model=32, num_heads=2, encoder_layers=1, decoder_layers=1,
-                        ff_dim=32, primitive_hidden=32, primitive_layers=2, segment_hidden=16, time_frequencies=4),
+                        ff_dim=32, primitive_hidden=32, primitive_layers=2, segment_hidden=16,
+                        **ANCHORED | {"encoder_time_frequencies": 3, "time_frequencies": 4}),
     # Fig. 5 ablations (at CPU scale): one code of 4x the size vs 4 primitives, learned vs fixed segments
-    "ablation-m1": PriorConfig(num_primitives=1, latent_dim=256, d_model=128, encoder_layers=2, decoder_layers=2,
-                               ff_dim=256, primitive_hidden=256, segment_hidden=128),
-    "ablation-m4": PriorConfig(num_primitives=4, latent_dim=64, d_model=128, encoder_layers=2, decoder_layers=2,
-                               ff_dim=256, primitive_hidden=256, segment_hidden=128),
-    "ablation-m4-fixed": PriorConfig(num_primitives=4, latent_dim=64, d_model=128, encoder_layers=2, decoder_layers=2,
-                                     ff_dim=256, primitive_hidden=256, segment_hidden=128, fixed_segments=True),
-}  # fmt: skip
+    "ablation-m1": PriorConfig(**_CPU | {"num_primitives": 1, "latent_dim": 256}),
+    "ablation-m4": PriorConfig(**_CPU | {"num_primitives": 4}),
+    "ablation-m4-fixed": PriorConfig(**_CPU | {"num_primitives": 4, "fixed_segments": True}),
+}
 
 
 def preset(name: str, **overrides) -> PriorConfig:
@@ -75,10 +96,27 @@ class Normalisation:
     Time: each window is mapped to [0, 1] (``t_norm = (t - t0) / duration``).
     Translation: the window's mean horizontal root position is subtracted, then everything is
     divided by ``trans_scale`` metres (heights keep their absolute value, scaled).
+    Heading (``canonical_heading``): the window is turned about the vertical so that its mean
+    root heading (:func:`primocap.geometry.rotations.window_heading`) is zero; the turn is
+    carried outside the latent code, like the horizontal centre.
     """
 
     trans_scale: float = 2.0
+    canonical_heading: bool = False
     window_min_s: float = 3.0
     window_max_s: float = 5.0
     frames: int = 100
     extra: dict = field(default_factory=dict)
+
+    def window(self, root: torch.Tensor, trans: torch.Tensor):
+        """Normalise one window: root rotations (n, 3, 3) and translations (n, 3) metres ->
+        (root (n, 3, 3), normalised translations (n, 3), centre (3,), heading ()) with
+        ``trans = R_z(heading) @ (normalised * trans_scale) + centre`` and the root turned alike."""
+        center = torch.cat([trans[:, :2].mean(0), trans.new_zeros(1)])
+        trn = (trans - center) / self.trans_scale
+        h = trans.new_zeros(())
+        if self.canonical_heading:
+            h = window_heading(root)
+            Rh = rotation_z(-h)
+            root, trn = Rh @ root, trn @ Rh.T
+        return root, trn, center, h

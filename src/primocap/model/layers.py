@@ -31,29 +31,41 @@ def mlp(dims: list[int], out_init_scale: float | None = None) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def query_time_bias(t: torch.Tensor, m: int) -> torch.Tensor:
+    """Additive cross-attention logits tying query i to its default segment [i/m, (i+1)/m].
+
+    t (B, n) normalised times -> (B, m, n): -((t - (i + 1/2)/m) * m)^2.
+    """
+    c = (torch.arange(m, device=t.device, dtype=t.dtype) + 0.5) / m
+    return -((t[:, None, :] - c[None, :, None]) * m) ** 2
+
+
 class SequenceToPrimitives(nn.Module):
     """Transformer seq2seq: n per-frame embeddings (with time) -> m Gaussian tokens.
 
     A transformer encoder runs over the frames (a padding mask handles ragged batches); a
     transformer decoder with m learned queries cross-attends to them; each output token is read
-    as (mu_i, log sigma_i^2) of a D-dimensional Gaussian.
+    as (mu_i, log sigma_i^2) of a D-dimensional Gaussian. Sizes and options come from a
+    :class:`primocap.model.config.PriorConfig` (``query_time_bias``, ``encoder_norm``,
+    ``absolute_time_frequencies``).
     """
 
-    def __init__(self, d_in: int, d_model: int, heads: int, enc_layers: int, dec_layers: int, ff: int,
-                 dropout: float, m: int, latent_dim: int, num_freq: int):  # fmt: skip
+    def __init__(self, d_in: int, cfg):
         super().__init__()
-        self.num_freq = num_freq
-        tdim = 1 + 2 * num_freq
-        self.embed = nn.Linear(d_in + tdim, d_model)
-        enc = nn.TransformerEncoderLayer(d_model, heads, ff, dropout, batch_first=True, norm_first=True)
-        self.encoder = nn.TransformerEncoder(enc, enc_layers, enable_nested_tensor=False)
-        dec = nn.TransformerDecoderLayer(d_model, heads, ff, dropout, batch_first=True, norm_first=True)
-        self.decoder = nn.TransformerDecoder(dec, dec_layers)
-        self.queries = nn.Parameter(torch.randn(m, d_model) * 0.02)
-        self.norm = nn.LayerNorm(d_model)
-        self.head = nn.Linear(d_model, 2 * latent_dim)
+        self.num_freq = cfg.absolute_time_frequencies
+        self.m, self.heads, self.time_bias = cfg.num_primitives, cfg.num_heads, cfg.query_time_bias
+        d = cfg.d_model
+        self.embed = nn.Linear(d_in + 1 + 2 * self.num_freq, d)
+        enc = nn.TransformerEncoderLayer(d, cfg.num_heads, cfg.ff_dim, cfg.dropout, batch_first=True, norm_first=True)
+        norm = nn.LayerNorm(d) if cfg.encoder_norm else None
+        self.encoder = nn.TransformerEncoder(enc, cfg.encoder_layers, norm=norm, enable_nested_tensor=False)
+        dec = nn.TransformerDecoderLayer(d, cfg.num_heads, cfg.ff_dim, cfg.dropout, batch_first=True, norm_first=True)
+        self.decoder = nn.TransformerDecoder(dec, cfg.decoder_layers)
+        self.queries = nn.Parameter(torch.randn(cfg.num_primitives, d) * 0.02)
+        self.norm = nn.LayerNorm(d)
+        self.head = nn.Linear(d, 2 * cfg.latent_dim)
         with torch.no_grad():  # start with informative codes (sigma ~ 0.14), not pure noise
-            self.head.bias[latent_dim:].fill_(-4.0)
+            self.head.bias[cfg.latent_dim :].fill_(-4.0)
 
     def forward(self, feats: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None):
         """
@@ -68,6 +80,13 @@ class SequenceToPrimitives(nn.Module):
         pad = None if mask is None else ~mask
         mem = self.encoder(x, src_key_padding_mask=pad)
         q = self.queries.expand(x.shape[0], -1, -1)
-        y = self.norm(self.decoder(q, mem, memory_key_padding_mask=pad))
+        bias = None
+        if self.time_bias:
+            bias = query_time_bias(t, self.m).to(x.dtype)
+            if pad is not None:  # padded frames are masked by the (float) bias, not a second mask
+                bias = bias.masked_fill(pad[:, None, :], float("-inf"))
+                pad = None
+            bias = bias.repeat_interleave(self.heads, dim=0)  # (B * heads, m, n)
+        y = self.norm(self.decoder(q, mem, memory_mask=bias, memory_key_padding_mask=pad))
         mu, logvar = self.head(y).chunk(2, dim=-1)
         return mu, logvar.clamp(-12, 6)

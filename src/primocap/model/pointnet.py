@@ -49,8 +49,7 @@ class PointCloudEncoder(nn.Module):
         super().__init__()
         self.cfg, self.pcfg = cfg, pcfg
         self.pointnet = PointNet(pcfg.widths)
-        self.seq = SequenceToPrimitives(pcfg.widths[-1], cfg.d_model, cfg.num_heads, cfg.encoder_layers, cfg.decoder_layers,
-                                        cfg.ff_dim, cfg.dropout, cfg.num_primitives, cfg.latent_dim, cfg.time_frequencies)  # fmt: skip
+        self.seq = SequenceToPrimitives(pcfg.widths[-1], cfg)
 
     def forward(self, pts: torch.Tensor, pmask: torch.Tensor, t: torch.Tensor, fmask: torch.Tensor | None = None):
         """

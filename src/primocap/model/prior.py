@@ -53,8 +53,7 @@ class ParametricEncoder(nn.Module):
     def __init__(self, cfg: PriorConfig):
         super().__init__()
         self.frame = nn.Sequential(nn.Linear(cfg.frame_dim, cfg.d_model), nn.GELU())
-        self.seq = SequenceToPrimitives(cfg.d_model, cfg.d_model, cfg.num_heads, cfg.encoder_layers, cfg.decoder_layers,
-                                        cfg.ff_dim, cfg.dropout, cfg.num_primitives, cfg.latent_dim, cfg.time_frequencies)  # fmt: skip
+        self.seq = SequenceToPrimitives(cfg.d_model, cfg)
 
     def forward(self, pose6d: torch.Tensor, trans: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None):
         """pose6d (B, n, J, 6), trans (B, n, 3) normalised, t (B, n) in [0, 1] -> mu, logvar (B, m, D)."""
@@ -104,6 +103,8 @@ class ImplicitDecoder(nn.Module):
         J = self.cfg.num_joints
         d, tau, R, offs = self.segments(z, beta)
         local_t = t[:, None, :] - tau[:, :, None]  # (B, m, n)
+        if self.cfg.segment_time:  # in units of a default segment, so the low frequencies vary within one
+            local_t = local_t * m
         inp = torch.cat(
             [z[:, :, None].expand(-1, -1, n, -1), beta[:, None, None].expand(-1, m, n, -1), time_encoding(local_t, self.cfg.time_frequencies)],
             dim=-1,

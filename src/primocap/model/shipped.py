@@ -8,7 +8,11 @@ from primocap.errors import PrimocapError
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 PRIOR = "prior_anny.safetensors"
+"""The motion prior (canonical heading, time-anchored primitives): ``evaluate prior``, ``train --init``."""
 ENCODER = "pointcloud_encoder_anny.safetensors"
+CAPTURE_PRIOR = "prior_anny_v1.safetensors"
+"""The prior whose latent space the shipped point-cloud encoder was trained into (stage 2):
+capture, the benchmark and the demo decode the encoder's codes with it."""
 
 
 def asset_path(name: str) -> Path:
@@ -24,3 +28,7 @@ def shipped_prior_path() -> Path:
 
 def shipped_encoder_path() -> Path:
     return asset_path(ENCODER)
+
+
+def shipped_capture_prior_path() -> Path:
+    return asset_path(CAPTURE_PRIOR)

@@ -1,8 +1,9 @@
 """Training windows drawn from a :class:`primocap.data.prepare.MotionCache`.
 
 Each sample is a random window of 3-5 s (configurable) of one clip, ``n`` frames drawn at
-random (sorted, irregular timestamps), with random yaw, optional left/right mirroring,
-horizontal centring, translation and time normalisation.
+random (sorted, irregular timestamps), optionally played faster or slower (``speed``), with
+optional left/right mirroring, a random yaw, horizontal centring, translation and time
+normalisation, and (``Normalisation.canonical_heading``) its heading turned to zero.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from primocap.geometry.rotations import rotmat_to_6d, sixd_to_rotmat
+from primocap.geometry.rotations import rotation_z, rotmat_to_6d, sixd_to_rotmat
 from primocap.model.config import Normalisation
 
 
@@ -25,7 +26,8 @@ class Batch:
     t: torch.Tensor  # (B, n) in [0, 1]
     beta: torch.Tensor  # (B, S)
     center: torch.Tensor  # (B, 3) subtracted before scaling (metres)
-    duration: torch.Tensor  # (B,) seconds
+    duration: torch.Tensor  # (B,) seconds of the window as presented
+    heading: torch.Tensor  # (B,) turn about +z removed (radians): world = R_z(heading) (trans * scale) + center
 
 
 def mirror_permutation(joint_names: list[str]) -> list[int]:
@@ -44,7 +46,8 @@ def mirror_permutation(joint_names: list[str]) -> list[int]:
 class WindowSampler:
     """Random windows from the clips of one split, reproducible from (seed, step)."""
 
-    def __init__(self, cache, split: str, modelled: list[int], norm: Normalisation, mirror: bool = True, seed: int = 0):
+    def __init__(self, cache, split: str, modelled: list[int], norm: Normalisation, mirror: bool = True, seed: int = 0,
+                 speed: tuple[float, float] = (1.0, 1.0)):  # fmt: skip
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
         if not self.clips:
@@ -55,6 +58,8 @@ class WindowSampler:
         self.norm = norm
         self.mirror = mirror
         self.seed = seed
+        self.speed = speed
+        """(lo, hi): each window plays its clip at a speed drawn log-uniformly in [lo, hi]."""
         frames = np.array([cache.clips[c]["frames"] for c in self.clips], dtype=np.float64)
         self.p = frames / frames.sum()
         names = cache.meta["joint_names"]
@@ -75,7 +80,8 @@ class WindowSampler:
         a, b = int(self.cache.offsets[c]), int(self.cache.offsets[c + 1])
         times = np.asarray(self.cache.times[a:b], dtype=np.float64)
         dur = rng.uniform(norm.window_min_s, norm.window_max_s) if duration is None else duration
-        dur = min(dur, times[-1] - times[0])
+        speed = 1.0 if self.speed[0] == self.speed[1] == 1.0 else float(np.exp(rng.uniform(*np.log(self.speed))))
+        dur = min(dur * speed, times[-1] - times[0])  # seconds of the clip shown in the window
         start_max = times[-1] - dur
         t0 = rng.uniform(times[0], start_max) if start_max > times[0] else times[0]
         idx = np.nonzero((times >= t0) & (times <= t0 + dur + 1e-6))[0]
@@ -90,10 +96,6 @@ class WindowSampler:
             M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
             R = (M @ R @ M)[:, self.mirror_mod]
             tr = tr * torch.tensor([-1.0, 1.0, 1.0])
-        yaw = rng.uniform(-np.pi, np.pi)
-        Ry = torch.tensor([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]], dtype=torch.float32)
-        R[:, 0] = Ry @ R[:, 0]
-        tr = tr @ Ry.T
-        center = torch.cat([tr[:, :2].mean(0), torch.zeros(1)])
-        trn = (tr - center) / norm.trans_scale
-        return rotmat_to_6d(R), trn, t, beta, center, torch.tensor(float(dur))
+        Ry = rotation_z(torch.tensor(rng.uniform(-np.pi, np.pi), dtype=torch.float32))
+        R[:, 0], trn, center, h = norm.window(Ry @ R[:, 0], tr @ Ry.T)
+        return rotmat_to_6d(R), trn, t, beta, center, torch.tensor(float(dur / speed)), h

@@ -15,8 +15,10 @@ class LossWeights:
 
     trans: float = 1.0
     """Weight of the translation part of the parametric reconstruction."""
+    joints: float = 1.0
+    """lambda_3D on joints: squared joint-position error (m^2, forward kinematics) on every frame."""
     vertex: float = 10.0
-    """lambda_3D: per-vertex squared error (m^2) on the decimated mesh."""
+    """lambda_3D: per-vertex squared error (m^2) on the decimated mesh, on ``vertex_frames`` random frames."""
     segment: float = 1.0
     kl: float = 1e-4
     """lambda_KL (after annealing)."""
@@ -26,12 +28,13 @@ class LossWeights:
     """lambda_reg on sum_i (d_i - 1/m)^2."""
 
 
-def prior_losses(dec: Decoded, mu, logvar, pose6d, trans, w: LossWeights, step: int, vertex_term=None) -> dict[str, torch.Tensor]:
-    """All terms (each a scalar) and their weighted ``total``.
+def prior_losses(dec: Decoded, mu, logvar, pose6d, trans, w: LossWeights, step: int, vertex_term=None,
+                 joint_term=None) -> dict[str, torch.Tensor]:  # fmt: skip
+    """All terms (each a scalar), their weighted ``total`` and ``weighted``, the weighted terms.
 
     Args:
         dec: decoder output at the input timestamps; pose6d (B, n, J, 6), trans (B, n, 3) ground truth.
-        vertex_term: optional precomputed per-vertex squared error (scalar, m^2).
+        vertex_term, joint_term: optional precomputed squared position errors (scalars, m^2).
     """
     m = dec.seg_pose6d.shape[1]
     rec_pose = (dec.pose6d - pose6d).pow(2).mean()
@@ -42,9 +45,13 @@ def prior_losses(dec: Decoded, mu, logvar, pose6d, trans, w: LossWeights, step: 
     reg = (dec.durations - 1.0 / m).pow(2).sum(-1).mean()
     anneal = min(1.0, step / w.kl_anneal_steps) if w.kl_anneal_steps > 0 else 1.0
     out = {"rec_pose": rec_pose, "rec_trans": rec_trans, "segment": segment, "kl": kl, "reg": reg}
-    total = rec_pose + w.trans * rec_trans + w.segment * segment + anneal * w.kl * kl + w.reg * reg
+    weighted = {"rec_pose": rec_pose, "rec_trans": w.trans * rec_trans, "segment": w.segment * segment,
+                "kl": anneal * w.kl * kl, "reg": w.reg * reg}  # fmt: skip
     if vertex_term is not None:
         out["vertex"] = vertex_term
-        total = total + w.vertex * vertex_term
-    out["total"] = total
-    return out
+        weighted["vertex"] = w.vertex * vertex_term
+    if joint_term is not None:
+        out["joints"] = joint_term
+        weighted["joints"] = w.joints * joint_term
+    out["total"] = sum(weighted.values())
+    return out, weighted

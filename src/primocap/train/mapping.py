@@ -22,13 +22,15 @@ from tqdm import tqdm
 
 from primocap.errors import PrimocapError
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
+from primocap.geometry.rotations import rotation_z
 from primocap.model.checkpoint import load_prior, read_checkpoint, save_checkpoint
 from primocap.model.config import Normalisation
 from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
 from primocap.model.prior import kl_gaussians
 from primocap.train.data import WindowSampler
 from primocap.train.runstate import clear_run, load_run_state, save_run_state
-from primocap.train.prior import _jsonable, _lr, _truncate_metrics, full_rotations, plot_metrics
+from primocap.body.metrics import full_rotations
+from primocap.train.prior import _jsonable, _lr, _truncate_metrics, plot_metrics
 
 
 @dataclass
@@ -68,10 +70,15 @@ class TrainMappingConfig:
 
 def sample_clouds(body, faces, batch, norm: Normalisation, modelled, P: int, noise_m: float, partial: bool, gen: torch.Generator):
     """Clouds (B, n, P, 3) normalised like the prior's translations, their mask (B, n, P), and
-    per-window cloud centres (B, 3) (in normalised units, relative to the root-based centre)."""
+    per-window cloud centres (B, 3) (in normalised units, relative to the root-based centre).
+
+    A window in a canonical heading is turned back by ``batch.heading``: clouds are seen as in
+    the world, whatever frame the prior's latent codes use."""
     B, n = batch.t.shape
     R = full_rotations(batch.pose6d.reshape(B * n, *batch.pose6d.shape[2:]), modelled, body.num_joints)
-    T = batch.trans.reshape(B * n, 3) * norm.trans_scale
+    Rh = rotation_z(batch.heading.float())[:, None].expand(B, n, 3, 3).reshape(B * n, 3, 3)
+    R[:, 0] = Rh @ R[:, 0]
+    T = (Rh @ (batch.trans.reshape(B * n, 3) * norm.trans_scale)[..., None])[..., 0]
     beta = batch.beta[:, None].expand(B, n, -1).reshape(B * n, -1)
     with torch.no_grad():
         V = body(beta, R, T).vertices  # (B n, V, 3) metres, centred like the window

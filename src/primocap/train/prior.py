@@ -21,7 +21,7 @@ import torch
 from tqdm import tqdm
 
 from primocap.errors import PrimocapError
-from primocap.geometry.rotations import sixd_to_rotmat
+from primocap.body.metrics import full_rotations, motion_errors, posed_joints
 from primocap.io.atomic import atomic_path, write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
 from primocap.model.config import Normalisation, preset
@@ -40,14 +40,24 @@ class TrainPriorConfig:
     preset: str = "cpu"
     """Model preset: paper, cpu, tiny, ablation-m1, ablation-m4, ablation-m4-fixed."""
     steps: int = 20000
-    batch_size: int = 24
+    """Length of the run; the learning rate follows a cosine from --lr to --lr / 10 over it."""
+    batch_size: int = 32
     frames: int = 64
     """n: frames drawn per training window (the paper uses 100)."""
-    lr: float = 3e-4
+    lr: float = 1e-3
     weight_decay: float = 0.0
     warmup_steps: int = 200
-    vertex_frames: int = 64
-    """Frames per batch on which the per-vertex loss is computed (0: no vertex loss)."""
+    vertex_frames: int = 0
+    """Frames per batch on which the per-vertex loss is computed (0: no vertex loss; the joint
+    loss on every frame carries the 3D term)."""
+    canonical_heading: bool = True
+    """Turn each window to a zero mean heading (carried outside the latent, like its centre);
+    off: a random yaw per window, learned by the latent."""
+    speed: tuple[float, float] = (0.8, 1.25)
+    """Time-scaling augmentation: each training window plays its clip at a speed drawn
+    log-uniformly in this range."""
+    grad_share_every: int = 250
+    """Every this many steps, log each loss term's share of the gradient norm (0: never)."""
     val_every: int = 500
     val_batches: int = 4
     ckpt_every: int = 250
@@ -79,12 +89,11 @@ def _lr(step, cfg: TrainPriorConfig):
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
 
 
-def full_rotations(pose6d: torch.Tensor, modelled: list[int], num_joints: int) -> torch.Tensor:
-    """(..., J_mod, 6) -> (..., J_all, 3, 3) with the unmodelled joints at identity."""
-    R = sixd_to_rotmat(pose6d)
-    out = torch.eye(3, dtype=R.dtype, device=R.device).expand(*R.shape[:-3], num_joints, 3, 3).clone()
-    out[..., modelled, :, :] = R
-    return out
+def joint_loss(body, dec, batch: Batch, norm: Normalisation) -> torch.Tensor:
+    """Mean squared joint-position error (m^2, summed over xyz) on every frame of the batch."""
+    with torch.no_grad():
+        gt = posed_joints(body, batch.pose6d, batch.trans * norm.trans_scale, batch.beta)
+    return (posed_joints(body, dec.pose6d, dec.trans * norm.trans_scale, batch.beta) - gt).pow(2).sum(-1).mean()
 
 
 def vertex_loss(body, dec, batch: Batch, modelled, norm: Normalisation, k: int, gen: torch.Generator):
@@ -142,7 +151,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
     modelled = body.modelled_indices
     mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim)
-    norm = Normalisation(frames=cfg.frames)
+    norm = Normalisation(frames=cfg.frames, canonical_heading=cfg.canonical_heading)
     licence = "; ".join(cache.meta["licence"])
     torch.manual_seed(cfg.seed)
     model = MotionPrior(mcfg)
@@ -164,7 +173,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
             write_text_atomic(out / "config.json", json.dumps(_jsonable(asdict(cfg)), indent=1))
     D.barrier(info)
     net = D.wrap(model, info)
-    train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
+    train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed, speed=cfg.speed)
     val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None
     t_start = time.time()
     bar = tqdm(total=cfg.steps, initial=step, desc="train prior", unit="step", disable=not info.main)
@@ -183,8 +192,9 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg)
         gen = torch.Generator().manual_seed(cfg.seed * 1000003 + step)
+        shares = cfg.grad_share_every > 0 and (step + 1) % cfg.grad_share_every == 0
         losses = training_step(net, model, opt, batch, body, modelled, norm, cfg.weights, step, cfg.vertex_frames, gen,
-                               bf16=cfg.bf16, grad_clip=cfg.grad_clip)  # fmt: skip
+                               bf16=cfg.bf16, grad_clip=cfg.grad_clip, grad_shares=shares)  # fmt: skip
         step += 1
         bar.update()
         if info.main and (step % cfg.log_every == 0 or step % cfg.val_every == 0 or step == cfg.steps):
@@ -218,17 +228,29 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
 
 
 def training_step(net, model, opt, batch: Batch, body, modelled, norm: Normalisation, weights: LossWeights, step: int,
-                  vertex_frames: int, gen: torch.Generator, bf16: bool = True, grad_clip: float = 1.0) -> dict[str, torch.Tensor]:
+                  vertex_frames: int, gen: torch.Generator, bf16: bool = True, grad_clip: float = 1.0,
+                  grad_shares: bool = False) -> dict[str, torch.Tensor]:  # fmt: skip
     """One stage-1 step on ``batch``: forward (``net``, e.g. DDP-wrapped ``model``) under optional
-    bf16 autocast, the losses of eqs. (2)-(4) (per-vertex on ``vertex_frames`` random frames, 0:
-    none), backward, gradient clipping and the optimiser step. -> the loss terms, and
-    ``grad_norm``, the gradient norm before clipping."""
+    bf16 autocast, the losses of eqs. (2)-(4) (joint positions on every frame unless
+    ``weights.joints`` is 0, per-vertex on ``vertex_frames`` random frames, 0: none), backward,
+    gradient clipping and the optimiser step. -> the loss terms, ``grad_norm``, the gradient
+    norm before clipping, and with ``grad_shares`` ``share_TERM``: each weighted term's gradient
+    norm over the sum of them (one extra backward pass per term)."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         dec, mu, logvar = net(batch.pose6d, batch.trans, batch.t, batch.beta)
     dec = _float(dec)
     vt = vertex_loss(body, dec, batch, modelled, norm, vertex_frames, gen) if vertex_frames else None
-    losses = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, weights, step, vt)
+    jt = joint_loss(body, dec, batch, norm) if weights.joints else None
+    losses, weighted = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, weights, step, vt, jt)
     opt.zero_grad(set_to_none=True)
+    if grad_shares:
+        params = [p for p in model.parameters() if p.requires_grad]
+        norms = {}
+        for k, v in weighted.items():
+            g = torch.autograd.grad(v, params, retain_graph=True, allow_unused=True)
+            norms[k] = torch.sqrt(sum((x.float() ** 2).sum() for x in g if x is not None))
+        total = sum(norms.values()) + 1e-12
+        losses.update({f"share_{k}": v / total for k, v in norms.items()})
     losses["total"].backward()
     losses["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip).detach()  # before clipping
     opt.step()
@@ -244,27 +266,23 @@ def _float(dec):
 @torch.no_grad()
 def validate(model, sampler: WindowSampler, body, modelled, norm, cfg) -> dict:
     model.eval()
-    errs, recs = [], []
+    rows, recs = [], []
     for i in range(cfg.val_batches):
         b = sampler.batch(10_000_000 + i, cfg.batch_size)
         dec, mu, lv = model(b.pose6d, b.trans, b.t, b.beta, sample=False)
         recs.append(float((dec.pose6d - b.pose6d).pow(2).mean()))
-        errs.append(mpjpe_batch(body, dec, b, modelled, norm))
+        rows.append(batch_errors(body, dec, b, norm))
     model.train()
-    return {"val_rec_pose": float(np.mean(recs)), "val_mpjpe_mm": float(np.mean(errs))}
+    out = {"val_rec_pose": float(np.mean(recs))}
+    out.update({f"val_{k}": float(np.mean([r[k] for r in rows])) for k in rows[0]})
+    return out
 
 
-def mpjpe_batch(body, dec, b: Batch, modelled, norm) -> float:
-    """MPJPE (mm) of the decoded batch against its ground truth, over all body joints."""
-    B, n = b.t.shape
-
-    def joints(p6, tr):
-        R = full_rotations(p6.reshape(B * n, *p6.shape[2:]).float(), modelled, body.num_joints)
-        T = tr.reshape(B, n, 3).float() * norm.trans_scale + b.center[:, None]
-        bb = b.beta[:, None].expand(B, n, -1).reshape(B * n, -1)
-        return body(bb, R, T.reshape(B * n, 3)).joints
-
-    return float((joints(dec.pose6d, dec.trans) - joints(b.pose6d, b.trans)).norm(dim=-1).mean() * 1000)
+def batch_errors(body, dec, b: Batch, norm: Normalisation) -> dict[str, float]:
+    """:func:`primocap.body.metrics.motion_errors` of the decoded batch against its ground truth
+    (``mpjpe_mm``: global MPJPE over all body joints, ``local_mm``, ``root_mm``, ``root_deg``)."""
+    s = norm.trans_scale
+    return motion_errors(body, dec.pose6d, dec.trans * s, b.pose6d, b.trans * s, b.beta)
 
 
 def _truncate_metrics(path: Path, step: int) -> None:

@@ -1,0 +1,69 @@
+"""Auto-encoding error of a motion prior on held-out styles, on clips from other mocap sources and
+on a person standing still, side by side (global and local MPJPE, root position and orientation).
+
+    python benchmarks/prior_sources.py --data CACHE [--checkpoint CKPT ...] [--durations 1,4,8]
+        [--bvh ../shared/data/cmu-dev/*.bvh] [--threads 1]
+
+Rows: the cache's ``test`` and ``val`` splits; each ``--bvh`` clip (any mapped skeleton, read as
+``primocap evaluate prior`` reads it); ``still``: the first frame of each ``--bvh`` clip (or of
+the shipped sample clip) held for 4.5 s at 30 fps. Default checkpoints: the shipped prior and
+the first shipped prior (``prior_anny_v1``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def standing_still(motion, seconds: float = 4.5, fps: float = 30.0):
+    """The motion's first frame held for ``seconds`` (30 fps)."""
+    n = int(round(seconds * fps)) + 1
+    return replace(motion, timestamps=np.arange(n) / fps, rotations=np.repeat(motion.rotations[:1], n, 0),
+                   trans=np.repeat(motion.trans[:1], n, 0))  # fmt: skip
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", type=Path, required=True, help="motion cache (for the test and val splits)")
+    ap.add_argument("--checkpoint", type=Path, nargs="*", default=None)
+    ap.add_argument("--durations", default="1,4,8")
+    ap.add_argument("--bvh", type=Path, nargs="*", default=[])
+    ap.add_argument("--max-windows", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    from primocap.body.registry import load_body
+    from primocap.cli import load_motion_any
+    from primocap.data.prepare import MotionCache
+    from primocap.evaluate.prior_eval import evaluate_prior
+    from primocap.model.checkpoint import load_prior
+    from primocap.model.shipped import ASSETS, shipped_capture_prior_path, shipped_prior_path
+
+    body = load_body("anny", "decimated")
+    cache = MotionCache.load(a.data)
+    sets = {s: [cache.motion(c) for c in cache.clip_indices(s)] for s in ("test", "val")}
+    clips = [load_motion_any(p, body) for p in a.bvh]
+    for p, m in zip(a.bvh, clips):
+        sets[p.name] = [m]
+    still_src = clips or [load_motion_any(ASSETS / "samples" / "01_03.bvh", body)]
+    sets["still"] = [standing_still(m) for m in still_src]
+    durations = [float(x) for x in a.durations.split(",")]
+    ckpts = a.checkpoint or [shipped_prior_path(), shipped_capture_prior_path()]
+    print("MPJPE global / local (mm), root position (mm) / orientation (deg), mean over windows\n")
+    print("| prior | motions | " + " | ".join(f"{d:g} s" for d in durations) + " |")
+    print("|---|---|" + "---:|" * len(durations))
+    for ck in ckpts:
+        model, meta = load_prior(ck, body)
+        for name, motions in sets.items():
+            r = evaluate_prior(model, meta, motions, body, durations, a.max_windows)
+            cells = [f"{g:.0f} / {lo:.0f} ({rp:.0f} / {rd:.1f})" for g, lo, rp, rd in zip(r["mpjpe_mm"], r["local_mm"], r["root_mm"], r["root_deg"])]
+            print(f"| {Path(ck).name} | {name} | " + " | ".join(cells) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

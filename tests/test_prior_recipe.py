@@ -1,0 +1,218 @@
+"""The prior's training recipe: canonical heading, time-anchored queries, joint loss, error split,
+time-scaling augmentation, gradient shares, prior evaluation on a clip of exactly the window's length."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from primocap.body.metrics import full_rotations, motion_errors, posed_joints
+from primocap.geometry.rotations import axis_angle_to_rotmat, heading, rotation_z, rotmat_to_6d, window_heading
+from primocap.model.config import Normalisation, PriorConfig, preset
+from primocap.model.layers import SequenceToPrimitives, query_time_bias
+
+
+def test_rotation_z_matches_axis_angle():
+    a = torch.tensor([0.0, 0.3, -2.0, math.pi], dtype=torch.float64)
+    ref = axis_angle_to_rotmat(torch.stack([torch.zeros_like(a), torch.zeros_like(a), a], -1))
+    torch.testing.assert_close(rotation_z(a), ref, atol=1e-12, rtol=0)
+
+
+def test_heading_of_a_turned_swing():
+    """heading(R_z(a) @ swing about a horizontal axis) == a, for swings short of 90 degrees."""
+    g = torch.Generator().manual_seed(0)
+    a = (torch.rand(50, generator=g, dtype=torch.float64) * 2 - 1) * math.pi
+    axis = torch.nn.functional.normalize(torch.cat([torch.randn(50, 2, generator=g, dtype=torch.float64), torch.zeros(50, 1, dtype=torch.float64)], -1), dim=-1)
+    swing = axis_angle_to_rotmat(axis * (torch.rand(50, 1, generator=g, dtype=torch.float64) * 1.2))
+    h = heading(rotation_z(a) @ swing)
+    torch.testing.assert_close(torch.atan2(torch.sin(h - a), torch.cos(h - a)), torch.zeros(50, dtype=torch.float64), atol=1e-9, rtol=0)
+
+
+def test_window_heading_mean_and_spin_fallback():
+    R = rotation_z(torch.tensor([0.1, 0.3, 0.5]))
+    assert float(window_heading(R)) == pytest.approx(0.3, abs=1e-5)
+    # across the +-pi seam the circular mean is still right
+    assert abs(float(window_heading(rotation_z(torch.tensor([3.0, -3.0]))))) == pytest.approx(math.pi, abs=1e-5)
+    spin = rotation_z(torch.linspace(0.2, 0.2 + 2 * math.pi, 33)[:-1])  # a full turn: headings cancel
+    assert float(window_heading(spin)) == pytest.approx(0.2, abs=1e-5)
+
+
+@pytest.mark.parametrize("canonical", [False, True])
+def test_normalisation_window_round_trip(canonical):
+    g = torch.Generator().manual_seed(1)
+    n = 20
+    root = rotation_z(torch.rand(n, generator=g) * 0.5 + 2.0) @ axis_angle_to_rotmat(torch.randn(n, 3, generator=g) * 0.1)
+    trans = torch.randn(n, 3, generator=g) + torch.tensor([5.0, -3.0, 1.0])
+    norm = Normalisation(canonical_heading=canonical)
+    r2, trn, center, h = norm.window(root, trans)
+    Rh = rotation_z(h)
+    torch.testing.assert_close(trn * norm.trans_scale @ Rh.T + center, trans, atol=1e-5, rtol=0)
+    torch.testing.assert_close(Rh @ r2, root, atol=1e-5, rtol=0)
+    assert float(center[2]) == 0.0
+    if canonical:
+        assert abs(float(window_heading(r2))) < 1e-5 and abs(float(h) - 2.25) < 0.1
+    else:
+        assert float(h) == 0.0
+
+
+def test_query_time_bias_values():
+    t = torch.tensor([[0.0, 0.125, 0.5, 1.0]])
+    b = query_time_bias(t, 4)
+    assert b.shape == (1, 4, 4)
+    assert float(b[0, 0, 1]) == pytest.approx(0.0)  # query 0's centre is 1/8
+    assert float(b[0, 3, 3]) == pytest.approx(-(0.125 * 4) ** 2)
+    assert float(b[0, 0, 3]) == pytest.approx(-(0.875 * 4) ** 2)
+    assert torch.all(b <= 0)
+
+
+def _seq(**kw):
+    cfg = PriorConfig(num_primitives=3, latent_dim=4, d_model=16, num_heads=2, encoder_layers=1, decoder_layers=1, ff_dim=16,
+                      time_frequencies=3, **kw)  # fmt: skip
+    torch.manual_seed(0)
+    return SequenceToPrimitives(5, cfg).eval()
+
+
+@pytest.mark.parametrize("kw", [dict(query_time_bias=True, encoder_norm=True, encoder_time_frequencies=2), {}])
+def test_sequence_to_primitives_padding_invariance(kw):
+    """Padded frames change nothing, with the time bias given as a float mask too."""
+    seq = _seq(**kw)
+    g = torch.Generator().manual_seed(2)
+    x, t = torch.randn(1, 6, 5, generator=g), torch.sort(torch.rand(1, 6, generator=g)).values
+    mu, lv = seq(x, t)
+    xp = torch.cat([x, torch.randn(1, 3, 5, generator=g) * 50], 1)
+    tp = torch.cat([t, torch.rand(1, 3, generator=g)], 1)
+    mask = torch.tensor([[True] * 6 + [False] * 3])
+    mu2, lv2 = seq(xp, tp, mask)
+    torch.testing.assert_close(mu2, mu, atol=1e-5, rtol=0)
+    torch.testing.assert_close(lv2, lv, atol=1e-5, rtol=0)
+
+
+def test_query_time_bias_ties_queries_to_their_segment():
+    """With the bias, a change to the last segment's frames moves the last query's code more,
+    relative to the first query's, than the same weights without the bias do."""
+    seq = _seq(query_time_bias=True)
+    t = torch.linspace(0, 1, 30)[None]
+    x = torch.randn(1, 30, 5, generator=torch.Generator().manual_seed(3))
+    x2 = x.clone()
+    x2[:, t[0] > 0.7] += 3.0  # change the last segment only
+
+    def ratio():
+        with torch.no_grad():
+            d = (seq(x2, t)[0] - seq(x, t)[0]).norm(dim=-1)[0]
+        return float(d[2] / d[0])
+
+    with_bias = ratio()
+    seq.time_bias = False
+    assert with_bias > 2 * ratio()
+
+
+def test_encoder_norm_and_presets_state_dict():
+    """The final encoder norm is a module only when asked for: a first-prior config loads unchanged."""
+    old = {k: v for k, v in vars(preset("cpu-v1")).items()}
+    assert not any(old[k] for k in ("query_time_bias", "encoder_norm", "segment_time")) and old["encoder_time_frequencies"] is None
+    names = set(_seq(encoder_norm=True).state_dict()) - set(_seq().state_dict())
+    assert names == {"encoder.norm.weight", "encoder.norm.bias"}
+
+
+def test_posed_joints_match_the_body(anny_decimated):
+    body = anny_decimated
+    g = torch.Generator().manual_seed(4)
+    J = len(body.modelled_indices)
+    p6 = rotmat_to_6d(axis_angle_to_rotmat(torch.randn(2, 3, J, 3, generator=g) * 0.3))
+    tr = torch.randn(2, 3, 3, generator=g) * 0.2
+    beta = torch.randn(2, body.shape_dim, generator=g) * 0.5
+    j = posed_joints(body, p6, tr, beta)
+    R = full_rotations(p6.reshape(6, J, 6), body.modelled_indices, body.num_joints)
+    ref = body(beta[:, None].expand(2, 3, -1).reshape(6, -1), R, tr.reshape(6, 3)).joints
+    torch.testing.assert_close(j.reshape(6, -1, 3), ref, atol=1e-5, rtol=0)
+
+
+def test_motion_errors_split(anny_decimated):
+    """Identical motions: 0; a root turn alone: local 0, global > 0; a translation alone: root_mm equals it."""
+    body = anny_decimated
+    J = len(body.modelled_indices)
+    g = torch.Generator().manual_seed(5)
+    p6 = rotmat_to_6d(axis_angle_to_rotmat(torch.randn(1, 4, J, 3, generator=g) * 0.2))
+    tr = torch.zeros(1, 4, 3)
+    beta = torch.zeros(1, body.shape_dim)
+    e = motion_errors(body, p6, tr, p6, tr, beta)
+    assert max(e.values()) < 1e-3
+    turned = p6.clone()
+    turned[..., 0, :] = rotmat_to_6d(rotation_z(torch.tensor(0.5)) @ axis_angle_to_rotmat(torch.zeros(3)))
+    e = motion_errors(body, turned, tr, p6, tr, beta)
+    assert e["local_mm"] < 1e-3 and e["mpjpe_mm"] > 10 and e["root_mm"] < 1e-3
+    e = motion_errors(body, p6, tr + torch.tensor([0.03, 0.0, 0.04]), p6, tr, beta)
+    assert e["root_mm"] == pytest.approx(50.0, abs=1e-2) and e["mpjpe_mm"] == pytest.approx(50.0, abs=1e-2)
+    assert e["local_mm"] < 1e-3 and e["root_deg"] < 1e-2
+    R0 = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, 0.0]))
+    Rx = axis_angle_to_rotmat(torch.tensor([0.3, 0.0, 0.0]))
+    a, b = p6.clone(), p6.clone()
+    a[..., 0, :], b[..., 0, :] = rotmat_to_6d(Rx), rotmat_to_6d(R0)
+    assert motion_errors(body, a, tr, b, tr, beta)["root_deg"] == pytest.approx(math.degrees(0.3), abs=1e-2)
+
+
+def test_window_sampler_canonical_and_speed(sample_cache, anny_decimated):
+    from primocap.data.prepare import MotionCache
+    from primocap.train.data import WindowSampler
+
+    cache, body = MotionCache.load(sample_cache), anny_decimated
+    mod = body.modelled_indices
+    norm = Normalisation(frames=16, canonical_heading=True)
+    s = WindowSampler(cache, "train", mod, norm, mirror=True, seed=0)
+    b = s.batch(0, 6)
+    from primocap.geometry.rotations import sixd_to_rotmat
+
+    hs = torch.stack([window_heading(sixd_to_rotmat(b.pose6d[i, :, 0])) for i in range(6)])
+    assert float(hs.abs().max()) < 1e-4 and b.heading.shape == (6,)
+    # speed: a window played at 2x shows twice as much clip in the same presented duration
+    fast = WindowSampler(cache, "train", mod, Normalisation(frames=16, window_min_s=1.0, window_max_s=1.0), mirror=False, seed=0, speed=(2.0, 2.0))
+    rng = np.random.default_rng(0)
+    c = fast.clips[0]
+    out = fast.window(rng, clip=c)
+    assert float(out[5]) == pytest.approx(min(1.0, float(cache.times[cache.offsets[c + 1] - 1]) / 2), rel=1e-5)
+
+
+def test_training_step_gradient_shares(sample_cache, anny_decimated):
+    from primocap.model.prior import MotionPrior
+    from primocap.train.data import WindowSampler
+    from primocap.train.losses import LossWeights
+    from primocap.data.prepare import MotionCache
+    from primocap.train.prior import training_step
+
+    cache, body = MotionCache.load(sample_cache), anny_decimated
+    mod = body.modelled_indices
+    norm = Normalisation(frames=8, canonical_heading=True)
+    torch.manual_seed(0)
+    model = MotionPrior(preset("tiny", num_joints=len(mod), shape_dim=body.shape_dim))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    b = WindowSampler(cache, "train", mod, norm, seed=0).batch(0, 2)
+    L = training_step(model, model, opt, b, body, mod, norm, LossWeights(), 10, 0, torch.Generator(), bf16=False, grad_shares=True)
+    shares = {k: float(v) for k, v in L.items() if k.startswith("share_")}
+    assert set(shares) == {"share_rec_pose", "share_rec_trans", "share_segment", "share_kl", "share_reg", "share_joints"}
+    assert sum(shares.values()) == pytest.approx(1.0, abs=1e-4) and all(v >= 0 for v in shares.values())
+    assert float(L["joints"].detach()) > 0
+
+
+def test_evaluate_prior_window_of_the_whole_clip(anny_decimated):
+    """A window as long as the clip (to within a frame) is evaluated, not NaN; a longer one is NaN."""
+    from primocap.data.motion import Motion
+    from primocap.evaluate.prior_eval import evaluate_prior
+    from primocap.model.checkpoint import prior_meta
+    from primocap.model.prior import MotionPrior
+
+    body = anny_decimated
+    mod = body.modelled_indices
+    cfg = preset("tiny", num_joints=len(mod), shape_dim=body.shape_dim)
+    torch.manual_seed(0)
+    model = MotionPrior(cfg).eval()
+    n = 120  # 4.0 s at 30 fps: last timestamp 3.967 s
+    rot = np.broadcast_to(np.eye(3, dtype=np.float32), (n, body.num_joints, 3, 3)).copy()
+    m = Motion(timestamps=np.arange(n) / 30.0, rotations=rot, trans=np.zeros((n, 3), np.float32), shape=np.zeros(body.shape_dim, np.float32),
+               joint_names=body.joint_names, body_id=body.body_id)  # fmt: skip
+    meta = prior_meta(cfg, Normalisation(canonical_heading=True), body, "test", 0)
+    res = evaluate_prior(model, meta, [m], body, durations=(4.0, 4.2))
+    assert res["windows"] == [1, 0] and np.isfinite(res["mpjpe_mm"][0]) and np.isnan(res["mpjpe_mm"][1])
+    assert res["local_mm"][0] <= res["mpjpe_mm"][0] + 1e-3
