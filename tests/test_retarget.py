@@ -377,3 +377,23 @@ def test_builtin_maps_use_known_labels():
 def test_choose_builtin_map():
     assert jointmaps.choose_builtin_map(list(jointmaps.BUILTIN_MAPS["bandai"]))[0] == "bandai"
     assert jointmaps.choose_builtin_map(["a", "b"]) == (None, {})
+
+
+def _pelvis_tilt_deg(motion) -> np.ndarray:
+    """(F,) angle between the pelvis' up axis and the vertical."""
+    return np.degrees(np.arccos(np.clip(motion.rotations[:, 0, 2, 2].astype(np.float64), -1, 1)))
+
+
+def test_pelvis_convention_is_the_same_from_every_skeleton(cmu_dev, bandai_files, anny_decimated):
+    """A person standing (each clip's first frame) gets a near-upright pelvis whichever skeleton
+    the clip comes from, and the joints only some skeletons have are never driven. Fitting the
+    pelvis to the vectors to its own children tilted it 40 degrees one way for CMU's ASF skeleton
+    and 22 degrees the other for Bandai Namco's, the lower back and thighs compensating."""
+    body = anny_decimated
+    passive = [j for j, n in enumerate(body.joint_names) if body.semantic.get(n) in body.passive_labels]
+    assert len(passive) == 4
+    clips = [cmu_dev / c for c in CMU_CLIPS] + [p for n, p in bandai_files.items() if n.startswith("dataset-1")]
+    for path in clips:
+        m = retarget_bvh(read_bvh(path, max_frames=30), body)
+        assert _pelvis_tilt_deg(m)[0] < 15, (path.name, _pelvis_tilt_deg(m)[0])
+        np.testing.assert_allclose(m.rotations[:, passive], np.broadcast_to(np.eye(3), m.rotations[:, passive].shape), atol=1e-5)

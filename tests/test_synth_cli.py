@@ -321,3 +321,30 @@ def test_subprocess_evaluate_json_stdout_is_pure_json(synth_dir):
     out = json.loads(r.stdout)  # nothing but the JSON object on stdout (warp's log lines silenced)
     assert out["chamfer_mm"] < 1e-3
     assert not stderr_lines(r.stderr), r.stderr
+
+
+def test_help_lists_every_command_in_one_sentence(capsys):
+    """``primocap --help``: one line per command, a sentence (no dataclass repr, not cut short)."""
+    from primocap.cli import COMMANDS
+
+    assert main(["--help"]) == 0
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("  ")]
+    assert len(lines) == len(COMMANDS)
+    for name, line in zip(COMMANDS, lines):
+        text = line[2:].removeprefix(name).strip()
+        assert text.endswith(".") and "Config(" not in text and len(line) <= 120, line
+
+
+def test_progress_bars_quiet_when_not_a_terminal(tmp_path):
+    """Logs get no progress-bar lines: ``data prepare`` writing to a pipe prints its summary only."""
+    import os
+    import subprocess
+    import sys
+
+    from primocap.model.shipped import ASSETS
+
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+    r = subprocess.run([sys.executable, "-m", "primocap.cli", "data", "prepare", str(ASSETS / "samples" / "01_03.bvh"),
+                        "--out", str(tmp_path / "c"), "--workers", "1"], capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "retargeting" not in r.stderr and "it/s" not in r.stderr and "clip/s" not in r.stderr, r.stderr

@@ -99,7 +99,7 @@ def _amass_clip(path, T=40):
 
 def test_amass_clip_transfers_onto_anny(human_smpl, anny_decimated, tmp_path):
     from primocap.body.smpl import SMPLBody
-    from primocap.cli import amass_motion
+    from primocap.data.amass import amass_motion
     from primocap.data.retarget import bone_direction_agreement
     from primocap.data.transfer import motion_as_bvh, transfer_motion
 

@@ -57,6 +57,8 @@ def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto"):
                     raise PrimocapError(f"motion is on body model {m.body_id} ({len(m.joint_names)} joints), not {body.body_id}", path)
                 return m
             if "poses" in d and "trans" in d:
+                from primocap.data.amass import amass_motion
+
                 return amass_motion(path, body)
         raise PrimocapError("npz is neither a primocap motion nor an AMASS file (no rotations/poses)", path)
     raise PrimocapError("unsupported motion file (expected .bvh or .npz)", path)
@@ -68,26 +70,6 @@ def _load_source(path: Path, body_args: BodyArgs, resolution: str, joint_map, un
         raise PrimocapError("file not found", path)
     body = body_args.load(resolution)
     return body, load_motion_any(path, body, joint_map, units, up)
-
-
-def amass_motion(path: Path, body):
-    """An AMASS npz as a Motion on the SMPL-family ``body`` it was fitted with."""
-    from primocap.data.amass import read_amass_npz
-    from primocap.data.motion import Motion
-
-    if not body.body_id.startswith("smpl"):
-        raise PrimocapError(
-            "AMASS files hold SMPL-family parameters: pass --body smplh (or smpl/smplx) --body-path MODEL", path
-        )
-    clip = read_amass_npz(path)
-    if clip.num_joints != body.num_joints:
-        raise PrimocapError(f"{clip.num_joints} joints in the file but {body.num_joints} in {body.body_id}", path)
-    shape = clip.betas[: body.shape_dim]
-    if len(shape) < body.shape_dim:
-        import numpy as np
-
-        shape = np.pad(shape, (0, body.shape_dim - len(shape)))
-    return Motion(clip.timestamps, clip.rotations, clip.trans, shape, body.body_id, body.joint_names, str(path), "AMASS (see its licence)")
 
 
 @dataclass
@@ -406,8 +388,10 @@ def _motions(items, data, body):
 
 @dataclass
 class DemoCmd:
-    """Synthesize a sparse, partial point-cloud sequence from a shipped clip, capture it, and write
-    the result, meshes, renders, a Chamfer plot and an offline HTML viewer."""
+    """Run the whole pipeline on a shipped sample clip: synthesize, capture, render, view.
+
+    Synthesizes a sparse, partial point-cloud sequence from the clip, captures it, and writes the
+    result, meshes, renders, a Chamfer plot and an offline HTML viewer."""
 
     out: Path = Path("primocap-demo")
     """Output folder."""
@@ -626,8 +610,10 @@ class ExportCmd:
 
 @dataclass
 class DataPrepareCmd:
-    """Import a motion corpus (BVH files, folders, .tar.xz archives; AMASS npz files with
-    --source-body) into a compact cache on the Anny body."""
+    """Import a motion corpus (BVH, folders, .tar.xz, AMASS npz) into a training cache on Anny.
+
+    BVH files, folders and .tar.xz archives are retargeted; AMASS npz files are transferred from
+    the body named by --source-body."""
 
     sources: Pos[list[Path]]
     out: Path
@@ -716,11 +702,16 @@ COMMANDS = {
 LAZY = {"train prior", "train mapping"}
 
 
+def summary(cls) -> str:
+    """The first paragraph of a command's docstring, on one line."""
+    return " ".join((cls.__doc__ or "").strip().split("\n\n")[0].split())
+
+
 def _usage() -> str:
     lines = ["usage: primocap COMMAND [--help]", "", "commands:"]
     for name, cls in COMMANDS.items():
         cls = cls() if name in LAZY else cls
-        lines.append(f"  {name:<16} {(cls.__doc__ or '').strip().splitlines()[0]}")
+        lines.append(f"  {name:<16} {summary(cls)}")
     return "\n".join(lines)
 
 

@@ -431,7 +431,7 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
     total_iters = s.iters + s.refine_iters
     unfold_extra = (2 ** len(unfold_joints(body, s.unfold)) - 1) * min(s.unfold_probe_iters, s.refine_iters)
     bar_iters = total_iters + min(s.flip_probe_iters, s.iters) + unfold_extra  # the probes run their steps more than once
-    bar = tqdm(total=len(windows) * bar_iters, desc="capture", unit="it", disable=not progress or total_iters == 0)
+    bar = tqdm(total=len(windows) * bar_iters, desc="capture", unit="it", disable=True if not progress or total_iters == 0 else None)
     gen = torch.Generator().manual_seed(s.seed)
     fits, init, final, hist = [], [], [], []
     # one window at a time: its points are dropped once it is fitted, so what capture adds to

@@ -168,3 +168,20 @@ def read_amass_npz(path: str | Path) -> AmassClip:
         path=str(path),
         kind=a["kind"],
     )
+
+
+def amass_motion(path: Path, body):
+    """An AMASS npz as a Motion on the SMPL-family ``body`` it was fitted with."""
+    from primocap.data.motion import Motion
+
+    if not body.body_id.startswith("smpl"):
+        raise PrimocapError(
+            "AMASS files hold SMPL-family parameters: pass --body smplh (or smpl/smplx) --body-path MODEL", path
+        )
+    clip = read_amass_npz(path)
+    if clip.num_joints != body.num_joints:
+        raise PrimocapError(f"{clip.num_joints} joints in the file but {body.num_joints} in {body.body_id}", path)
+    shape = clip.betas[: body.shape_dim]
+    if len(shape) < body.shape_dim:
+        shape = np.pad(shape, (0, body.shape_dim - len(shape)))
+    return Motion(clip.timestamps, clip.rotations, clip.trans, shape, body.body_id, body.joint_names, str(path), "AMASS (see its licence)")

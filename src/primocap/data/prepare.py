@@ -148,7 +148,7 @@ def _retarget_one(args):
     torch.set_num_threads(1)
     body = _worker_body(body_kind)
     if name.endswith(".npz"):  # an AMASS clip on the SMPL-family source body, transferred onto `body`
-        from primocap.cli import amass_motion
+        from primocap.data.amass import amass_motion
         from primocap.data.transfer import transfer_motion
 
         src_body = _worker_body(*source)
@@ -193,7 +193,7 @@ def prepare_cache(sources: list[str | Path], out: str | Path, body: str = "anny"
     results, errors = [], []
     src = None if source_body is None else (source_body[0], str(source_body[1]))
     jobs = [(n, d, body, src) for n, d in items]
-    bar = tqdm(total=len(jobs), desc="retargeting", unit="clip")
+    bar = tqdm(total=len(jobs), desc="retargeting", unit="clip", disable=None)
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
             futs = [ex.submit(_retarget_one, j) for j in jobs]

@@ -119,7 +119,7 @@ def benchmark(motions: list, models: Models, points: list[int], fps: list[float]
     i, n = shard
     jobs = jobs[i::n]
     recs = []
-    bar = tqdm(total=len(jobs) * len(methods), desc="benchmark", unit="run")
+    bar = tqdm(total=len(jobs) * len(methods), desc="benchmark", unit="run", disable=None)
     for mi, s0, p, f in jobs:
         m = motions[mi]
         seq, gt = synthesize(m, models.body_full, SynthSettings(points=p, fps=f, start=s0, duration=duration, noise_mm=noise_mm, views=views, seed=seed))

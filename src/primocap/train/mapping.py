@@ -35,6 +35,8 @@ from primocap.train.prior import _jsonable, _lr, _truncate_metrics, plot_metrics
 
 @dataclass
 class TrainMappingConfig:
+    """Train the point-cloud encoder (stage 2) into a frozen prior's latent space, on synthesized clouds."""
+
     prior: Path
     """The frozen motion-prior checkpoint."""
     data: Path
@@ -181,7 +183,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
     sampler = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
     val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None
     t0 = time.time()
-    bar = tqdm(total=cfg.steps, initial=step, desc="train mapping", unit="step")
+    bar = tqdm(total=cfg.steps, initial=step, desc="train mapping", unit="step", disable=None)
     while step < cfg.steps:
         batch, pts, mask = make_batch(sampler, body, faces, norm, modelled, cfg, step)
         with torch.no_grad():

@@ -53,7 +53,7 @@ def train_pose_vae(cfg: TrainPoseVAEConfig) -> Path:
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.time()
-    for step in tqdm(range(cfg.steps), desc="train pose VAE"):
+    for step in tqdm(range(cfg.steps), desc="train pose VAE", disable=None):
         idx = np.sort(rng.choice(rows, cfg.batch_size))
         x = torch.from_numpy(np.asarray(cache.rot6d[idx], dtype=np.float32))[:, joints]
         R = sixd_to_rotmat(x)

@@ -33,6 +33,8 @@ from primocap.train.runstate import clear_run, load_run_state, save_run_state
 
 @dataclass
 class TrainPriorConfig:
+    """Train the motion prior (stage 1) on a motion cache, with checkpoints, validation and resume."""
+
     data: Path
     """Motion cache written by `primocap data prepare`."""
     out: Path
@@ -53,7 +55,7 @@ class TrainPriorConfig:
     canonical_heading: bool = True
     """Turn each window to a zero mean heading (carried outside the latent, like its centre);
     off: a random yaw per window, learned by the latent."""
-    speed: tuple[float, float] = (0.8, 1.25)
+    speed: tuple[float, float] = (0.7, 1.6)
     """Time-scaling augmentation: each training window plays its clip at a speed drawn
     log-uniformly in this range."""
     grad_share_every: int = 250
@@ -176,7 +178,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
     train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed, speed=cfg.speed)
     val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None
     t_start = time.time()
-    bar = tqdm(total=cfg.steps, initial=step, desc="train prior", unit="step", disable=not info.main)
+    bar = tqdm(total=cfg.steps, initial=step, desc="train prior", unit="step", disable=None if info.main else True)
     model.train()
     last_log = None
 
