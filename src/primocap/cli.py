@@ -79,7 +79,7 @@ class SynthCmd:
     motion: Pos[Path]
     """A BVH file (any skeleton the importer maps), an AMASS npz or a primocap motion npz."""
     out: Path
-    """Output folder: per-frame PLY + timestamps.txt + ground_truth.npz."""
+    """Output folder: per-frame PLY + timestamps.txt + ground_truth.npz (+ depth/ with --depth-cameras)."""
     settings: Annotated[SynthSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=SynthSettings)
     joint_map: str | None = None
     """Built-in map name (cmu, cmu-daz, bandai, boxing, mixamo) or a JSON map file."""
@@ -90,14 +90,17 @@ class SynthCmd:
     """Overwrite --out if it exists."""
 
     def run(self):
-        from primocap.data.synth import synthesize, write_synth
+        from primocap.data.synth import synthesize, synthesize_depth, write_synth
         from primocap.io.atomic import check_output_path
 
         check_output_path(self.out, self.force)
         body, motion = _load_source(self.motion, self.body, "full", self.joint_map, self.units, "auto")
         seq, gt = synthesize(motion, body, self.settings)
-        write_synth(self.out, seq, gt, force=self.force)
+        depth = synthesize_depth(motion, body, self.settings) if self.settings.depth_cameras else None
+        write_synth(self.out, seq, gt, force=self.force, depth=depth)
         print(f"wrote {seq.num_frames} frames ({int(seq.lengths.mean())} points/frame on average) and ground truth to {self.out}")
+        if depth is not None:
+            print(f"wrote depth images from {len(depth[1])} camera(s) to {self.out / 'depth'} (capture input)")
 
 
 @dataclass
@@ -172,7 +175,8 @@ class CaptureCmd:
     """Capture a body motion from an untracked point-cloud sequence (folder of frames or .npz)."""
 
     input: Pos[Path]
-    """Point-cloud sequence: a folder of per-frame .ply/.xyz/.npy/.obj with timestamps.txt or frames.csv, or one .npz."""
+    """Point-cloud sequence: a folder of per-frame .ply/.xyz/.npy/.obj with timestamps.txt or frames.csv, one .npz,
+    or depth images (a folder with camera.json and .png/.npy frames, or one such subfolder per camera)."""
     out: Path
     """Result .npz (timestamps, shape, rotations, poses, trans, latents, Chamfer before/after)."""
     fps: float | None = 30.0

@@ -46,6 +46,9 @@ class SynthSettings:
     """Fraction of points replaced by uniform outliers around the body."""
     views: int = 0
     """Keep only the points visible from this many virtual cameras around the subject (0: all)."""
+    depth_cameras: int = 0
+    """Also write depth images (16-bit PNG, camera.json) from this many cameras around the subject
+    to OUT/depth/camera_K, the input format of ``primocap capture`` for depth (0: none)."""
     seed: int = 0
 
 
@@ -132,8 +135,8 @@ def synthesize(motion: Motion, body: BodyModel, s: SynthSettings) -> tuple[Point
         raise PrimocapError(f"--points must be >= 1, got {s.points}")
     if not 0 <= s.outliers < 1:
         raise PrimocapError(f"--outliers is a fraction in [0, 1), got {s.outliers}")
-    if s.noise_mm < 0 or s.views < 0:
-        raise PrimocapError("--noise-mm and --views must be >= 0")
+    if s.noise_mm < 0 or s.views < 0 or s.depth_cameras < 0:
+        raise PrimocapError("--noise-mm, --views and --depth-cameras must be >= 0")
     t_in = window_timestamps(motion, s.fps, s.start, s.duration)
     if len(t_in) < 2:
         raise PrimocapError(f"the window holds {len(t_in)} frame at {s.fps} fps; make it longer or raise --fps")
@@ -170,6 +173,32 @@ def synthesize(motion: Motion, body: BodyModel, s: SynthSettings) -> tuple[Point
     return seq, gt
 
 
+DEPTH_SAMPLES = 100_000  # surface samples per frame splatted into each depth image
+
+
+def synthesize_depth(motion: Motion, body: BodyModel, s: SynthSettings):
+    """Depth images of the body at the input timestamps from ``s.depth_cameras`` cameras on a
+    3 m circle, 1.2 m high, looking at the subject's mean position 1 m above the ground.
+
+    Returns (timestamps (T,), [(DepthCamera, [T depth frames (H, W) metres])])."""
+    from primocap.io.depth import look_at, render_depth
+
+    if s.depth_cameras < 1:
+        raise PrimocapError(f"--depth-cameras must be >= 1 here, got {s.depth_cameras}")
+    t_in = window_timestamps(motion, s.fps, s.start, s.duration)
+    verts, _ = decode_vertices(body, motion.interpolate(t_in))
+    center = verts.reshape(-1, 3).mean(0).numpy()
+    target = np.array([center[0], center[1], 1.0])
+    cams = [look_at(p, target) for p in camera_positions(s.depth_cameras, center)]
+    g = torch.Generator().manual_seed(int(s.seed) + 1)
+    frames = [[] for _ in cams]
+    for t in range(len(t_in)):
+        dense = sample_surface(verts[t : t + 1], body.faces(), DEPTH_SAMPLES, generator=g)[0].numpy()
+        for k, cam in enumerate(cams):
+            frames[k].append(render_depth(cam, dense, radius_px=0))
+    return t_in, [(cam, f) for cam, f in zip(cams, frames)]
+
+
 def ground_truth_arrays(m: Motion, vertices: np.ndarray, joints: np.ndarray, body: BodyModel) -> dict:
     return dict(
         timestamps=m.timestamps,
@@ -188,11 +217,18 @@ def ground_truth_arrays(m: Motion, vertices: np.ndarray, joints: np.ndarray, bod
     )
 
 
-def write_synth(out: str | Path, seq: PointCloudSequence, gt: dict, force: bool = False) -> Path:
-    """Write DIR in the input format (per-frame PLY + timestamps.txt) plus ``ground_truth.npz``, atomically."""
+def write_synth(out: str | Path, seq: PointCloudSequence, gt: dict, force: bool = False, depth=None) -> Path:
+    """Write DIR in the input format (per-frame PLY + timestamps.txt) plus ``ground_truth.npz``,
+    and ``depth`` (:func:`synthesize_depth`'s output) as DIR/depth/camera_K, atomically."""
+    from primocap.io.depth import write_depth_folder
+
     out = check_output_path(out, force)
     with atomic_path(out, force=True) as tmp:
         write_sequence(tmp, seq, format="ply")
+        if depth is not None:
+            t_in, cams = depth
+            for k, (cam, frames) in enumerate(cams):
+                write_depth_folder(tmp / "depth" / f"camera_{k}", cam, frames, t_in)
         with open(tmp / "ground_truth.npz", "wb") as f:
             np.savez_compressed(f, **gt)
         (tmp / "LICENCE.txt").write_text(f"Derived from {gt['source']}\nLicence: {gt['licence']}\n")

@@ -31,6 +31,10 @@ primocap reads it in one of two layouts.
 - ``lengths``: integer, shape (T,), the number of points of each frame (sum = len(points));
 - ``timestamps``: float, shape (T,), seconds.
 
+**A folder of depth images** (one camera, or one subfolder per camera): read by
+:mod:`primocap.io.depth` (``camera.json`` beside the frames), back-projected to world points;
+at most :data:`DEPTH_MAX_POINTS` per frame are kept.
+
 **Units and checks.** Coordinates are metres unless ``--units cm`` or ``--units mm`` is
 given (they are then scaled to metres). A sequence is refused, with a message naming the
 file and frame, when: a frame has no points or fewer than ``--min-points``; a coordinate is
@@ -70,6 +74,9 @@ import numpy as np
 from primocap.errors import PrimocapError
 from primocap.io.atomic import atomic_path, check_output_path, save_npz_atomic
 from primocap.io.ply import POINT_FILE_SUFFIXES, _ply_bytes, read_vertices
+
+#: points kept per depth frame (a random subset; full-resolution frames hold far more than capture uses)
+DEPTH_MAX_POINTS = 20000
 
 __all__ = [
     "PointCloudSequence",
@@ -352,7 +359,14 @@ def read_sequence(path: str | Path, input_fps: float | None = None, units: str =
         raise PrimocapError("input does not exist", path,
                             hint="expected a folder of frame files or a .npz sequence")
     if path.is_dir():
-        seq = _read_folder(path, input_fps, stream)
+        from primocap.io.depth import is_depth_folder, read_depth_sequence
+
+        if is_depth_folder(path):
+            if scale != 1.0:
+                raise PrimocapError("depth frames carry their own scale (depth_scale in camera.json); do not pass --units", path)
+            seq = read_depth_sequence(path, input_fps, stream=stream, max_points=DEPTH_MAX_POINTS)
+        else:
+            seq = _read_folder(path, input_fps, stream)
     elif path.suffix.lower() in POINT_FILE_SUFFIXES:
         raise PrimocapError("this is a single frame file; pass the folder that holds all the frame files",
                             path)
@@ -384,6 +398,17 @@ def _frame_files(folder: Path) -> list[Path]:
 def _read_folder(folder: Path, input_fps: float | None, stream: bool = False) -> PointCloudSequence:
     files = _frame_files(folder)
     names = [p.name for p in files]
+    t = folder_timestamps(folder, names, input_fps)
+    if stream:
+        points = LazyFrames(len(files), lambda i: read_vertices(files[i]).astype(np.float32))
+    else:
+        points = [read_vertices(p).astype(np.float32) for p in files]
+    return PointCloudSequence(points, t, str(folder), names)
+
+
+def folder_timestamps(folder: Path, names: list[str], input_fps: float | None) -> np.ndarray:
+    """(T,) seconds of a folder's frame files ``names`` (sorted order): from ``timestamps.txt``,
+    ``frames.csv`` or ``input_fps`` (see the module doc); also used for depth camera folders."""
     ts_file, csv_file = folder / TIMESTAMPS_FILE, folder / FRAMES_CSV
     has_ts, has_csv = ts_file.is_file(), csv_file.is_file()
     if has_ts and has_csv:
@@ -393,11 +418,11 @@ def _read_folder(folder: Path, input_fps: float | None, stream: bool = False) ->
         raise PrimocapError(f"--input-fps was given but the folder has {index.name}; use one or the other",
                             folder)
     if has_ts:
-        t = _read_timestamps_txt(ts_file, len(files))
+        t = _read_timestamps_txt(ts_file, len(names))
     elif has_csv:
         t = _read_frames_csv(csv_file, names)
     elif input_fps is not None:
-        t = np.arange(len(files), dtype=np.float64) / float(input_fps)
+        t = np.arange(len(names), dtype=np.float64) / float(input_fps)
     else:
         raise PrimocapError(
             "the folder has no timestamps; give them in one of 3 ways: a timestamps.txt file (one time in "
@@ -405,11 +430,7 @@ def _read_folder(folder: Path, input_fps: float | None, stream: bool = False) ->
             "'file,timestamp', one row per frame file), or --input-fps for evenly spaced frames",
             folder,
         )
-    if stream:
-        points = LazyFrames(len(files), lambda i: read_vertices(files[i]).astype(np.float32))
-    else:
-        points = [read_vertices(p).astype(np.float32) for p in files]
-    return PointCloudSequence(points, t, str(folder), names)
+    return t
 
 
 def _read_text(path: Path) -> str:
