@@ -199,6 +199,9 @@ class CaptureCmd:
     unfold: bool = True
     """At the start of the refinement, also try each forearm straightened and keep, per half second, what fits best
     (guards against a forearm folded back onto the upper arm; --no-unfold: off)."""
+    crop: bool = True
+    """Drop a dominant floor plane and the points far from the person before capture, and say how many
+    (a clean cloud of a person is left as it is; --no-crop: keep every point)."""
     checkpoint: Path | None = None
     """Motion-prior checkpoint (default: the shipped prior the shipped encoder maps into, prior_anny_v1)."""
     encoder: Path | None = None
@@ -238,6 +241,12 @@ class CaptureCmd:
                 raise PrimocapError("--device cuda: no CUDA device is available")
         # streamed: frames are read from disk window by window, so memory does not grow with the input
         seq = read_sequence(self.input, input_fps=self.input_fps, units=self.units, stream=True)
+        cleaner = None
+        if self.crop:
+            from primocap.geometry.scene import SceneCleaner, pool_indices
+
+            cleaner = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=self.seed)
+            seq = seq.mapped(cleaner)
         t_file = None
         if self.timestamps is not None:
             try:
@@ -266,6 +275,10 @@ class CaptureCmd:
                 export_motion(motion, body_full, "glb", self.glb, force=self.force)
         summary = {"chamfer_mm_init": res.chamfer_mm_init, "chamfer_mm": res.chamfer_mm, "seconds": res.seconds,
                    "frames_in": res.frames_in, "frames_out": len(res.timestamps)}  # fmt: skip
+        if cleaner is not None:
+            r = cleaner.report
+            summary.update(floor_found=r.floor is not None, dropped_floor_points=r.dropped_floor, dropped_far_points=r.dropped_far)
+            print(r.summary(), file=sys.stderr)
         if self.json:
             print(json.dumps(summary))
         else:

@@ -46,6 +46,12 @@ class SynthSettings:
     """Fraction of points replaced by uniform outliers around the body."""
     views: int = 0
     """Keep only the points visible from this many virtual cameras around the subject (0: all)."""
+    floor: bool = False
+    """Add points of the ground plane (z = 0) in a 4 m square around the subject, as a depth
+    camera sees the floor (half as many as --points per frame)."""
+    clutter: int = 0
+    """Add this many boxes (0.3-1 m) 2-3.5 m from the subject, points on their surfaces (a tenth
+    of --points each per frame), as a room around the subject."""
     depth_cameras: int = 0
     """Also write depth images (16-bit PNG, camera.json) from this many cameras around the subject
     to OUT/depth/camera_K, the input format of ``primocap capture`` for depth (0: none)."""
@@ -125,6 +131,33 @@ def visible_mask(points: np.ndarray, surface: np.ndarray, cams: np.ndarray, res:
     return seen
 
 
+def make_scene(body_points: np.ndarray, s: SynthSettings, rng: np.random.Generator) -> dict:
+    """The static scene of a sequence: floor square and boxes (centres, half sizes)."""
+    c = body_points.mean(0)
+    boxes = []
+    for _ in range(s.clutter):
+        a, r = rng.uniform(0, 2 * np.pi), rng.uniform(2.0, 3.5)
+        h = rng.uniform(0.15, 0.5, 3)
+        boxes.append((np.array([c[0] + r * np.cos(a), c[1] + r * np.sin(a), h[2]]), h))
+    return {"center": c, "boxes": boxes}
+
+
+def scene_points(scene: dict, s: SynthSettings, rng: np.random.Generator) -> np.ndarray:
+    """One frame's floor and box points (fresh samples every frame, like a sensor)."""
+    out = [np.zeros((0, 3))]
+    c = scene["center"]
+    if s.floor:
+        k = max(1, s.points // 2)
+        out.append(np.stack([c[0] + rng.uniform(-2, 2, k), c[1] + rng.uniform(-2, 2, k), np.zeros(k)], -1))
+    for center, h in scene["boxes"]:
+        k = max(1, s.points // 10)
+        q = rng.uniform(-1, 1, (k, 3))
+        axis = rng.integers(0, 3, k)
+        q[np.arange(k), axis] = np.sign(q[np.arange(k), axis])  # onto a face
+        out.append(center + q * h)
+    return np.concatenate(out).astype(np.float32)
+
+
 def synthesize(motion: Motion, body: BodyModel, s: SynthSettings) -> tuple[PointCloudSequence, dict]:
     """Point clouds at ``s.fps`` and the 30-fps ground truth of the same window.
 
@@ -147,6 +180,7 @@ def synthesize(motion: Motion, body: BodyModel, s: SynthSettings) -> tuple[Point
     rng = np.random.default_rng(int(s.seed))
     clouds = []
     over = 4 if s.views else 1
+    scene = make_scene(verts.reshape(-1, 3).numpy(), s, np.random.default_rng([int(s.seed), 17]))
     for t in range(len(t_in)):
         pts = sample_surface(verts[t : t + 1], faces, s.points * over, generator=g)[0].numpy()
         if s.views:
@@ -155,6 +189,8 @@ def synthesize(motion: Motion, body: BodyModel, s: SynthSettings) -> tuple[Point
             cams = camera_positions(s.views, center)
             vis = visible_mask(pts, dense, cams)
             pts = pts[vis][: s.points]
+        if s.floor or s.clutter:
+            pts = np.concatenate([pts, scene_points(scene, s, rng)])
         if s.noise_mm > 0:
             pts = pts + rng.normal(0, s.noise_mm / 1000.0, pts.shape)
         if s.outliers > 0 and len(pts):

@@ -209,6 +209,15 @@ class PointCloudSequence:
             frame_names=names,
         )
 
+    def mapped(self, fn: Callable[[np.ndarray, int], np.ndarray]) -> PointCloudSequence:
+        """The frames passed through ``fn(points (N, 3), frame index) -> (M, 3)``; lazily for a lazy sequence."""
+        if isinstance(self.points, LazyFrames):
+            src = self.points
+            points = LazyFrames(len(src), lambda i: fn(src[i], i))
+        else:
+            points = [fn(p, i) for i, p in enumerate(self.points)]
+        return dataclasses.replace(self, points=points)
+
     def extent(self) -> float:
         """Largest per-frame bounding-box diagonal, in metres (0 for no points)."""
         return max((_diagonal(p) for p in self.points), default=0.0)
