@@ -99,3 +99,89 @@ def test_cli_capture_crops_the_scene(tmp_path):
     assert summary["floor_found"] and summary["dropped_floor_points"] > 5 * 150 and summary["dropped_far_points"] > 0
     r = cli("capture", out, "--out", tmp_path / "r2.npz", "--iters", 3, "--refine-iters", 3, "--json", "--no-crop")
     assert "floor_found" not in r.stdout
+
+
+@pytest.mark.parametrize("up", ["x", "y", "z", "-x", "-y", "-z", "auto"])
+def test_up_rotation_takes_the_axis_to_z(up):
+    from primocap.geometry.scene import UP_AXES, up_rotation
+
+    Q = up_rotation(up, None)
+    np.testing.assert_allclose(Q @ Q.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(Q) == pytest.approx(1.0)
+    a = np.array(UP_AXES.get(up, (0, 0, 1)), float)
+    np.testing.assert_allclose(Q @ a, [0, 0, 1], atol=1e-12)
+
+
+def test_up_rotation_bad_axis():
+    from primocap.errors import PrimocapError
+    from primocap.geometry.scene import up_rotation
+
+    with pytest.raises(PrimocapError, match="--up must be"):
+        up_rotation("w", None)
+
+
+def test_result_in_input_frame_turns_every_vertex(anny_decimated):
+    import torch
+
+    from primocap.capture.capture import CaptureResult, in_input_frame
+    from primocap.geometry.rotations import axis_angle_to_rotmat
+    from primocap.geometry.scene import rotation_onto_z
+
+    body = anny_decimated
+    g = torch.Generator().manual_seed(0)
+    R = axis_angle_to_rotmat(torch.randn(3, body.num_joints, 3, generator=g) * 0.2).numpy()
+    T = torch.randn(3, 3, generator=g).numpy() * 0.3
+    shape = np.array([0.1, 0.0, -0.2, 0.3, 0.0, 0.1], np.float32)
+    res = CaptureResult(np.arange(3) / 30, R, T, shape, np.zeros((1, 1, 1)), np.zeros(1), np.ones(1), 0.0, 0.0, 0.0, 3)
+    Q = rotation_onto_z(np.array([0.3, 1.0, 0.2]))
+    back = in_input_frame(res, body, Q)
+    with torch.no_grad():
+        v = body(torch.as_tensor(shape)[None], torch.as_tensor(R), torch.as_tensor(T)).vertices.double().numpy()
+        w = body(torch.as_tensor(shape)[None], torch.as_tensor(back.rotations), torch.as_tensor(back.trans)).vertices.double().numpy()
+    np.testing.assert_allclose(w, v @ Q, atol=1e-5)  # rows: Q^T v
+
+
+@pytest.mark.slow
+def test_cli_capture_y_up_and_tilted_clouds_match_z_up(tmp_path):
+    """The same cloud given Z up, Y up (``--up y``) and tilted by 20 degrees over a floor (``--up
+    auto``) gives the same capture in its own frame. Y up is exact (the surfaces within 1 mm);
+    the tilted input differs by float rounding only (1e-5 m), which the fit's discrete choices
+    (heading and unfold probes) amplify on this sparse input: bounded at 25 mm (a result left in
+    the upright frame would be hundreds of mm off); ``benchmarks/up_axis.py`` measures 1000 points."""
+    from primocap.geometry.scene import rotation_onto_z
+    from primocap.io.pointclouds import read_sequence, write_sequence
+    from primocap.model.shipped import ASSETS
+
+    def cli(*a):
+        r = subprocess.run([sys.executable, "-m", "primocap.cli", *map(str, a)], capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r
+
+    src = tmp_path / "s"
+    cli("synth", ASSETS / "samples" / "01_03.bvh", "--out", src, "--points", 300, "--fps", 5, "--duration", 1.0, "--floor")
+    seq = read_sequence(src)
+    a = np.radians(20)
+    tilt = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    y_up = rotation_onto_z(np.array([0.0, 1.0, 0.0])).T  # z -> y
+    cases = {"z": (np.eye(3), "z"), "y": (y_up, "y"), "tilt": (tilt, "auto")}
+    verts = {}
+    from primocap.evaluate.evaluate import load_result_motion
+    from primocap.body.anny import AnnyBody
+
+    body = AnnyBody("decimated")
+    import torch
+
+    for name, (M, up) in cases.items():
+        d = tmp_path / name
+        write_sequence(d, seq.mapped(lambda p, i: (p.astype(np.float64) @ M.T).astype(np.float32)), format="ply")
+        out = tmp_path / f"{name}.npz"
+        cli("capture", d, "--out", out, "--iters", 10, "--refine-iters", 10, "--up", up)
+        m = load_result_motion(out)
+        with torch.no_grad():
+            v = body(torch.as_tensor(m.shape)[None], *[torch.as_tensor(x) for x in (m.rotations, m.trans)]).vertices.numpy()
+        verts[name] = v @ M  # back into the Z-up frame (rows: M^T v)
+    from scipy.spatial import cKDTree
+
+    for name, bound in (("y", 1e-3), ("tilt", 25e-3)):
+        cd = [0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) for a, b in zip(verts[name], verts["z"])]
+        assert np.mean(cd) < bound, (name, np.mean(cd))

@@ -202,6 +202,9 @@ class CaptureCmd:
     crop: bool = True
     """Drop a dominant floor plane and the points far from the person before capture, and say how many
     (a clean cloud of a person is left as it is; --no-crop: keep every point)."""
+    up: str = "auto"
+    """The input axis that points up: auto (the normal of the floor found in the points, else +z), x, y, z,
+    -x, -y or -z. The points are brought upright for the capture and the result is written in the input's frame."""
     checkpoint: Path | None = None
     """Motion-prior checkpoint (default: the shipped prior the shipped encoder maps into, prior_anny_v1)."""
     encoder: Path | None = None
@@ -241,12 +244,20 @@ class CaptureCmd:
                 raise PrimocapError("--device cuda: no CUDA device is available")
         # streamed: frames are read from disk window by window, so memory does not grow with the input
         seq = read_sequence(self.input, input_fps=self.input_fps, units=self.units, stream=True)
-        cleaner = None
-        if self.crop:
-            from primocap.geometry.scene import SceneCleaner, pool_indices
+        from primocap.geometry.scene import SceneCleaner, pool_indices, up_rotation
 
+        cleaner = None
+        floor = None
+        if self.crop or self.up.lower() == "auto":
             cleaner = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=self.seed)
-            seq = seq.mapped(cleaner)
+            floor = cleaner.floor
+            if self.crop:
+                seq = seq.mapped(cleaner)
+            else:
+                cleaner = None
+        Q = up_rotation(self.up, floor)
+        if not np.allclose(Q, np.eye(3)):
+            seq = seq.mapped(lambda p, i: (p.astype(np.float64) @ Q.T).astype(np.float32))
         t_file = None
         if self.timestamps is not None:
             try:
@@ -261,8 +272,11 @@ class CaptureCmd:
         body_full = load_body("anny", "full")
         s = CaptureSettings(iters=self.iters, refine_iters=self.refine_iters, robust=None if self.robust == "none" else self.robust,
                             points_weight=self.points_weight, seed=self.seed, unfold=CaptureSettings.unfold if self.unfold else ())  # fmt: skip
-        res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
+        from primocap.capture.capture import in_input_frame
+
+        res = in_input_frame(capture(seq, prior, enc, norm, body, body_full, s, t_out), body_full, Q)
         arrays = result_arrays(res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None)
+        arrays["up_rotation"] = Q.astype(np.float32)
         save_npz_atomic(self.out, force=self.force, **arrays)
         if self.meshes is not None or self.glb is not None:
             from primocap.evaluate.evaluate import load_result_motion
@@ -279,6 +293,7 @@ class CaptureCmd:
             r = cleaner.report
             summary.update(floor_found=r.floor is not None, dropped_floor_points=r.dropped_floor, dropped_far_points=r.dropped_far)
             print(r.summary(), file=sys.stderr)
+        summary["up_rotation"] = np.round(Q, 6).tolist()
         if self.json:
             print(json.dumps(summary))
         else:

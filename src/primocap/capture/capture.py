@@ -123,6 +123,22 @@ class CaptureResult:
     history: list = field(default_factory=list)
 
 
+def in_input_frame(res: CaptureResult, body, Q: np.ndarray) -> CaptureResult:
+    """The result of a capture run on points turned by ``Q`` (input -> Z up), turned back into
+    the input's frame: every vertex v becomes Q^T v (root rotation and translation change)."""
+    from dataclasses import replace
+
+    Q = np.asarray(Q, np.float64)
+    if np.allclose(Q, np.eye(3)):
+        return res
+    with torch.no_grad():
+        rest0 = body.rest_joints(torch.as_tensor(res.shape, dtype=torch.float32)[None])[0, 0].double().numpy()
+    R = res.rotations.astype(np.float64).copy()
+    R[:, 0] = Q.T @ R[:, 0]
+    trans = (res.trans.astype(np.float64) + rest0) @ Q - rest0  # Q^T (rest0 + T) - rest0, row vectors
+    return replace(res, rotations=R.astype(res.rotations.dtype), trans=trans.astype(res.trans.dtype))
+
+
 def plan_windows(t: np.ndarray, window_s: float, overlap_s: float) -> list[tuple[float, float]]:
     """Windows [a, b] covering [t0, t_end] with the given overlap; one window if it fits."""
     t0, t1 = float(t[0]), float(t[-1])

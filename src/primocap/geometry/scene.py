@@ -182,3 +182,32 @@ def clean_scene(points: list[np.ndarray], seed: int = 0, pool_frames: int = 30, 
 def pool_indices(T: int, k: int) -> np.ndarray:
     """At most ``k`` frame indices evenly spread over T frames."""
     return np.unique(np.linspace(0, T - 1, min(T, k)).round().astype(int)) if T else np.zeros(0, int)
+
+
+UP_AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1), "-x": (-1, 0, 0), "-y": (0, -1, 0), "-z": (0, 0, -1)}
+
+
+def up_rotation(up: str, floor: Plane | None) -> np.ndarray:
+    """(3, 3) rotation taking the input frame to primocap's (Z up): ``up`` names the input axis
+    that points up, or ``auto``: the floor's normal where a floor was found, else +z."""
+    from primocap.errors import PrimocapError
+
+    up = up.lower().lstrip("+")
+    if up == "auto":
+        a = np.array([0.0, 0.0, 1.0]) if floor is None else np.asarray(floor.normal, np.float64)
+    elif up in UP_AXES:
+        a = np.asarray(UP_AXES[up], np.float64)
+    else:
+        raise PrimocapError(f"--up must be auto or one of {', '.join(UP_AXES)}, got {up!r}")
+    return rotation_onto_z(a)
+
+
+def rotation_onto_z(a: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector ``a`` onto +z (a half turn about x for -z)."""
+    a = a / np.linalg.norm(a)
+    z = np.array([0.0, 0.0, 1.0])
+    v, c = np.cross(a, z), float(a @ z)
+    if c < -1 + 1e-12:
+        return np.diag([1.0, -1.0, -1.0])
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + K + K @ K / (1 + c)
