@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial import cKDTree
 
 from primocap.cli import main
@@ -348,3 +349,28 @@ def test_progress_bars_quiet_when_not_a_terminal(tmp_path):
                         "--out", str(tmp_path / "c"), "--workers", "1"], capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "retargeting" not in r.stderr and "it/s" not in r.stderr and "clip/s" not in r.stderr, r.stderr
+
+
+def test_synth_shape_phenotypes_and_random(clip, synth_dir, tmp_path, capsys):
+    """``--shape``: the ground truth has the asked phenotypes, stands on the ground, and the
+    height error of ``evaluate`` sees the difference; ``random`` is reproducible from --seed."""
+    from primocap.body.anny import PHENOTYPE_LABELS, beta_to_phenotype
+
+    heavy = synth(clip, tmp_path / "heavy", "--seed", "0", "--shape", "weight=0.95,height=0.1,gender=1")
+    gt = np.load(heavy / "ground_truth.npz")
+    ph = beta_to_phenotype(torch.as_tensor(gt["shape"], dtype=torch.float64)).numpy()
+    for name, v in (("weight", 0.95), ("height", 0.1), ("gender", 1.0)):
+        assert ph[PHENOTYPE_LABELS.index(name)] == pytest.approx(v, abs=1e-3)
+    assert abs(np.percentile(gt["vertices"][..., 2].min(1), 2)) < 0.01  # on the ground
+    capsys.readouterr()
+    assert main(["evaluate", str(synth_dir / "ground_truth.npz"), "--gt", str(heavy / "ground_truth.npz"), "--json"]) == 0
+    out = last_json(capsys.readouterr().out)
+    assert out["height_error_mm"] > 100
+    a = np.load(synth(clip, tmp_path / "r1", "--seed", "3", "--shape", "random") / "ground_truth.npz")["shape"]
+    b = np.load(synth(clip, tmp_path / "r2", "--seed", "3", "--shape", "random") / "ground_truth.npz")["shape"]
+    c = np.load(synth(clip, tmp_path / "r3", "--seed", "4", "--shape", "random") / "ground_truth.npz")["shape"]
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    for bad, msg in (("size=0.3", "unknown phenotype"), ("weight=1.5", "must be in"), ("weight=x", "needs a value")):
+        assert main(["synth", str(clip), "--out", str(tmp_path / "bad"), *SYNTH_ARGS, "--shape", bad]) == 2
+        assert msg in capsys.readouterr().err

@@ -116,6 +116,13 @@ class BodyModel(nn.Module):
             total = total + (b - a).norm(dim=-1) + (c - b).norm(dim=-1)
         return total / 2
 
+    def height(self, shape: torch.Tensor) -> torch.Tensor:
+        """(B, S) -> (B,) standing height (metres): vertical extent of the rest-pose mesh."""
+        shape = self._shape_batch(shape)
+        B = shape.shape[0]
+        v = self(shape, self.identity_pose(B, dtype=shape.dtype, device=shape.device), shape.new_zeros(B, 3)).vertices
+        return v[..., 2].amax(-1) - v[..., 2].amin(-1)
+
     def shape_from_leg_length(self, leg_m: float) -> torch.Tensor:
         """A shape vector (S,) whose leg length is close to ``leg_m`` metres.
 

@@ -46,6 +46,11 @@ class SynthSettings:
     """Fraction of points replaced by uniform outliers around the body."""
     views: int = 0
     """Keep only the points visible from this many virtual cameras around the subject (0: all)."""
+    shape: str | None = None
+    """Body shape instead of the one estimated from the motion: Anny phenotypes in [0, 1] as
+    ``gender=0.2,weight=0.9,height=0.3`` (unnamed ones keep their value), or ``random``: a draw
+    across the phenotype range (adults), reproducible from --seed. The root trajectory is scaled
+    by the change in leg length and the body put back on the ground."""
     floor: bool = False
     """Add points of the ground plane (z = 0) in a 4 m square around the subject, as a depth
     camera sees the floor (half as many as --points per frame)."""
@@ -170,6 +175,8 @@ def synthesize(motion: Motion, body: BodyModel, s: SynthSettings) -> tuple[Point
         raise PrimocapError(f"--outliers is a fraction in [0, 1), got {s.outliers}")
     if s.noise_mm < 0 or s.views < 0 or s.depth_cameras < 0:
         raise PrimocapError("--noise-mm, --views and --depth-cameras must be >= 0")
+    if s.shape:
+        motion = reshaped(motion, body, s.shape, s.seed)
     t_in = window_timestamps(motion, s.fps, s.start, s.duration)
     if len(t_in) < 2:
         raise PrimocapError(f"the window holds {len(t_in)} frame at {s.fps} fps; make it longer or raise --fps")
@@ -209,6 +216,44 @@ def synthesize(motion: Motion, body: BodyModel, s: SynthSettings) -> tuple[Point
     return seq, gt
 
 
+ADULT_AGE = (0.5, 1.0)  # Anny's age phenotype range drawn by --shape random
+
+
+def reshaped(motion: Motion, body: BodyModel, spec: str, seed: int = 0) -> Motion:
+    """``motion`` on the body shape ``spec`` (see :attr:`SynthSettings.shape`)."""
+    from dataclasses import replace
+
+    from primocap.body.anny import PHENOTYPE_LABELS, beta_to_phenotype, phenotype_to_beta
+    from primocap.data.retarget import ground_offset
+
+    if body.shape_dim != len(PHENOTYPE_LABELS) or not body.body_id.startswith("anny"):
+        raise PrimocapError(f"--shape sets Anny phenotypes; the body is {body.body_id}")
+    phen = beta_to_phenotype(torch.as_tensor(motion.shape, dtype=torch.float64)).numpy()
+    if spec.strip().lower() == "random":
+        rng = np.random.default_rng([int(seed), 31])
+        phen = rng.uniform(0.05, 0.95, len(PHENOTYPE_LABELS))
+        phen[PHENOTYPE_LABELS.index("age")] = rng.uniform(*ADULT_AGE)
+    else:
+        for part in spec.split(","):
+            name, _, val = part.partition("=")
+            name = name.strip().lower()
+            if name not in PHENOTYPE_LABELS:
+                raise PrimocapError(f"--shape: unknown phenotype {name!r}; choose from {', '.join(PHENOTYPE_LABELS)} (or 'random')")
+            try:
+                v = float(val)
+            except ValueError:
+                raise PrimocapError(f"--shape: {name} needs a value in [0, 1], got {val.strip()!r}") from None
+            if not 0.0 <= v <= 1.0:
+                raise PrimocapError(f"--shape: {name} must be in [0, 1], got {v}")
+            phen[PHENOTYPE_LABELS.index(name)] = v
+    beta = phenotype_to_beta(torch.as_tensor(phen)).float()
+    old = float(body.leg_length(torch.as_tensor(motion.shape, dtype=torch.float32)[None])[0])
+    new = float(body.leg_length(beta[None])[0])
+    m = replace(motion, shape=beta.numpy(), trans=(motion.trans * (new / old)).astype(np.float32))
+    m.trans[:, 2] -= ground_offset(body, m)
+    return m
+
+
 DEPTH_SAMPLES = 100_000  # surface samples per frame splatted into each depth image
 
 
@@ -221,6 +266,8 @@ def synthesize_depth(motion: Motion, body: BodyModel, s: SynthSettings):
 
     if s.depth_cameras < 1:
         raise PrimocapError(f"--depth-cameras must be >= 1 here, got {s.depth_cameras}")
+    if s.shape:
+        motion = reshaped(motion, body, s.shape, s.seed)
     t_in = window_timestamps(motion, s.fps, s.start, s.duration)
     verts, _ = decode_vertices(body, motion.interpolate(t_in))
     center = verts.reshape(-1, 3).mean(0).numpy()

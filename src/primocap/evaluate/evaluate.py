@@ -10,7 +10,9 @@ ground-truth timestamps (the result is resampled there: SLERP / linear):
 - ``vertex_error_mm``: mean per-vertex Euclidean error (same body model only, else null);
 - ``vertex_error_area_mm``: the same error weighted by each vertex's surface area, i.e. the mean
   over the body surface (Anny's dense fingers and face would otherwise dominate);
-- ``mpjpe_mm``: mean per-joint position error over the joints both bodies share by name.
+- ``mpjpe_mm``: mean per-joint position error over the joints both bodies share by name;
+- ``height_error_mm``: |standing height (rest-pose mesh) of the result's shape - the truth's|
+  (same body model only, else null).
 """
 
 from __future__ import annotations
@@ -79,7 +81,12 @@ def evaluate(result_path: str | Path, gt_path: str | Path, body=None) -> dict:
         "chamfer_mm": surface_chamfer_mm(v, gt_v, body.faces(), gt["faces"]),
         "vertex_error_mm": vertex_error_mm(v, gt_v) if same_body else None,
         "vertex_error_area_mm": area_vertex_error_mm(v, gt_v, body.faces()) if same_body else None,
+        "height_error_mm": None,
     }
+    if same_body and "shape" in gt:
+        with torch.no_grad():
+            h = body.height(torch.stack([torch.as_tensor(res.shape, dtype=torch.float32), torch.as_tensor(gt["shape"], dtype=torch.float32)]))
+        out["height_error_mm"] = float((h[0] - h[1]).abs() * 1000)
     gt_names = [str(n) for n in gt["joint_names"]]
     common = [n for n in body.joint_names if n in gt_names]
     if common:
