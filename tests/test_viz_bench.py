@@ -64,3 +64,20 @@ def test_benchmark_plumbing(anny_decimated, anny_full, motion):
     json.dumps(summ)
     # sharding splits the jobs
     assert benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], 0, 0, 0, 0, 1, (1, 2)) == []
+
+
+def test_benchmark_realistic_inputs(anny_decimated, anny_full, motion):
+    """Random shapes, floor, clutter, outliers and the clean-up reach every record."""
+    from primocap.evaluate.benchmark import REALISTIC
+
+    torch.manual_seed(0)
+    cfg = preset("tiny", num_joints=21, shape_dim=6)
+    models = Models(MotionPrior(cfg).eval(), PointCloudEncoder(cfg).eval(), Normalisation(), None, anny_decimated, anny_full)
+    sc = dict(REALISTIC)
+    recs = benchmark([motion], models, [200], [5.0], 1.0, ["encoder-only"], 0, sc.pop("noise_mm"), sc.pop("views"), 0, 1, (0, 1),
+                     refine_iters=0, **sc)  # fmt: skip
+    (r,) = recs
+    assert r["dropped_floor"] > 0.3 * r["input_points"] / 1.8 and r["dropped_far"] > 0
+    assert np.isfinite(r["height_error_mm"]) and r["height_error_mm"] > 0
+    with pytest.raises(PrimocapError, match="--shapes"):
+        benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], 0, 0, 0, 0, 1, (0, 1), shapes="thin")

@@ -324,7 +324,22 @@ class BenchmarkCmd:
     refine_iters: int = 140
     """primocap's refinement iterations (latent + smooth residual)."""
     noise_mm: float = 0.0
+    """Gaussian noise on every input point (standard deviation, mm)."""
     views: int = 0
+    """Keep the points seen by this many cameras around the subject (0: all)."""
+    outliers: float = 0.0
+    """Fraction of input points replaced by outliers around the body."""
+    floor: bool = False
+    """Add floor points under the subject."""
+    clutter: int = 0
+    """Add this many boxes around the subject."""
+    shapes: Literal["motion", "random"] = "motion"
+    """Body shapes: the one estimated from each motion, or a random adult draw per window."""
+    crop: bool = False
+    """Run capture's scene clean-up (floor, far points) on each input before every method."""
+    protocol: Literal["clean", "realistic"] = "clean"
+    """realistic: random shapes, 5 mm noise, 2% outliers, 4 views, floor, 3 boxes, clean-up on
+    (overrides the options above)."""
     seed: int = 0
     shard: str = "0/1"
     """i/n: run every n-th job starting at i (merge shards with `primocap benchmark merge`)."""
@@ -379,8 +394,14 @@ class BenchmarkCmd:
             import numpy as np
 
             motions = [motions[int(k)] for k in np.linspace(0, len(motions) - 1, self.max_motions).round()]
-        recs = benchmark(motions, models, points, fps, self.duration, methods, self.iters, self.noise_mm, self.views, self.seed,
-                         self.max_windows, (i, n), refine_iters=self.refine_iters)  # fmt: skip
+        from primocap.evaluate.benchmark import REALISTIC
+
+        scene = dict(noise_mm=self.noise_mm, outliers=self.outliers, views=self.views, floor=self.floor, clutter=self.clutter,
+                     shapes=self.shapes, crop=self.crop)  # fmt: skip
+        if self.protocol == "realistic":
+            scene = dict(REALISTIC)
+        recs = benchmark(motions, models, points, fps, self.duration, methods, self.iters, scene.pop("noise_mm"), scene.pop("views"),
+                         self.seed, self.max_windows, (i, n), refine_iters=self.refine_iters, **scene)  # fmt: skip
         print(write_results(self.out, recs, force=self.force))
 
 

@@ -88,6 +88,10 @@ def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, 
     raise PrimocapError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
 
 
+#: the realistic protocol (``primocap benchmark --protocol realistic``): inputs like real sensors give
+REALISTIC = dict(noise_mm=5.0, outliers=0.02, views=4, floor=True, clutter=3, shapes="random", crop=True)
+
+
 def score(result: dict, gt: dict, body_full) -> dict:
     from primocap.evaluate.evaluate import surface_chamfer_mm
     from primocap.evaluate.metrics import area_vertex_error_mm, vertex_error_mm
@@ -97,15 +101,21 @@ def score(result: dict, gt: dict, body_full) -> dict:
     sh = torch.as_tensor(result["shape"])[None]
     with torch.no_grad():
         V = torch.cat([body_full(sh, R[a : a + 64], T[a : a + 64]).vertices for a in range(0, len(R), 64)])
+        h = body_full.height(torch.stack([sh[0].float(), torch.as_tensor(gt["shape"], dtype=torch.float32)]))
     gt_v = torch.as_tensor(gt["vertices"])
     return {"chamfer_mm": surface_chamfer_mm(V, gt_v, body_full.faces(), gt["faces"]), "vertex_error_mm": vertex_error_mm(V, gt_v),
-            "vertex_error_area_mm": area_vertex_error_mm(V, gt_v, body_full.faces())}
+            "vertex_error_area_mm": area_vertex_error_mm(V, gt_v, body_full.faces()), "height_error_mm": float((h[0] - h[1]).abs() * 1000)}
 
 
 def benchmark(motions: list, models: Models, points: list[int], fps: list[float], duration: float, methods: list[str],
               iters: int, noise_mm: float, views: int, seed: int, max_windows: int, shard: tuple[int, int],
-              refine_iters: int = CaptureSettings.refine_iters) -> list[dict]:  # fmt: skip
-    """-> one record per (motion window, cell, method)."""
+              refine_iters: int = CaptureSettings.refine_iters, outliers: float = 0.0, floor: bool = False, clutter: int = 0,
+              shapes: str = "motion", crop: bool = False) -> list[dict]:  # fmt: skip
+    """-> one record per (motion window, cell, method).
+
+    ``shapes``: ``motion`` (the shape estimated from each motion) or ``random`` (a draw per
+    window, see :attr:`primocap.data.synth.SynthSettings.shape`); ``crop``: run the scene
+    clean-up (:func:`primocap.geometry.scene.clean_scene`) on each input before every method."""
     check_methods(methods)
     from primocap.data.synth import SynthSettings, synthesize
 
@@ -120,13 +130,27 @@ def benchmark(motions: list, models: Models, points: list[int], fps: list[float]
     jobs = jobs[i::n]
     recs = []
     bar = tqdm(total=len(jobs) * len(methods), desc="benchmark", unit="run", disable=None)
+    if shapes not in ("motion", "random"):
+        raise PrimocapError(f"--shapes must be motion or random, got {shapes!r}")
     for mi, s0, p, f in jobs:
         m = motions[mi]
-        seq, gt = synthesize(m, models.body_full, SynthSettings(points=p, fps=f, start=s0, duration=duration, noise_mm=noise_mm, views=views, seed=seed))
+        shape = None if shapes == "motion" else "random"
+        # a random shape per motion window (the same for every cell and method)
+        shape_seed = seed if shape is None else seed + 1000 * mi + int(round(s0 * 10))
+        st = SynthSettings(points=p, fps=f, start=s0, duration=duration, noise_mm=noise_mm, outliers=outliers, views=views,
+                           floor=floor, clutter=clutter, shape=shape, seed=shape_seed)  # fmt: skip
+        seq, gt = synthesize(m, models.body_full, st)
+        extra = {}
+        if crop:
+            from primocap.geometry.scene import clean_scene
+
+            pts, rep = clean_scene(list(seq.points), seed=seed)
+            seq = type(seq)(pts, seq.timestamps, seq.source, seq.frame_names)
+            extra = {"dropped_floor": rep.dropped_floor, "dropped_far": rep.dropped_far, "input_points": rep.total}
         for meth in methods:
             res = run_method(meth, seq, models, gt["timestamps"], iters, seed, refine_iters)
             sc = score(res, gt, models.body_full)
-            recs.append({"motion": m.source, "start": s0, "points": p, "fps": f, "method": meth, "seconds": res["seconds"], **sc})
+            recs.append({"motion": m.source, "start": s0, "points": p, "fps": f, "method": meth, "seconds": res["seconds"], **sc, **extra})
             bar.update()
             bar.set_postfix(method=meth, chamfer=f"{sc['chamfer_mm']:.1f}")
     bar.close()
@@ -183,6 +207,8 @@ def summarise(recs: list[dict]) -> dict:
                     "vertex_error_mm": float(np.mean([r["vertex_error_mm"] for r in rs])),
                     "vertex_error_area_mm": (float(np.mean([r["vertex_error_area_mm"] for r in rs]))
                                              if all("vertex_error_area_mm" in r for r in rs) else None),
+                    "height_error_mm": (float(np.mean([r["height_error_mm"] for r in rs]))
+                                        if all("height_error_mm" in r for r in rs) else None),
                     "seconds": float(np.mean([r["seconds"] for r in rs]))}  # fmt: skip
     return out
 
