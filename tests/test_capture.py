@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import warnings
 from pathlib import Path
 
@@ -536,3 +537,19 @@ def test_capture_on_a_body_without_forearm_labels_skips_the_unfold_probe():
     assert unfold_joints(body, s.unfold) == []
     res = capture(seq, prior, None, Normalisation(), body, body, s, seq.timestamps, progress=False)
     assert np.isfinite(res.chamfer_mm) and len(res.history[0]) == 4
+
+
+def test_capture_reports_the_orientation_margin_and_warns_when_small(models, seq, _dec, _full):
+    """Each window records how clearly front/back won; below ``margin_warn`` capture warns."""
+    import warnings
+
+    prior, enc, norm, _ = models
+    s = CaptureSettings(iters=4, refine_iters=0, flip_probe_iters=2, surface_samples=300, margin_warn=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning at a zero threshold
+        res = capture(seq, prior, enc, norm, _dec, _full, s, output_timestamps(seq, 10.0, None), progress=False)
+    assert res.orientation_margin.shape == (len(res.window_starts),) and np.all(res.orientation_margin >= 0)
+    with pytest.warns(UserWarning, match="back to front"):
+        capture(seq, prior, enc, norm, _dec, _full, replace(s, margin_warn=1e9), output_timestamps(seq, 10.0, None), progress=False)
+    res = capture(seq, prior, enc, norm, _dec, _full, replace(s, flip_probe_iters=0), output_timestamps(seq, 10.0, None), progress=False)
+    assert np.isnan(res.orientation_margin).all()

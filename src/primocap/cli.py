@@ -294,6 +294,8 @@ class CaptureCmd:
             summary.update(floor_found=r.floor is not None, dropped_floor_points=r.dropped_floor, dropped_far_points=r.dropped_far)
             print(r.summary(), file=sys.stderr)
         summary["up_rotation"] = np.round(Q, 6).tolist()
+        m = res.orientation_margin
+        summary["orientation_margin_min"] = None if m is None or not np.isfinite(m).any() else float(np.nanmin(m))
         if self.json:
             print(json.dumps(summary))
         else:

@@ -20,6 +20,7 @@ import functools
 import json
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -50,6 +51,9 @@ class CaptureSettings:
     headings: int = 4
     """Global turns tried before optimising (the best by Chamfer is kept); 1 to disable."""
     flip_probe_iters: int = 20
+    margin_warn: float = 0.05
+    """Warn (stderr) when the front/back hypothesis kept beat the other by less than this
+    fraction of its Chamfer: the orientation of that window is then not to be trusted."""
     """Beyond the paper: the latent fit is started twice, with the body as decoded and turned
     half-way round about its own vertical axis (its trajectory kept), for this many iterations
     each; the lower Chamfer goes on. Guards against front/back flips, e.g. a person walking
@@ -121,6 +125,9 @@ class CaptureResult:
     seconds: float
     frames_in: int
     history: list = field(default_factory=list)
+    orientation_margin: np.ndarray | None = None
+    """(W,) per window: (runner-up - kept) / kept, the mean Chamfer over the last front/back
+    probe steps of the two hypotheses (NaN where the probe did not run)."""
 
 
 def in_input_frame(res: CaptureResult, body, Q: np.ndarray) -> CaptureResult:
@@ -210,6 +217,7 @@ class WindowFit:
         self.dpose = torch.zeros(k, len(body.modelled_indices), 3, requires_grad=True)
         self.dtrans = torch.zeros(k, 3, requires_grad=True)
         self.use_residual = False
+        self.orientation_margin = float("nan")
         self.fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
         self.all_pts = [torch.as_tensor(p) for p in _subsample(pts, s.report_points, rng)]
 
@@ -351,7 +359,7 @@ class WindowFit:
         """Fit ``iters`` steps from the decoded body and from it turned by pi about its root;
         keep the hypothesis with the lower mean Chamfer over its last steps (history, optimiser)."""
         start = [v.detach().clone() for v in self._variables()]
-        best = None
+        best, scores = None, []
         for flip in (0.0, math.pi):
             self._set_variables(start)
             self.flip = flip
@@ -359,9 +367,11 @@ class WindowFit:
             opt = torch.optim.Adam(groups)
             h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:]))
+            scores.append(score)
             if best is None or score < best[0]:
                 best = (score, flip, [v.detach().clone() for v in self._variables()], opt, h)
         _, self.flip, values, opt, h = best
+        self.orientation_margin = (max(scores) - min(scores)) / max(min(scores), 1e-9)
         self._set_variables(values)
         return h, opt
 
@@ -481,12 +491,17 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
             acc6[sel] += w[:, None, None] * rotmat_to_6d(R)
             acct[sel] += w[:, None] * T
     rot = sixd_to_rotmat(acc6)
+    for f, (a, b) in zip(fits, windows):
+        if f.orientation_margin < s.margin_warn:
+            warnings.warn(f"window [{a:.2f}, {b:.2f}] s: the front/back orientation kept beat the other by only "
+                          f"{100 * f.orientation_margin:.1f} % in Chamfer; the body may be fitted back to front", stacklevel=2)  # fmt: skip
     return CaptureResult(
         timestamps=t_out, rotations=rot.numpy(), trans=acct.numpy(), shape=shape.numpy(),
         latents=torch.stack([f.z.detach() for f in fits]).numpy(),
         window_starts=np.array([a for a, _ in windows]), window_ends=np.array([b for _, b in windows]),
         chamfer_mm_init=float(np.average(init, weights=nfr)), chamfer_mm=float(np.average(final, weights=nfr)),
         seconds=time.time() - t_start, frames_in=seq.num_frames, history=hist,
+        orientation_margin=np.array([f.orientation_margin for f in fits]),
     )  # fmt: skip
 
 
@@ -514,4 +529,5 @@ def result_arrays(res: CaptureResult, body, settings: CaptureSettings, source: s
         chamfer_mm_init=np.array(res.chamfer_mm_init), chamfer_mm=np.array(res.chamfer_mm),
         settings=np.array(json.dumps(asdict(settings))), source=np.array(source), licence=np.array(licence),
         frames_in=np.array(res.frames_in), seconds=np.array(res.seconds),
+        orientation_margin=np.asarray(res.orientation_margin if res.orientation_margin is not None else [], np.float32),
     )  # fmt: skip
