@@ -29,7 +29,7 @@ CLIPS = ("01_01.bvh", "01_03.bvh", "Boxing_Toes.bvh")
 RESULT_KEYS = {
     "timestamps", "mocap_framerate", "body_model", "joint_names", "shape", "rotations", "poses", "trans",
     "latents", "window_starts", "window_ends", "chamfer_mm_init", "chamfer_mm", "settings", "source",
-    "licence", "frames_in", "seconds",
+    "licence", "frames_in", "seconds", "orientation_margin",
 }  # fmt: skip
 
 

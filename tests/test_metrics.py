@@ -252,7 +252,9 @@ def test_auto_uses_kdtree_on_cpu(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("dense path used on CPU")
 
-    monkeypatch.setattr(metrics, "_nn_dense", boom)
+    from primocap.geometry import chamfer
+
+    monkeypatch.setattr(chamfer, "_nn_dense", boom)
     X = torch.randn(2, 10, 3, dtype=torch.float64)
     chamfer_distance(X, X + 0.1)
 

@@ -7,7 +7,7 @@ whose results are cross-faded, so the cost is linear in the length):
 2. initialise the latent primitives z from the point-cloud encoder (posterior mean) and the
    shape beta = 0 (the mean body);
 3. optimise z, beta and a small global offset with Adam to minimise the Chamfer distance
-   (:mod:`primocap.evaluate.metrics`) between the decoded decimated meshes (area-uniform
+   (:mod:`primocap.geometry.chamfer`) between the decoded decimated meshes (area-uniform
    surface samples) at the input timestamps and the input clouds (eq. 6);
 4. decode at any output timestamps.
 """
@@ -28,7 +28,7 @@ import torch
 from tqdm import tqdm
 
 from primocap.errors import PrimocapError
-from primocap.evaluate.metrics import chamfer_distance
+from primocap.geometry.chamfer import chamfer_distance
 from primocap.geometry.rotations import axis_angle_to_rotmat, rotation_z, rotmat_to_6d, rotmat_to_axis_angle, sixd_to_rotmat
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.io.pointclouds import PointCloudSequence

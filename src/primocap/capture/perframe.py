@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from primocap.data.motion import interpolate_pose
-from primocap.evaluate.metrics import chamfer_distance
+from primocap.geometry.chamfer import chamfer_distance
 from primocap.geometry.rotations import rotmat_to_6d, sixd_to_rotmat
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.io.pointclouds import PointCloudSequence
