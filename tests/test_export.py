@@ -9,7 +9,7 @@ import torch
 
 from primocap.data.motion import Motion
 from primocap.errors import PrimocapError
-from primocap.io.export import export_motion
+from primocap.data.export import export_motion
 
 
 @pytest.fixture(scope="module")

@@ -614,7 +614,7 @@ def test_failed_ply_folder_write_keeps_old(tmp_path, monkeypatch):
     write_sequence(target, make_seq((20, 20)), format="ply")
     before = {p.name: p.read_bytes() for p in target.iterdir()}
     calls = []
-    real = pc._ply_bytes
+    real = pc.ply_bytes
 
     def flaky(*a, **k):
         calls.append(1)
@@ -622,7 +622,7 @@ def test_failed_ply_folder_write_keeps_old(tmp_path, monkeypatch):
             raise OSError("disk full")
         return real(*a, **k)
 
-    monkeypatch.setattr(pc, "_ply_bytes", flaky)
+    monkeypatch.setattr(pc, "ply_bytes", flaky)
     with pytest.raises(OSError, match="disk full"):
         write_sequence(target, make_seq((30, 30, 30)), format="ply", force=True)
     assert _entries(tmp_path) == ["frames"]

@@ -280,7 +280,7 @@ class CaptureCmd:
         save_npz_atomic(self.out, force=self.force, **arrays)
         if self.meshes is not None or self.glb is not None:
             from primocap.evaluate.evaluate import load_result_motion
-            from primocap.io.export import export_motion
+            from primocap.data.export import export_motion
 
             motion = load_result_motion(self.out)
             if self.meshes is not None:
@@ -501,7 +501,7 @@ class DemoCmd:
 
             save_npz_atomic(root / "result.npz", **result_arrays(res, body_full, s, str(clip), meta["licence"], 30.0))
             from primocap.evaluate.evaluate import load_result_motion
-            from primocap.io.export import export_motion
+            from primocap.data.export import export_motion
 
             captured = load_result_motion(root / "result.npz")
             export_motion(captured, body_full, "glb", root / "result.glb")
@@ -656,7 +656,7 @@ class ExportCmd:
 
     def run(self):
         from primocap.evaluate.evaluate import body_for_id, load_result_motion
-        from primocap.io.export import export_motion
+        from primocap.data.export import export_motion
 
         m = load_result_motion(self.result)
         export_motion(m, body_for_id(m.body_id), self.format, self.out, force=self.force)

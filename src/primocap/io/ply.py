@@ -343,7 +343,7 @@ def read_vertices(path: str | Path) -> np.ndarray:
     )
 
 
-def _ply_bytes(vertices: np.ndarray, faces: np.ndarray | None, binary: bool) -> bytes:
+def ply_bytes(vertices: np.ndarray, faces: np.ndarray | None, binary: bool) -> bytes:
     n = len(vertices)
     header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
               "comment written by primocap", f"element vertex {n}",
@@ -392,7 +392,7 @@ def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray | None =
     """
     path = Path(path)
     v, f = _check_mesh_arrays(vertices, faces, path)
-    data = _ply_bytes(v, f, binary)
+    data = ply_bytes(v, f, binary)
     with atomic_path(path, force=True) as tmp:
         tmp.write_bytes(data)
     return path

@@ -73,7 +73,7 @@ import numpy as np
 
 from primocap.errors import PrimocapError
 from primocap.io.atomic import atomic_path, check_output_path, save_npz_atomic
-from primocap.io.ply import POINT_FILE_SUFFIXES, _ply_bytes, read_vertices
+from primocap.io.ply import POINT_FILE_SUFFIXES, ply_bytes, read_vertices
 
 #: points kept per depth frame (a random subset; full-resolution frames hold far more than capture uses)
 DEPTH_MAX_POINTS = 20000
@@ -657,7 +657,7 @@ def write_sequence(path: str | Path, seq: PointCloudSequence, format: str = "npz
     with atomic_path(path, force=force) as tmp:
         tmp.mkdir()
         for i, p in enumerate(seq.points):
-            (tmp / f"frame_{i:0{width}d}.ply").write_bytes(_ply_bytes(p, None, binary=True))
+            (tmp / f"frame_{i:0{width}d}.ply").write_bytes(ply_bytes(p, None, binary=True))
         stamps = "".join(f"{float(x)!r}\n" for x in np.asarray(seq.timestamps, np.float64))
         (tmp / TIMESTAMPS_FILE).write_text(stamps)
     return path

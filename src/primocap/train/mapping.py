@@ -28,9 +28,8 @@ from primocap.model.config import Normalisation
 from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
 from primocap.model.prior import kl_gaussians
 from primocap.train.data import WindowSampler
-from primocap.train.runstate import clear_run, load_run_state, save_run_state
+from primocap.train.runstate import clear_run, jsonable, load_run_state, lr_at, plot_metrics, save_run_state, truncate_metrics
 from primocap.body.metrics import full_rotations
-from primocap.train.prior import _jsonable, _lr, _truncate_metrics, plot_metrics
 
 
 @dataclass
@@ -164,14 +163,14 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
     metrics_path = out / "metrics.jsonl"
 
     def meta_for():
-        m = prior_meta(prior.cfg, norm, body, pmeta["licence"], step, {"train": _jsonable(asdict(cfg)), "prior": str(cfg.prior)})
+        m = prior_meta(prior.cfg, norm, body, pmeta["licence"], step, {"train": jsonable(asdict(cfg)), "prior": str(cfg.prior)})
         m["kind"] = "pointcloud-encoder"
         m["pointnet"] = asdict(pcfg)
         return m
 
     if cfg.resume and (out / "ckpt").exists():
         step, best, _ = load_run_state(out, enc, opt)
-        _truncate_metrics(metrics_path, step)
+        truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
     else:
         if cfg.init is not None:
@@ -189,7 +188,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         with torch.no_grad():
             mu, lv = prior.encoder(batch.pose6d, batch.trans, batch.t)
         for g in opt.param_groups:
-            g["lr"] = _lr(step, cfg)
+            g["lr"] = lr_at(step, cfg)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             mu2, lv2 = enc(pts, mask, batch.t)
         loss = kl_gaussians(mu, lv, mu2.float(), lv2.float())

@@ -11,7 +11,6 @@ a function of (seed, step), so ``--resume`` continues exactly where the last che
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,13 +21,13 @@ from tqdm import tqdm
 
 from primocap.errors import PrimocapError
 from primocap.body.metrics import full_rotations, motion_errors, posed_joints
-from primocap.io.atomic import atomic_path, write_text_atomic
+from primocap.io.atomic import write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
 from primocap.model.config import Normalisation, preset
 from primocap.model.prior import MotionPrior
 from primocap.train.data import Batch, WindowSampler
 from primocap.train.losses import LossWeights, prior_losses
-from primocap.train.runstate import clear_run, load_run_state, save_run_state
+from primocap.train.runstate import clear_run, jsonable, load_run_state, lr_at, plot_metrics, save_run_state, truncate_metrics
 
 
 @dataclass
@@ -82,13 +81,6 @@ class TrainPriorConfig:
 
     def run(self):
         train_prior(self)
-
-
-def _lr(step, cfg: TrainPriorConfig):
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    p = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
-    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
 
 
 def joint_loss(body, dec, batch: Batch, norm: Normalisation) -> torch.Tensor:
@@ -165,14 +157,14 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         if meta["config"] != asdict(mcfg):
             raise PrimocapError("the run was started with another model config; use the same --preset", out)
         step, best, _ = load_run_state(out, model, opt)
-        _truncate_metrics(metrics_path, step)
+        truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
     else:
         if cfg.init is not None:
             init_weights(model, cfg.init, asdict(mcfg), body)
         if info.main:
             clear_run(out)
-            write_text_atomic(out / "config.json", json.dumps(_jsonable(asdict(cfg)), indent=1))
+            write_text_atomic(out / "config.json", json.dumps(jsonable(asdict(cfg)), indent=1))
     D.barrier(info)
     net = D.wrap(model, info)
     train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed, speed=cfg.speed)
@@ -183,7 +175,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
     last_log = None
 
     def meta_now():
-        return prior_meta(mcfg, norm, body, licence, step, {"train": _jsonable(asdict(cfg))})
+        return prior_meta(mcfg, norm, body, licence, step, {"train": jsonable(asdict(cfg))})
 
     def checkpoint(kind):
         save_checkpoint(out / f"{kind}.safetensors", model, meta_now())
@@ -192,7 +184,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
         torch.manual_seed(cfg.seed * 1000003 + step * info.world + info.rank)  # exact resumes
         batch = train.batch(step * info.world + info.rank, cfg.batch_size)
         for g in opt.param_groups:
-            g["lr"] = _lr(step, cfg)
+            g["lr"] = lr_at(step, cfg)
         gen = torch.Generator().manual_seed(cfg.seed * 1000003 + step)
         shares = cfg.grad_share_every > 0 and (step + 1) % cfg.grad_share_every == 0
         losses = training_step(net, model, opt, batch, body, modelled, norm, cfg.weights, step, cfg.vertex_frames, gen,
@@ -285,54 +277,3 @@ def batch_errors(body, dec, b: Batch, norm: Normalisation) -> dict[str, float]:
     (``mpjpe_mm``: global MPJPE over all body joints, ``local_mm``, ``root_mm``, ``root_deg``)."""
     s = norm.trans_scale
     return motion_errors(body, dec.pose6d, dec.trans * s, b.pose6d, b.trans * s, b.beta)
-
-
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop logged lines past ``step`` (written after the last checkpoint of a killed run)."""
-    if not path.exists():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line)["step"] <= step:
-                keep.append(line)
-        except (ValueError, KeyError, TypeError):
-            continue  # a line cut short by a kill
-    write_text_atomic(path, "".join(l + "\n" for l in keep))
-
-
-def _jsonable(d):
-    return json.loads(json.dumps(d, default=str))
-
-
-def plot_metrics(metrics_path: Path, png: Path) -> None:
-    """Loss curves (log scale) to a PNG; silently skipped if matplotlib is missing."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return
-    if not metrics_path.exists():
-        return
-    rows = [json.loads(l) for l in metrics_path.read_text().splitlines() if l.strip()]
-    if not rows:
-        return
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for k in ("total", "rec_pose", "segment", "vertex", "rec_trans"):
-        pts = [(r["step"], r[k]) for r in rows if k in r]
-        if pts:
-            axes[0].plot(*zip(*pts), label=k)
-    axes[0].set_yscale("log")
-    axes[0].set_xlabel("step")
-    axes[0].legend()
-    pts = [(r["step"], r["val_mpjpe_mm"]) for r in rows if "val_mpjpe_mm" in r]
-    if pts:
-        axes[1].plot(*zip(*pts), "o-")
-    axes[1].set_title("validation MPJPE (mm)")
-    axes[1].set_xlabel("step")
-    fig.tight_layout()
-    with atomic_path(png) as tmp:
-        fig.savefig(tmp, format="png", dpi=90)
-    plt.close(fig)

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from primocap.errors import PrimocapError
-from primocap.io.atomic import atomic_path
+from primocap.io.atomic import atomic_path, write_text_atomic
 from primocap.model.checkpoint import read_checkpoint, save_checkpoint
 
 RUN_FILES = ("metrics.jsonl", "last.safetensors", "best.safetensors", "optim.pt", "state.json", "ckpt")
@@ -65,3 +65,64 @@ def load_run_state(out: Path, module, opt) -> tuple[int, float, dict]:
     opt.load_state_dict(opt_state)
     best = st["best"] if st.get("best") is not None else float("inf")
     return int(st["step"]), best, meta
+
+
+def lr_at(step: int, cfg) -> float:
+    """Learning rate at ``step``: linear warm-up over ``cfg.warmup_steps``, then a cosine from
+    ``cfg.lr`` to ``cfg.lr / 10`` at ``cfg.steps``."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    p = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def truncate_metrics(path: Path, step: int) -> None:
+    """Drop logged lines past ``step`` (written after the last checkpoint of a killed run)."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= step:
+                keep.append(line)
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut short by a kill
+    write_text_atomic(path, "".join(l + "\n" for l in keep))
+
+
+def jsonable(d):
+    """``d`` with everything JSON cannot hold (paths, ...) as strings."""
+    return json.loads(json.dumps(d, default=str))
+
+
+def plot_metrics(metrics_path: Path, png: Path) -> None:
+    """Loss curves (log scale) to a PNG; silently skipped if matplotlib is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    if not metrics_path.exists():
+        return
+    rows = [json.loads(l) for l in metrics_path.read_text().splitlines() if l.strip()]
+    if not rows:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for k in ("total", "rec_pose", "segment", "vertex", "rec_trans"):
+        pts = [(r["step"], r[k]) for r in rows if k in r]
+        if pts:
+            axes[0].plot(*zip(*pts), label=k)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].legend()
+    pts = [(r["step"], r["val_mpjpe_mm"]) for r in rows if "val_mpjpe_mm" in r]
+    if pts:
+        axes[1].plot(*zip(*pts), "o-")
+    axes[1].set_title("validation MPJPE (mm)")
+    axes[1].set_xlabel("step")
+    fig.tight_layout()
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
