@@ -194,6 +194,11 @@ def test_training_step_gradient_shares(sample_cache, anny_decimated):
     assert set(shares) == {"share_rec_pose", "share_rec_trans", "share_segment", "share_kl", "share_reg", "share_joints"}
     assert sum(shares.values()) == pytest.approx(1.0, abs=1e-4) and all(v >= 0 for v in shares.values())
     assert float(L["joints"].detach()) > 0
+    # fixed segments: the duration prior is a constant, its share 0 (it used to raise)
+    fixed = MotionPrior(preset("tiny", num_joints=len(mod), shape_dim=body.shape_dim, fixed_segments=True))
+    opt = torch.optim.AdamW(fixed.parameters(), lr=1e-3)
+    L = training_step(fixed, fixed, opt, b, body, mod, norm, LossWeights(), 10, 0, torch.Generator(), bf16=False, grad_shares=True)
+    assert float(L["share_reg"]) == 0.0
 
 
 def test_evaluate_prior_window_of_the_whole_clip(anny_decimated):

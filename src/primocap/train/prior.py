@@ -241,6 +241,9 @@ def training_step(net, model, opt, batch: Batch, body, modelled, norm: Normalisa
         params = [p for p in model.parameters() if p.requires_grad]
         norms = {}
         for k, v in weighted.items():
+            if not v.requires_grad:  # a constant term (e.g. the duration prior with fixed segments)
+                norms[k] = torch.zeros(())
+                continue
             g = torch.autograd.grad(v, params, retain_graph=True, allow_unused=True)
             norms[k] = torch.sqrt(sum((x.float() ** 2).sum() for x in g if x is not None))
         total = sum(norms.values()) + 1e-12
