@@ -44,20 +44,10 @@ def check_agreement(bvh, motion, body, mean_min=0.95, each_min=0.9):
 
 def check_hip_axis(bvh, motion, body, min_cos=0.97):
     """The posed body's hip axis (right -> left thigh joint) follows the source's."""
-    rep = motion.meta["retarget"]
-    names = list(bvh.names)
-    src = {lab: names.index(n) for n, lab in rep.mapping.items()}
-    tgt = {lab: body.joint_names.index(n) for n, lab in body.semantic.items()}
-    _, Ps = bvh.forward_kinematics()
-    up = np.zeros(3)
-    up["XYZ".index(rep.up_axis[1])] = 1.0 if rep.up_axis[0] == "+" else -1.0
-    from primocap.geometry.rotations import rotation_between
+    from primocap.data.retarget import source_and_target_joints
 
-    C = rotation_between(torch.as_tensor(up), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).round().numpy()
-    P = Ps @ C.T
-    R, tr, sh = motion.torch()
-    with torch.no_grad():
-        J = body(sh[None], R, tr).joints.double().numpy()
+    P, J, src = source_and_target_joints(bvh, motion, body)
+    tgt = {lab: body.joint_names.index(n) for n, lab in body.semantic.items()}
     a = J[:, tgt["l_thigh"]] - J[:, tgt["r_thigh"]]
     b = P[:, src["l_thigh"]] - P[:, src["r_thigh"]]
     cos = (a * b).sum(-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))

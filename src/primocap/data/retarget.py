@@ -333,13 +333,9 @@ def ground_offset(body: BodyModel, motion: Motion, max_frames: int = 120, percen
     return float(np.percentile(mins, percentile))
 
 
-def bone_direction_agreement(bvh, motion: Motion, body: BodyModel) -> dict[str, float]:
-    """Mean cosine, over the clip, between source and target world bone directions.
-
-    For every matched target joint j and its first matched descendant d, compares the
-    direction j->d of the posed target body with the direction of the matched source joints.
-    Returns {target joint name: mean cosine}.
-    """
+def source_and_target_joints(bvh, motion: Motion, body: BodyModel):
+    """Joint positions of a retargeted clip on both sides: -> (source (F, Js, 3) in primocap's
+    axes, target (F, Jt, 3) of the posed body, {semantic label: source joint index})."""
     rep: RetargetReport = motion.meta["retarget"]
     names = list(bvh.names)
     label_src = {lab: names.index(src) for src, lab in rep.mapping.items()}
@@ -347,10 +343,21 @@ def bone_direction_agreement(bvh, motion: Motion, body: BodyModel) -> dict[str, 
     up_vec = np.zeros(3)
     up_vec["XYZ".index(rep.up_axis[1])] = 1.0 if rep.up_axis[0] == "+" else -1.0
     C = rotation_between(torch.as_tensor(up_vec), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).round().numpy()
-    P = Ps @ C.T
     R, tr, sh = motion.torch()
     with torch.no_grad():
         J = body(sh[None], R, tr).joints.double().numpy()
+    return Ps @ C.T, J, label_src
+
+
+def bone_direction_agreement(bvh, motion: Motion, body: BodyModel) -> dict[str, float]:
+    """Mean cosine, over the clip, between source and target world bone directions.
+
+    For every matched target joint j and its first matched descendant d, compares the
+    direction j->d of the posed target body with the direction of the matched source joints.
+    Returns {target joint name: mean cosine}.
+    """
+    P, J, label_src = source_and_target_joints(bvh, motion, body)
+    sh = torch.as_tensor(motion.shape, dtype=torch.float32)
     rest = body.rest_joints(sh[None])[0].detach().double().numpy()
     tnames = body.joint_names
     passive = getattr(body, "passive_labels", frozenset())
