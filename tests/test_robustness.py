@@ -203,9 +203,9 @@ def _folder(d: Path, frames: dict[str, str | bytes], index: str | None = "timest
 
 
 def _binary_ply(points: np.ndarray) -> bytes:
-    from primocap.io.ply import _ply_bytes
+    from primocap.io.ply import ply_bytes
 
-    return _ply_bytes(points, None, binary=True)
+    return ply_bytes(points, None, binary=True)
 
 
 GOOD_XYZ = "0 0 0\n0.3 1.7 0.2\n0.1 0.9 0.1\n"
@@ -555,7 +555,7 @@ def test_write_sequence_folder_failure_leaves_nothing(tmp_path, monkeypatch):
             raise OSError(28, "No space left on device")
         return b"ply\n"
 
-    monkeypatch.setattr(pc, "_ply_bytes", flaky)
+    monkeypatch.setattr(pc, "ply_bytes", flaky)
     out = tmp_path / "seq"
     with pytest.raises(OSError):
         pc.write_sequence(out, seq, format="ply")

@@ -81,7 +81,9 @@ def plot_curve(res: dict, png, title: str = "prior auto-encoding error") -> None
     from primocap.io.atomic import atomic_path
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(res["durations"], res["mpjpe_mm"], "o-")
+    ax.plot(res["durations"], res["mpjpe_mm"], "o-", label="global MPJPE")
+    if "local_mm" in res:
+        ax.plot(res["durations"], res["local_mm"], "s--", label="local (ground-truth root)")
     ax.axvspan(3, 5, color="0.9", label="training durations")
     ax.set_xlabel("sequence duration (s)")
     ax.set_ylabel("MPJPE (mm)")
