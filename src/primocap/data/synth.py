@@ -258,8 +258,9 @@ DEPTH_SAMPLES = 100_000  # surface samples per frame splatted into each depth im
 
 
 def synthesize_depth(motion: Motion, body: BodyModel, s: SynthSettings):
-    """Depth images of the body at the input timestamps from ``s.depth_cameras`` cameras on a
-    3 m circle, 1.2 m high, looking at the subject's mean position 1 m above the ground.
+    """Depth images of the body (and, with ``s.floor``, the floor) at the input timestamps from
+    ``s.depth_cameras`` cameras on a 3 m circle, 1.2 m high, looking at the subject's mean
+    position 1 m above the ground.
 
     Returns (timestamps (T,), [(DepthCamera, [T depth frames (H, W) metres])])."""
     from primocap.io.depth import look_at, render_depth
@@ -274,9 +275,14 @@ def synthesize_depth(motion: Motion, body: BodyModel, s: SynthSettings):
     target = np.array([center[0], center[1], 1.0])
     cams = [look_at(p, target) for p in camera_positions(s.depth_cameras, center)]
     g = torch.Generator().manual_seed(int(s.seed) + 1)
+    rng = np.random.default_rng([int(s.seed), 23])
     frames = [[] for _ in cams]
     for t in range(len(t_in)):
         dense = sample_surface(verts[t : t + 1], body.faces(), DEPTH_SAMPLES, generator=g)[0].numpy()
+        if s.floor:  # the floor square of ``scene_points``, densely, seen by the cameras too
+            k = 4 * DEPTH_SAMPLES
+            floor = np.stack([center[0] + rng.uniform(-2, 2, k), center[1] + rng.uniform(-2, 2, k), np.zeros(k)], -1)
+            dense = np.concatenate([dense, floor])
         for k, cam in enumerate(cams):
             frames[k].append(render_depth(cam, dense, radius_px=0))
     return t_in, [(cam, f) for cam, f in zip(cams, frames)]
