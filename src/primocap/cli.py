@@ -248,16 +248,14 @@ class CaptureCmd:
 
         cleaner = None
         floor = None
-        if self.crop or self.up.lower() == "auto":
-            cleaner = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=self.seed)
-            floor = cleaner.floor
-            if self.crop:
-                seq = seq.mapped(cleaner)
-            else:
-                cleaner = None
+        if self.up.lower() == "auto":  # the up direction from the floor, in the input's frame
+            floor = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=self.seed).floor
         Q = up_rotation(self.up, floor)
         if not np.allclose(Q, np.eye(3)):
             seq = seq.mapped(lambda p, i: (p.astype(np.float64) @ Q.T).astype(np.float32))
+        if self.crop:  # in the upright frame: "horizontal" extents and the floor below the person
+            cleaner = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=self.seed)
+            seq = seq.mapped(cleaner)
         t_file = None
         if self.timestamps is not None:
             try:

@@ -101,9 +101,9 @@ def fit_ground_plane(points: np.ndarray, rng: np.random.Generator, iters: int = 
 def person_cluster(points: np.ndarray, link_m: float, rng: np.random.Generator, max_points: int = 2000,
                    max_extent_m: float = 2.5) -> np.ndarray:  # fmt: skip
     """(N,) bool: the points of the largest single-linkage cluster (linkage ``link_m``, or three
-    times the median spacing of the points where that is larger) whose
-    horizontal-and-vertical extent stays under ``max_extent_m`` (walls and room furniture are
-    larger); clustering runs on at most ``max_points`` of them, the rest follow their nearest."""
+    times the median spacing of the points where that is larger) whose horizontal extent stays
+    under ``max_extent_m`` (walls and room furniture are wider; a tall person with raised arms
+    is not); clustering runs on at most ``max_points`` of them, the rest follow their nearest."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -123,7 +123,7 @@ def person_cluster(points: np.ndarray, link_m: float, rng: np.random.Generator, 
     best = None
     for c in np.argsort(-sizes):
         q = p[lab == c]
-        if (q.max(0) - q.min(0)).max() <= max_extent_m:
+        if (q[:, :2].max(0) - q[:, :2].min(0)).max() <= max_extent_m:
             best = c
             break
     if best is None:
