@@ -247,14 +247,15 @@ class CaptureCmd:
         from primocap.geometry.scene import SceneCleaner, pool_indices, up_rotation
 
         cleaner = None
-        floor = None
-        if self.up.lower() == "auto":  # the up direction from the floor, in the input's frame
-            floor = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=self.seed).floor
-        Q = up_rotation(self.up, floor)
+        auto = self.up.lower() == "auto"
+        found = None  # the floor, fitted once: in the input's frame when it gives the up direction
+        if auto or self.crop:
+            found = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=self.seed).floor
+        Q = up_rotation(self.up, found if auto else None)
         if not np.allclose(Q, np.eye(3)):
             seq = seq.mapped(lambda p, i: (p.astype(np.float64) @ Q.T).astype(np.float32))
         if self.crop:  # in the upright frame: "horizontal" extents and the floor below the person
-            cleaner = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=self.seed)
+            cleaner = SceneCleaner(None if found is None else found.turned(Q), seed=self.seed)
             seq = seq.mapped(cleaner)
         t_file = None
         if self.timestamps is not None:

@@ -32,6 +32,10 @@ class Plane:
         """Signed distance (metres) of (N, 3) points, positive on the person's side."""
         return points @ self.normal - self.offset
 
+    def turned(self, Q: np.ndarray) -> Plane:
+        """The same plane after every point x has become ``Q @ x`` (a rotation about the origin)."""
+        return Plane(np.asarray(Q, np.float64) @ self.normal, self.offset)
+
 
 @dataclass
 class CleanReport:

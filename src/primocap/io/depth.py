@@ -214,8 +214,12 @@ def read_depth_sequence(folder: str | Path, input_fps: float | None = None, stre
         cams.append(cam)
         frames.append(files)
         times.append(folder_timestamps(f, [p.name for p in files], input_fps))
-    keys = sorted({round(float(t) * 1e4) for ts in times for t in ts})
-    members = [[(c, i) for c, ts in enumerate(times) for i in np.flatnonzero(np.rint(ts * 1e4) == k)] for k in keys]
+    by_key: dict[int, list[tuple[int, int]]] = {}  # timestamp (0.1 ms) -> (camera, frame) pairs
+    for c, ts in enumerate(times):
+        for i, k in enumerate(np.rint(np.asarray(ts) * 1e4).astype(np.int64)):
+            by_key.setdefault(int(k), []).append((c, i))
+    keys = sorted(by_key)
+    members = [by_key[k] for k in keys]
     names = ["+".join(f"{frames[c][i].parent.name}/{frames[c][i].name}" for c, i in m) for m in members]
 
     def load(k: int) -> np.ndarray:
