@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 import warnings
 from pathlib import Path
@@ -325,6 +326,72 @@ def test_flip_probe_turns_a_body_seen_from_behind(_dec):
     assert probed.chamfer_mm < 0.5 * plain.chamfer_mm
     with pytest.raises(PrimocapError, match="flip_probe_iters must be >= 0"):
         capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=-1), seq.timestamps, progress=False)
+
+
+def _encoder_reading(prior, heading: float, centre_xy: tuple[float, float]):
+    """A heading-reading point-cloud encoder whose frame outputs are fixed to ``heading`` and
+    ``centre_xy`` (normalised units, in the turned frame): its frame head is zeroed, its bias set."""
+    from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig, heading_targets
+
+    enc = PointCloudEncoder(prior.cfg, PointEncoderConfig(widths=(16, 32), heading=True)).eval()
+    with torch.no_grad():
+        enc.frame_head.weight.zero_()
+        enc.frame_head.bias.copy_(torch.cat([heading_targets(torch.tensor(heading)), torch.tensor(centre_xy)]))
+    return enc
+
+
+def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
+    """With iters 0 the result is the encoder's first reading decoded: the prior's motion turned
+    by the predicted heading about the clouds' centre, moved by the predicted root centre."""
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.geometry.rotations import heading, rotation_z, sixd_to_rotmat
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    seq, gt = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
+    h0, c = 2.0, (0.05, -0.1)
+    enc = _encoder_reading(prior, h0, c)
+    norm = Normalisation()
+    res = capture(seq, prior, enc, norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0), seq.timestamps, progress=False)
+    cents = np.stack([p.mean(0) for p in seq.points])
+    centre = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
+    pts = (torch.as_tensor(np.stack(seq.points)) - centre)[None] / norm.trans_scale  # 300 points: all read
+    t = torch.as_tensor((seq.timestamps - seq.timestamps[0]) / (seq.timestamps[-1] - seq.timestamps[0]), dtype=torch.float32)
+    with torch.no_grad():
+        mu = enc.hypotheses(pts, torch.ones(pts.shape[:3], dtype=torch.bool), t[None])[1]
+        dec = prior.decoder(mu[:, 0], torch.zeros(1, _dec.shape_dim), t[None])
+    got = heading(torch.as_tensor(res.rotations[:, 0]))
+    want = heading(rotation_z(torch.tensor(h0)) @ sixd_to_rotmat(dec.pose6d[0, :, 0]))
+    torch.testing.assert_close(torch.cos(got - want), torch.ones_like(got), atol=1e-5, rtol=0)
+    offset = rotation_z(torch.tensor(h0)) @ torch.tensor([c[0], c[1], 0.0]) * norm.trans_scale
+    T = (dec.trans[0] * norm.trans_scale) @ rotation_z(torch.tensor(h0)).T + centre + offset
+    torch.testing.assert_close(torch.as_tensor(res.trans), T, atol=1e-4, rtol=0)
+
+
+def test_flip_probe_tries_the_encoders_other_reading(_dec):
+    """A body seen from the front, an encoder reading it from behind: the probe starts the fit
+    from the encoder's reading and from it turned by pi, and keeps the front."""
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    norm = Normalisation()
+    seq0, _ = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
+    front = capture(seq0, prior, _encoder_reading(prior, 0.0, (0.0, 0.0)), norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0),
+                    seq0.timestamps, progress=False)  # fmt: skip
+    motion = replace(_static_motion(_dec, 0.0), rotations=front.rotations.astype(np.float32), trans=front.trans.astype(np.float32))
+    seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))
+    backwards = _encoder_reading(prior, math.pi, (0.0, 0.0))
+    base = dict(surface_samples=600, fit_points=300, iters=30, refine_iters=0)
+    plain = capture(seq, prior, backwards, norm, _dec, _dec, CaptureSettings(flip_probe_iters=0, **base), gt["timestamps"], progress=False)
+    probed = capture(seq, prior, backwards, norm, _dec, _dec, CaptureSettings(flip_probe_iters=10, **base), gt["timestamps"], progress=False)
+    assert _root_yaw_error_deg(plain, gt) > 120
+    assert _root_yaw_error_deg(probed, gt) < 30
+    assert probed.orientation_margin[0] > 0.05
 
 
 def test_capture_of_a_streamed_file_equals_in_memory(models, _dec, tmp_path):

@@ -9,7 +9,7 @@ import torch
 
 from primocap.geometry.rotations import rotmat_to_6d
 from primocap.model.config import PRESETS, PriorConfig, preset
-from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
+from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig, heading_pair, heading_targets, subsample_points
 from primocap.model.prior import ImplicitDecoder, MotionPrior, kl_gaussians, kl_standard_normal
 from primocap.errors import PrimocapError
 
@@ -370,3 +370,75 @@ def test_pointcloud_encoder_gradients_with_empty_frame(pc_encoder):
     (mu.sum() + lv.sum()).backward()
     for n, p in enc.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), n
+
+
+# -- heading-reading point-cloud encoder --------------------------------------------------------
+
+
+def _wrap(a):
+    return torch.atan2(torch.sin(a), torch.cos(a))
+
+
+def test_heading_pair_reads_targets_back():
+    h = torch.linspace(-3.1, 3.1, 13, dtype=torch.float64)
+    pair = heading_pair(heading_targets(h))
+    torch.testing.assert_close(_wrap(pair[:, 0] - h), torch.zeros_like(h), atol=1e-9, rtol=0)
+    torch.testing.assert_close(_wrap(pair[:, 1] - pair[:, 0]).abs(), torch.full_like(h, math.pi), atol=1e-9, rtol=0)
+
+
+def test_heading_pair_takes_the_axis_side_nearer_the_direction():
+    # the axis (2h) says 30 degrees; a direction pointing backwards (200 degrees) flips it
+    axis = torch.tensor(math.radians(30.0))
+    for direction, expect in ((math.radians(10.0), 30.0), (math.radians(200.0), 210.0)):
+        out = torch.stack([torch.tensor(math.cos(direction)), torch.tensor(math.sin(direction)), torch.cos(2 * axis), torch.sin(2 * axis)])[None]
+        got = math.degrees(float(heading_pair(out)[0, 0])) % 360
+        assert got == pytest.approx(expect, abs=1e-4)
+
+
+def test_subsample_points_keeps_valid_points_first():
+    pts, mask, _ = _clouds(1, 2, 10)
+    mask[0, 0, 3:] = False  # 3 valid points in frame 0
+    sub, smask = subsample_points(pts, mask, 5, torch.Generator().manual_seed(0))
+    assert sub.shape == (1, 2, 5, 3) and smask.shape == (1, 2, 5)
+    assert smask[0, 0].tolist() == [True] * 3 + [False] * 2 and smask[0, 1].all()
+    kept = {tuple(p.tolist()) for p in sub[0, 0, :3]}
+    assert kept == {tuple(p.tolist()) for p in pts[0, 0, :3]}
+    same, smask2 = subsample_points(pts, mask, 10)
+    assert same is pts and smask2 is mask
+
+
+@pytest.fixture(scope="module")
+def heading_encoder() -> PointCloudEncoder:
+    torch.manual_seed(0)
+    return PointCloudEncoder(_cfg(), PointEncoderConfig(widths=(16, 32), heading=True, heading_points=8)).eval()
+
+
+def test_hypotheses_are_the_codes_of_the_turned_clouds(heading_encoder):
+    """Naive reference: each reading is the encoder run on the clouds turned to its heading."""
+    enc = heading_encoder
+    pts, mask, t = _clouds(2, 4, 20)
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        h, mu, lv, c = enc.hypotheses(pts, mask, t, gen=g)
+        sub, smask = subsample_points(pts, mask, 8, torch.Generator().manual_seed(3))
+        out = enc.read(sub, smask, t)[2]
+    assert h.shape == (2, 2) and mu.shape == lv.shape == (2, 2, enc.cfg.num_primitives, enc.cfg.latent_dim) and c.shape == (2, 2, 3)
+    torch.testing.assert_close(h, heading_pair(out))
+    for b in range(2):
+        for k in range(2):
+            a = float(h[b, k])
+            Rt = torch.tensor([[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+            turned = torch.einsum("ij,npj->npi", Rt, pts[b])
+            with torch.no_grad():
+                mu_ref, lv_ref, out_ref = enc.read(turned[None], mask[b : b + 1], t[b : b + 1])
+            torch.testing.assert_close(mu[b, k], mu_ref[0], atol=1e-5, rtol=0)
+            centre = Rt.T @ torch.tensor([float(out_ref[0, 4]), float(out_ref[0, 5]), 0.0])
+            torch.testing.assert_close(c[b, k], centre, atol=1e-5, rtol=0)
+    assert (c[..., 2] == 0).all()
+
+
+def test_encoder_without_heading_refuses_hypotheses(pc_encoder):
+    pts, mask, t = _clouds(1, 3, 10)
+    with pytest.raises(ValueError, match="heading"):
+        pc_encoder.hypotheses(pts, mask, t)
+    assert (pc_encoder.read(pts, mask, t)[2] == 0).all()

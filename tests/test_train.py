@@ -413,7 +413,7 @@ def test_sample_clouds_shapes(cache, body):
     norm = Normalisation(frames=16)
     sampler = WindowSampler(c, "train", body.modelled_indices, norm, seed=0)
     cfg = _tiny_mapping_cfg("unused", cache, "unused", partial_prob=1.0)
-    batch, pts, mask = make_batch(sampler, body, body.faces(), norm, body.modelled_indices, cfg, 0)
+    batch, pts, mask, _ = make_batch(sampler, body, body.faces(), norm, body.modelled_indices, cfg, 0)
     B, n = batch.t.shape
     assert B == 2 and n == 8  # clip(round(fps * duration), 8, max_frames=8)
     assert pts.shape[:2] == (B, n) and pts.shape[-1] == 3 and mask.shape == pts.shape[:-1]
@@ -422,7 +422,7 @@ def test_sample_clouds_shapes(cache, body):
     assert torch.isfinite(pts).all()
     # normalised: centred horizontally, within a few body sizes
     assert pts[mask].abs().max() < 3.0
-    b2, p2, m2 = make_batch(sampler, body, body.faces(), norm, body.modelled_indices, cfg, 0)
+    b2, p2, m2, _ = make_batch(sampler, body, body.faces(), norm, body.modelled_indices, cfg, 0)
     torch.testing.assert_close(p2, pts)
 
 

@@ -49,15 +49,17 @@ class CaptureSettings:
     lr_yaw: float = 0.01
     """Learning rate of a global turn about the vertical (radians), beyond the paper."""
     headings: int = 4
-    """Global turns tried before optimising (the best by Chamfer is kept); 1 to disable."""
+    """Global turns tried before optimising (the best by Chamfer is kept); 1 to disable. Only for
+    a point-cloud encoder that does not read the heading (an encoder that does gives it)."""
     flip_probe_iters: int = 20
+    """Beyond the paper: the latent fit is started twice, from the encoder's two front/back
+    readings (an encoder that reads the heading) or with the body as decoded and turned half-way
+    round about its own vertical axis (its trajectory kept), for this many iterations each; the
+    lower Chamfer goes on. Guards against front/back flips, e.g. a person walking backwards that
+    the encoder reads as walking forwards (0: the encoder's first reading, or the body as decoded)."""
     margin_warn: float = 0.05
     """Warn (stderr) when the front/back hypothesis kept beat the other by less than this
     fraction of its Chamfer: the orientation of that window is then not to be trusted."""
-    """Beyond the paper: the latent fit is started twice, with the body as decoded and turned
-    half-way round about its own vertical axis (its trajectory kept), for this many iterations
-    each; the lower Chamfer goes on. Guards against front/back flips, e.g. a person walking
-    backwards that the encoder reads as walking forwards (0 to disable)."""
     window_s: float = 4.0
     """Window length for long inputs, seconds."""
     overlap_s: float = 1.0
@@ -200,17 +202,26 @@ class WindowFit:
         for i, p in enumerate(enc_pts):
             buf[0, i, : len(p)] = (torch.as_tensor(p) - self.center) / norm.trans_scale
             mask[0, i, : len(p)] = True
+        # the starting hypotheses (z0, yaw, offset, flip), each a front/back reading of the window
+        zero = (torch.zeros(3), 0.0)
         if encoder is None:  # no point-cloud encoder: start from the prior's mean, z = 0
-            self.z0 = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim)
-        else:
+            z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim)
+            self.starts = [(z, 0.0, *zero), (z, 0.0, torch.zeros(3), math.pi)]
+        elif getattr(encoder.pcfg, "heading", False):  # the encoder reads heading and centre
+            with torch.no_grad():
+                h, mu, _, c = encoder.hypotheses(buf, mask, self.t_in[None], gen=torch.Generator().manual_seed(s.seed))
+            self.starts = [(mu[0, k], float(h[0, k]), c[0, k] * norm.trans_scale, 0.0) for k in range(2)]
+        else:  # an encoder in a prior's latent space without heading: the body turned by pi
             with torch.no_grad():
                 mu, _ = encoder(buf, mask, self.t_in[None])
-            self.z0 = mu[0].detach()
-        self.z = self.z0.clone().requires_grad_(True)
+            self.starts = [(mu[0], 0.0, *zero), (mu[0], 0.0, torch.zeros(3), math.pi)]
+        self.reads_heading = encoder is not None and getattr(encoder.pcfg, "heading", False)
+        self.z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim, requires_grad=True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
         self.offset = torch.zeros(3, requires_grad=True)
         self.yaw = torch.zeros(1, requires_grad=True)  # global turn about the vertical through the centre
         self.flip = 0.0  # fixed turn (radians) of the body about its own vertical axis (root joint)
+        self.start(0)
         # residual on knots (used by the refinement stage only)
         dt = float(np.median(np.diff(seq.timestamps[idx]))) if n > 1 else self.dur
         k = max(2, int(math.ceil(self.dur / max(s.knot_s, dt, 1e-3) - 1e-6)) + 1)
@@ -220,6 +231,15 @@ class WindowFit:
         self.orientation_margin = float("nan")
         self.fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
         self.all_pts = [torch.as_tensor(p) for p in _subsample(pts, s.report_points, rng)]
+
+    @torch.no_grad()
+    def start(self, k: int) -> None:
+        """Set (z, yaw, offset, flip) to starting hypothesis ``k`` (z0 follows, for the regulariser)."""
+        z0, yaw, offset, self.flip = self.starts[k]
+        self.z0 = z0.detach().clone()
+        self.z.copy_(z0)
+        self.yaw.fill_(yaw)
+        self.offset.copy_(offset)
 
     def release(self) -> None:
         """Drop the window's points (the fitted variables stay, for decoding)."""
@@ -296,7 +316,8 @@ class WindowFit:
         if probe > 0:
             hist, opt = self._probe_flips(groups, probe, gen, bar)
         else:
-            self.pick_heading(self.s.headings, gen)
+            if not self.reads_heading:
+                self.pick_heading(self.s.headings, gen)
             hist, opt = [], torch.optim.Adam(groups)
         hist += self._run(opt, iters - probe, gen, bar)
         if refine_iters > 0:
@@ -356,21 +377,22 @@ class WindowFit:
             v.copy_(x)
 
     def _probe_flips(self, groups, iters: int, gen, bar):
-        """Fit ``iters`` steps from the decoded body and from it turned by pi about its root;
-        keep the hypothesis with the lower mean Chamfer over its last steps (history, optimiser)."""
-        start = [v.detach().clone() for v in self._variables()]
+        """Fit ``iters`` steps from each front/back starting hypothesis (the encoder's two readings,
+        or the decoded body and it turned by pi about its root); keep the one with the lower mean
+        Chamfer over its last steps. -> (history, optimiser)."""
         best, scores = None, []
-        for flip in (0.0, math.pi):
-            self._set_variables(start)
-            self.flip = flip
-            self.pick_heading(self.s.headings, gen)
+        for k in range(len(self.starts)):
+            self.start(k)
+            if not self.reads_heading:
+                self.pick_heading(self.s.headings, gen)
             opt = torch.optim.Adam(groups)
             h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:]))
             scores.append(score)
             if best is None or score < best[0]:
-                best = (score, flip, [v.detach().clone() for v in self._variables()], opt, h)
-        _, self.flip, values, opt, h = best
+                best = (score, k, [v.detach().clone() for v in self._variables()], opt, h)
+        _, k, values, opt, h = best
+        self.start(k)  # its flip and z0
         self.orientation_margin = (max(scores) - min(scores)) / max(min(scores), 1e-9)
         self._set_variables(values)
         return h, opt

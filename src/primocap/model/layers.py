@@ -76,6 +76,15 @@ class SequenceToPrimitives(nn.Module):
         Returns:
             mu, logvar: (B, m, D).
         """
+        return self.gaussians(self.tokens(feats, t, mask))
+
+    def gaussians(self, y: torch.Tensor):
+        """Output tokens (B, m, d_model) -> mu, logvar (B, m, D)."""
+        mu, logvar = self.head(y).chunk(2, dim=-1)
+        return mu, logvar.clamp(-12, 6)
+
+    def tokens(self, feats: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """The m normalised output tokens (B, m, d_model), before they are read as Gaussians."""
         x = self.embed(torch.cat([feats, time_encoding(t, self.num_freq)], dim=-1))
         pad = None if mask is None else ~mask
         mem = self.encoder(x, src_key_padding_mask=pad)
@@ -87,6 +96,4 @@ class SequenceToPrimitives(nn.Module):
                 bias = bias.masked_fill(pad[:, None, :], float("-inf"))
                 pad = None
             bias = bias.repeat_interleave(self.heads, dim=0)  # (B * heads, m, n)
-        y = self.norm(self.decoder(q, mem, memory_mask=bias, memory_key_padding_mask=pad))
-        mu, logvar = self.head(y).chunk(2, dim=-1)
-        return mu, logvar.clamp(-12, 6)
+        return self.norm(self.decoder(q, mem, memory_mask=bias, memory_key_padding_mask=pad))

@@ -1,13 +1,23 @@
 """The point-cloud encoder: a per-frame PointNet, then the same transformer as the parametric
-encoder, giving m Gaussians in the prior's latent space (paper section 4.2)."""
+encoder, giving m Gaussians in the prior's latent space (paper section 4.2).
+
+For a prior in a canonical heading (:class:`primocap.model.config.Normalisation`), the encoder
+also reads the window's frame (``PointEncoderConfig.heading``): a first pass over the clouds as
+given predicts the heading, as a direction (cos h, sin h) and as an axis (cos 2h, sin 2h) whose
+front/back ambiguity the capture resolves; a second pass over the clouds turned to that heading
+predicts the latent codes and where the root's mean horizontal position lies from the clouds'
+centre. Front and back thus come from the data, and the latent codes from clouds in the same
+canonical frame as the prior's."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
+from primocap.geometry.rotations import rotation_z
 from primocap.model.config import PriorConfig
 from primocap.model.layers import SequenceToPrimitives
 
@@ -20,6 +30,10 @@ class PointEncoderConfig:
     """Shared per-point MLP widths; the last is the per-frame feature size."""
     max_points: int = 256
     """Points per frame fed to the encoder (a random subset of larger clouds)."""
+    heading: bool = False
+    """Also predict the window's heading and root centre (for a prior in a canonical heading)."""
+    heading_points: int = 96
+    """Points per frame read by the heading pass (a random subset)."""
 
 
 class PointNet(nn.Module):
@@ -42,6 +56,9 @@ class PointNet(nn.Module):
         return torch.where(torch.isfinite(f), f, torch.zeros_like(f))  # frames with no points -> 0
 
 
+FRAME_OUTPUTS = 6
+
+
 class PointCloudEncoder(nn.Module):
     """Sequence of untracked clouds -> (mu', logvar') of the m latent primitives."""
 
@@ -50,6 +67,8 @@ class PointCloudEncoder(nn.Module):
         self.cfg, self.pcfg = cfg, pcfg
         self.pointnet = PointNet(pcfg.widths)
         self.seq = SequenceToPrimitives(pcfg.widths[-1], cfg)
+        if pcfg.heading:  # cos h, sin h, cos 2h, sin 2h, root centre (x, y) from the pooled tokens
+            self.frame_head = nn.Linear(cfg.d_model, FRAME_OUTPUTS)
 
     def forward(self, pts: torch.Tensor, pmask: torch.Tensor, t: torch.Tensor, fmask: torch.Tensor | None = None):
         """
@@ -59,4 +78,58 @@ class PointCloudEncoder(nn.Module):
         Returns:
             mu, logvar: (B, m, D).
         """
-        return self.seq(self.pointnet(pts, pmask), t, fmask)
+        return self.read(pts, pmask, t, fmask)[:2]
+
+    def read(self, pts: torch.Tensor, pmask: torch.Tensor, t: torch.Tensor, fmask: torch.Tensor | None = None):
+        """As :meth:`forward`, plus the frame outputs (B, 6) (zeros without ``heading``)."""
+        y = self.seq.tokens(self.pointnet(pts, pmask), t, fmask)
+        mu, logvar = self.seq.gaussians(y)
+        if not self.pcfg.heading:
+            return mu, logvar, y.new_zeros(y.shape[0], FRAME_OUTPUTS)
+        return mu, logvar, self.frame_head(y.mean(1))
+
+    def hypotheses(self, pts: torch.Tensor, pmask: torch.Tensor, t: torch.Tensor, fmask: torch.Tensor | None = None,
+                   gen: torch.Generator | None = None):  # fmt: skip
+        """The two front/back readings of each window (needs ``heading``).
+
+        Args: as :meth:`forward`; the clouds centred horizontally.
+        Returns:
+            heading (B, 2) radians (the predicted direction first, then turned by pi); mu, logvar
+            (B, 2, m, D) of the clouds turned to each heading; centre (B, 2, 3): the root's mean
+            horizontal position relative to the clouds' centre, in the clouds' frame and units.
+        """
+        if not self.pcfg.heading:
+            raise ValueError("this point-cloud encoder does not predict the heading")
+        sub, smask = subsample_points(pts, pmask, self.pcfg.heading_points, gen)
+        h = heading_pair(self.read(sub, smask, t, fmask)[2])
+        mus, lvs, cs = [], [], []
+        for k in range(2):
+            Rt = rotation_z(-h[:, k])  # (B, 3, 3): clouds -> canonical frame
+            mu, lv, out = self.read(pts @ Rt[:, None].transpose(-1, -2), pmask, t, fmask)
+            c = torch.cat([out[:, 4:6], torch.zeros_like(out[:, :1])], -1)
+            mus.append(mu), lvs.append(lv), cs.append((Rt.transpose(-1, -2) @ c[..., None])[..., 0])
+        return h, torch.stack(mus, 1), torch.stack(lvs, 1), torch.stack(cs, 1)
+
+
+def heading_pair(out: torch.Tensor) -> torch.Tensor:
+    """Frame outputs (B, >= 4) -> (B, 2) headings: the axis angle (from cos 2h, sin 2h) on the side
+    nearer the predicted direction (cos h, sin h), then the opposite one."""
+    axis = 0.5 * torch.atan2(out[:, 3], out[:, 2])
+    front = torch.atan2(out[:, 1], out[:, 0])
+    h = torch.where(torch.cos(front - axis) >= 0, axis, axis + math.pi)
+    return torch.stack([h, h + math.pi], -1)
+
+
+def heading_targets(h: torch.Tensor) -> torch.Tensor:
+    """(B,) headings -> (B, 4) the targets (cos h, sin h, cos 2h, sin 2h) of the frame outputs."""
+    return torch.stack([torch.cos(h), torch.sin(h), torch.cos(2 * h), torch.sin(2 * h)], -1)
+
+
+def subsample_points(pts: torch.Tensor, pmask: torch.Tensor, k: int, gen: torch.Generator | None = None):
+    """At most ``k`` points per frame, valid ones first, in random order: (B, n, P, 3), (B, n, P) ->
+    (B, n, min(P, k), 3), (B, n, min(P, k))."""
+    if pts.shape[2] <= k:
+        return pts, pmask
+    key = (~pmask).float() + torch.rand(pmask.shape, generator=gen) * 0.5
+    order = torch.argsort(key, dim=2)[..., :k]
+    return torch.gather(pts, 2, order[..., None].expand(*order.shape, 3)), torch.gather(pmask, 2, order)

@@ -153,7 +153,9 @@ def kl_standard_normal(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     return (0.5 * (mu.pow(2) + logvar.exp() - 1 - logvar).sum(-1)).mean()
 
 
-def kl_gaussians(mu_p, logvar_p, mu_q, logvar_q) -> torch.Tensor:
-    """KL(N(mu_p, sigma_p) || N(mu_q, sigma_q)) summed over D, averaged over the rest (eq. 5)."""
+def kl_gaussians(mu_p, logvar_p, mu_q, logvar_q, reduce: bool = True) -> torch.Tensor:
+    """KL(N(mu_p, sigma_p) || N(mu_q, sigma_q)) summed over D, averaged over the rest (eq. 5);
+    ``reduce=False``: averaged over primitives only, (B, m, D) -> (B,)."""
     vp, vq = logvar_p.exp(), logvar_q.exp()
-    return (0.5 * (logvar_q - logvar_p + (vp + (mu_p - mu_q) ** 2) / vq - 1).sum(-1)).mean()
+    kl = 0.5 * (logvar_q - logvar_p + (vp + (mu_p - mu_q) ** 2) / vq - 1).sum(-1)
+    return kl.mean() if reduce else kl.mean(-1)

@@ -12,6 +12,7 @@ Same run-folder layout, resume and logging as :mod:`primocap.train.prior`.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -25,7 +26,7 @@ from primocap.geometry.sampling import interpolate_barycentric, sample_surface_b
 from primocap.geometry.rotations import rotation_z
 from primocap.model.checkpoint import load_prior, read_checkpoint, save_checkpoint
 from primocap.model.config import Normalisation
-from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
+from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig, heading_targets, subsample_points
 from primocap.model.prior import kl_gaussians
 from primocap.train.data import WindowSampler
 from primocap.train.runstate import clear_run, jsonable, load_run_state, lr_at, plot_metrics, save_run_state, truncate_metrics
@@ -44,13 +45,35 @@ class TrainMappingConfig:
     """Run folder."""
     steps: int = 4000
     batch_size: int = 16
-    fps_range: tuple[float, float] = (5.0, 30.0)
+    fps_range: tuple[float, float] = (5.0, 60.0)
     points_range: tuple[int, int] = (48, 256)
     """Points per frame fed to the encoder during training (larger clouds are subsampled at inference)."""
     max_frames: int = 48
     noise_mm_max: float = 10.0
     partial_prob: float = 0.3
     """Probability that a batch holds partial (back-face culled) clouds."""
+    outlier_prob: float = 0.3
+    """Probability that a batch has up to ``outliers_max`` of its points replaced by outliers
+    (uniform in the clouds' bounding box grown by 0.3 m)."""
+    outliers_max: float = 0.03
+    shape_prob: float = 0.5
+    """Probability that a window's clouds come from a random adult Anny phenotype (motion scaled
+    by leg length) instead of the motion's own body (Anny bodies only)."""
+    static_prob: float = 0.05
+    """Probability that a window is replaced by its first frame held still."""
+    heading: bool = True
+    """Train the encoder to read the window's heading and root centre too (needs a prior in a
+    canonical heading): a heading pass on the clouds as given, the codes from the clouds turned
+    to the true heading plus ``heading_jitter``."""
+    heading_weight: float = 10.0
+    """Weight of the squared error of (cos h, sin h, cos 2h, sin 2h), beside the KL of eq. 5."""
+    centre_weight: float = 1000.0
+    """Weight of the squared error of the root centre (normalised units)."""
+    heading_jitter: float = 0.1
+    """Standard deviation (radians) of the error added to the true heading before the clouds are
+    turned for the codes' pass, as capture's predicted heading is never exact."""
+    init_from_prior: bool = True
+    """Without --init, start the encoder's transformer from the prior's parametric encoder."""
     lr: float = 3e-4
     warmup_steps: int = 200
     val_every: int = 500
@@ -69,18 +92,22 @@ class TrainMappingConfig:
         train_mapping(self)
 
 
-def sample_clouds(body, faces, batch, norm: Normalisation, modelled, P: int, noise_m: float, partial: bool, gen: torch.Generator):
+def sample_clouds(body, faces, batch, norm: Normalisation, modelled, P: int, noise_m: float, partial: bool, gen: torch.Generator,
+                  shape: tuple[torch.Tensor, torch.Tensor] | None = None, outliers: float = 0.0):  # fmt: skip
     """Clouds (B, n, P, 3) normalised like the prior's translations, their mask (B, n, P), and
     per-window cloud centres (B, 3) (in normalised units, relative to the root-based centre).
 
     A window in a canonical heading is turned back by ``batch.heading``: clouds are seen as in
-    the world, whatever frame the prior's latent codes use."""
+    the world, whatever frame the prior's latent codes use. ``shape``: (beta (B, S), scale (B,))
+    to sample another body, its translations scaled; ``outliers``: the share of each frame's
+    points replaced by uniform points in the clouds' bounding box grown by 0.3 m."""
     B, n = batch.t.shape
     R = full_rotations(batch.pose6d.reshape(B * n, *batch.pose6d.shape[2:]), modelled, body.num_joints)
     Rh = rotation_z(batch.heading.float())[:, None].expand(B, n, 3, 3).reshape(B * n, 3, 3)
     R[:, 0] = Rh @ R[:, 0]
-    T = (Rh @ (batch.trans.reshape(B * n, 3) * norm.trans_scale)[..., None])[..., 0]
-    beta = batch.beta[:, None].expand(B, n, -1).reshape(B * n, -1)
+    beta, scale = (batch.beta, torch.ones(B)) if shape is None else shape
+    T = (Rh @ (batch.trans.reshape(B * n, 3) * norm.trans_scale)[..., None])[..., 0] * scale.repeat_interleave(n)[:, None]
+    beta = beta[:, None].expand(B, n, -1).reshape(B * n, -1)
     with torch.no_grad():
         V = body(beta, R, T).vertices  # (B n, V, 3) metres, centred like the window
     K = 2 * P if partial else P
@@ -103,6 +130,14 @@ def sample_clouds(body, faces, batch, norm: Normalisation, modelled, P: int, noi
         mask = torch.gather(mask, 1, order)
     if noise_m > 0:
         pts = pts + torch.randn(pts.shape, generator=gen) * noise_m
+    if outliers > 0:
+        k = max(1, int(round(outliers * pts.shape[1])))
+        lo = torch.where(mask[..., None], pts, torch.inf).amin(1) - 0.3  # (Bn, 3)
+        hi = torch.where(mask[..., None], pts, -torch.inf).amax(1) + 0.3
+        pts = pts.clone()
+        pts[:, :k] = lo[:, None] + torch.rand(pts.shape[0], k, 3, generator=gen) * (hi - lo)[:, None]
+        mask = mask.clone()
+        mask[:, :k] = True
     pts = pts.reshape(B, n, -1, 3)
     mask = mask.reshape(B, n, -1)
     center = cloud_center(pts, mask)
@@ -128,11 +163,37 @@ def make_batch(sampler, body, faces, norm, modelled, cfg: TrainMappingConfig, st
     from primocap.train.data import Batch
 
     batch = Batch(*(torch.stack(x) for x in zip(*items)))
+    still = torch.as_tensor(rng.random(cfg.batch_size) < cfg.static_prob)
+    if bool(still.any()):
+        batch.pose6d[still] = batch.pose6d[still, :1].expand_as(batch.pose6d[still]).clone()
+        batch.trans[still] = batch.trans[still, :1].expand_as(batch.trans[still]).clone()
     P = int(rng.integers(cfg.points_range[0], cfg.points_range[1] + 1))
     noise = rng.uniform(0, cfg.noise_mm_max) / 1000 if rng.random() < 0.5 else 0.0
     partial = bool(rng.random() < cfg.partial_prob)
-    pts, mask, _ = sample_clouds(body, faces, batch, norm, modelled, P, noise, partial, gen)
-    return batch, pts, mask
+    outliers = rng.uniform(0, cfg.outliers_max) if rng.random() < cfg.outlier_prob else 0.0
+    shape = random_shapes(body, batch.beta, cfg.shape_prob, rng) if cfg.shape_prob > 0 else None
+    pts, mask, centre = sample_clouds(body, faces, batch, norm, modelled, P, noise, partial, gen, shape, outliers)
+    return batch, pts, mask, centre
+
+
+def random_shapes(body, beta: torch.Tensor, prob: float, rng) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """With probability ``prob`` per window, a random adult Anny phenotype (as ``synth --shape
+    random``) and the leg-length ratio that scales its motion: (beta (B, S), scale (B,)), or None
+    (no window drawn, or not an Anny body)."""
+    from primocap.body.anny import PHENOTYPE_LABELS, phenotype_to_beta
+    from primocap.data.synth import ADULT_AGE
+
+    if not body.body_id.startswith("anny") or body.shape_dim != len(PHENOTYPE_LABELS):
+        return None
+    pick = torch.as_tensor(rng.random(len(beta)) < prob)
+    if not bool(pick.any()):
+        return None
+    phen = rng.uniform(0.05, 0.95, (len(beta), len(PHENOTYPE_LABELS)))
+    phen[:, PHENOTYPE_LABELS.index("age")] = rng.uniform(*ADULT_AGE, len(beta))
+    new = torch.where(pick[:, None], phenotype_to_beta(torch.as_tensor(phen)).float(), beta)
+    with torch.no_grad():
+        scale = body.leg_length(new) / body.leg_length(beta)
+    return new, scale
 
 
 def train_mapping(cfg: TrainMappingConfig) -> Path:
@@ -155,7 +216,9 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
     cache = MotionCache.load(cfg.data)
     modelled = body.modelled_indices
     faces = body.faces()
-    pcfg = PointEncoderConfig()
+    if cfg.heading and not norm.canonical_heading:
+        raise PrimocapError("--heading needs a prior trained in a canonical heading; pass --no-heading for this prior", cfg.prior)
+    pcfg = PointEncoderConfig(heading=cfg.heading)
     torch.manual_seed(cfg.seed)
     enc = PointCloudEncoder(prior.cfg, pcfg)
     opt = torch.optim.AdamW(enc.parameters(), lr=cfg.lr)
@@ -178,20 +241,23 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
 
             expect = {"kind": "pointcloud-encoder", "pointnet": json.loads(json.dumps(asdict(pcfg)))}
             init_weights(enc, cfg.init, asdict(prior.cfg), body, expect, "point-cloud encoder of this architecture")
+        elif cfg.init_from_prior:
+            init_from_parametric(enc, prior)
         clear_run(out)
     sampler = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
     val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=step, desc="train mapping", unit="step", disable=None)
     while step < cfg.steps:
-        batch, pts, mask = make_batch(sampler, body, faces, norm, modelled, cfg, step)
+        batch, pts, mask, centre = make_batch(sampler, body, faces, norm, modelled, cfg, step)
         with torch.no_grad():
             mu, lv = prior.encoder(batch.pose6d, batch.trans, batch.t)
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
+        gen = torch.Generator().manual_seed(cfg.seed * 104729 + step)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            mu2, lv2 = enc(pts, mask, batch.t)
-        loss = kl_gaussians(mu, lv, mu2.float(), lv2.float())
+            terms = mapping_losses(enc, cfg, (mu, lv), batch, pts, mask, centre, gen)
+        loss = terms["kl"] + cfg.heading_weight * terms["heading"] + cfg.centre_weight * terms["centre"] if cfg.heading else terms["kl"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(enc.parameters(), 1.0)
@@ -200,17 +266,13 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         bar.update()
         if step % cfg.log_every == 0 or step % cfg.val_every == 0 or step == cfg.steps:
             rec = {"step": step, "lr": opt.param_groups[0]["lr"], "time_s": round(time.time() - t0, 1), "total": float(loss.detach())}
+            rec |= {k: float(v.detach()) for k, v in terms.items()}
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 enc.eval()
-                vl = []
-                with torch.no_grad():
-                    for i in range(4):
-                        b, p, mk = make_batch(val, body, faces, norm, modelled, cfg, 10_000_000 + i)
-                        m1, l1 = prior.encoder(b.pose6d, b.trans, b.t)
-                        m2, l2 = enc(p, mk, b.t)
-                        vl.append(float(kl_gaussians(m1, l1, m2, l2)))
+                vals = [validate(enc, prior, make_batch(val, body, faces, norm, modelled, cfg, 10_000_000 + i), norm)
+                        for i in range(4)]  # fmt: skip
                 enc.train()
-                rec["val_kl"] = float(np.mean(vl))
+                rec |= {f"val_{k}": float(np.mean([v[k] for v in vals])) for k in vals[0]}
                 if rec["val_kl"] < best:
                     best = rec["val_kl"]
                     save_checkpoint(out / "best.safetensors", enc, meta_for())
@@ -229,6 +291,54 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
     return out
 
 
+def mapping_losses(enc, cfg: TrainMappingConfig, target, batch, pts, mask, centre, gen) -> dict[str, torch.Tensor]:
+    """Eq. 5's KL to the parametric encoder's Gaussians ``target`` (mu, logvar), and with
+    ``cfg.heading`` the heading error (on the clouds as given) and the root-centre error (on the
+    clouds turned to the true heading plus jitter, which also give the codes)."""
+    mu, lv = target
+    if not cfg.heading:
+        mu2, lv2 = enc(pts, mask, batch.t)
+        return {"kl": kl_gaussians(mu, lv, mu2.float(), lv2.float())}
+    h = batch.heading.float()
+    sub, smask = subsample_points(pts, mask, enc.pcfg.heading_points, gen)
+    out1 = enc.read(sub, smask, batch.t)[2].float()
+    heading = (out1[:, :4] - heading_targets(h)).pow(2).sum(-1).mean()
+    hc = h + torch.randn(h.shape, generator=gen) * cfg.heading_jitter
+    Rt = rotation_z(-hc)
+    mu2, lv2, out2 = enc.read(pts @ Rt[:, None].transpose(-1, -2), mask, batch.t)
+    root = (Rt @ (-centre)[..., None])[..., 0]  # root centre from the clouds' centre, turned frame
+    centre_err = (out2.float()[:, 4:6] - root[:, :2]).pow(2).sum(-1).mean()
+    return {"kl": kl_gaussians(mu, lv, mu2.float(), lv2.float()), "heading": heading, "centre": centre_err}
+
+
+@torch.no_grad()
+def validate(enc, prior, batch_pts, norm: Normalisation) -> dict[str, float]:
+    """One validation batch read as capture reads it: ``kl`` (eq. 5; with the heading, of the
+    better of the two front/back readings), and for a heading encoder the heading error of the
+    predicted direction and of the better reading (degrees) and the root-centre error (mm)."""
+    batch, pts, mask, centre = batch_pts
+    m1, l1 = prior.encoder(batch.pose6d, batch.trans, batch.t)
+    if not enc.pcfg.heading:
+        m2, l2 = enc(pts, mask, batch.t)
+        return {"kl": float(kl_gaussians(m1, l1, m2, l2))}
+    h, m2, l2, c = enc.hypotheses(pts, mask, batch.t, gen=torch.Generator().manual_seed(0))
+    kl = torch.stack([kl_gaussians(m1, l1, m2[:, k], l2[:, k], reduce=False) for k in range(2)], 1)  # (B, 2)
+    best = kl.argmin(1)
+    err = torch.rad2deg((h - batch.heading[:, None]).remainder(2 * math.pi).sub(math.pi).abs().sub(math.pi).abs())  # (B, 2)
+    b = torch.arange(len(best))
+    cerr = (c[b, best, :2] - (-centre)[:, :2]).norm(dim=-1) * norm.trans_scale * 1000
+    return {"kl": float(kl[b, best].mean()), "heading_deg": float(err[:, 0].mean()), "heading_best_deg": float(err[b, best].mean()),
+            "centre_mm": float(cerr.mean())}  # fmt: skip
+
+
+def init_from_parametric(enc: PointCloudEncoder, prior) -> None:
+    """Copy the prior's parametric-encoder transformer into ``enc`` (all but its input layer,
+    whose width differs): the point-cloud encoder starts from a map into the same latent space."""
+    src = {k: v for k, v in prior.encoder.seq.state_dict().items() if not k.startswith("embed.")}
+    missing, unexpected = enc.seq.load_state_dict(src, strict=False)
+    assert not unexpected and all(k.startswith("embed.") for k in missing), (missing, unexpected)
+
+
 def load_encoder(path, body=None):
     """-> (PointCloudEncoder in eval mode, metadata), strictly loaded."""
     from primocap.model.checkpoint import check_body
@@ -240,7 +350,9 @@ def load_encoder(path, body=None):
     pc = meta.get("pointnet", {})
     from primocap.model.checkpoint import config_from_meta
 
-    enc = PointCloudEncoder(config_from_meta(meta, path), PointEncoderConfig(widths=tuple(pc.get("widths", (64, 128, 128))), max_points=pc.get("max_points", 256)))
+    pcfg = PointEncoderConfig(widths=tuple(pc.get("widths", (64, 128, 128))), max_points=pc.get("max_points", 256),
+                              heading=pc.get("heading", False), heading_points=pc.get("heading_points", 96))  # fmt: skip
+    enc = PointCloudEncoder(config_from_meta(meta, path), pcfg)
     try:
         enc.load_state_dict(state, strict=True)
     except RuntimeError as e:
