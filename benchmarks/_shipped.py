@@ -13,7 +13,7 @@ def shipped_models(encoder=None):
     from primocap.body.registry import load_body
     from primocap.model.checkpoint import load_prior
     from primocap.model.config import Normalisation
-    from primocap.model.shipped import shipped_encoder_path, shipped_capture_prior_path
+    from primocap.model.shipped import shipped_capture_prior_path, shipped_encoder_path
     from primocap.train.mapping import load_encoder
 
     body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
@@ -43,6 +43,10 @@ def looped_sample(body, seconds: float):
 
     motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", body)
     reps = int(np.ceil(seconds / motion.duration)) + 1
-    t = np.concatenate([motion.timestamps - motion.timestamps[0] + k * (motion.duration + 1 / 120) for k in range(reps)])
-    idx = np.concatenate([np.arange(motion.num_frames) if k % 2 == 0 else np.arange(motion.num_frames)[::-1] for k in range(reps)])
+    t = np.concatenate(
+        [motion.timestamps - motion.timestamps[0] + k * (motion.duration + 1 / 120) for k in range(reps)]
+    )
+    idx = np.concatenate(
+        [np.arange(motion.num_frames) if k % 2 == 0 else np.arange(motion.num_frames)[::-1] for k in range(reps)]
+    )
     return replace(motion, timestamps=t, rotations=motion.rotations[idx], trans=motion.trans[idx])

@@ -27,7 +27,11 @@ def main():
     ap.add_argument("--split", default="test")
     ap.add_argument("--durations", default="0.5,1,2,3,4,5,6,8")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--reuse", action="store_true", help="evaluate a preset's existing run (OUT/PRESET/best.safetensors) instead of training it")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="evaluate a preset's existing run (OUT/PRESET/best.safetensors) instead of training it",
+    )
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     from primocap.body.registry import load_body
@@ -44,7 +48,17 @@ def main():
     for name in PRESETS:
         run = a.out / name
         if not (a.reuse and (run / "best.safetensors").exists()):
-            train_prior(TrainPriorConfig(data=a.data, out=run, preset=name, steps=a.steps, max_minutes=a.minutes, force=True, threads=a.threads))
+            train_prior(
+                TrainPriorConfig(
+                    data=a.data,
+                    out=run,
+                    preset=name,
+                    steps=a.steps,
+                    max_minutes=a.minutes,
+                    force=True,
+                    threads=a.threads,
+                )
+            )
         model, meta = load_prior(run / "best.safetensors", body)
         results[name] = evaluate_prior(model, meta, motions, body, durations, max_windows=4)
     (a.out / "results.json").write_text(json.dumps(results, indent=1))

@@ -37,11 +37,23 @@ def main():
         long = looped_sample(body_full, L)
         seq, _ = synthesize(long, body_full, SynthSettings(points=a.points, fps=a.fps, duration=L, seed=0))
         t0 = time.time()
-        res = capture(seq, prior, enc, norm, body, body_full, CaptureSettings(iters=a.iters, refine_iters=a.refine_iters), output_timestamps(seq, 30.0, None), progress=False)
+        res = capture(
+            seq,
+            prior,
+            enc,
+            norm,
+            body,
+            body_full,
+            CaptureSettings(iters=a.iters, refine_iters=a.refine_iters),
+            output_timestamps(seq, 30.0, None),
+            progress=False,
+        )
         dt = time.time() - t0
         rows.append((L, seq.num_frames, len(res.window_starts), dt, dt / (L / 4), res.chamfer_mm))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"capture on CPU ({a.threads} thread), {a.points} points/frame at {a.fps:g} fps, {a.iters} + {a.refine_iters} iterations per window")
+    print(
+        f"capture on CPU ({a.threads} thread), {a.points} points/frame at {a.fps:g} fps, {a.iters} + {a.refine_iters} iterations per window"
+    )
     print("| input length (s) | frames | windows | seconds | seconds per 4 s | Chamfer to input (mm) |")
     print("|---:|---:|---:|---:|---:|---:|")
     for r in rows:

@@ -66,6 +66,7 @@ def main() -> None:
         noise = (0.01 * torch.randn(T, N, 3, generator=gen)).to(device, dtype)
         pts = torch.gather(surf, 1, pick[..., None].expand(-1, -1, 3)) + noise
         for method in args.methods:
+
             def fwd():
                 with torch.no_grad():
                     return chamfer_distance(pts, surf, method=method, workers=args.workers)

@@ -58,8 +58,14 @@ def build(path: Path, minutes: float, fps: float, points: int) -> None:
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for s in range(0, len(t_in), 64):
-            V = body(torch.as_tensor(m.shape)[None], torch.as_tensor(m.rotations[s : s + 64]), torch.as_tensor(m.trans[s : s + 64])).vertices
-            out[s * points : (s + len(V)) * points] = torch.cat(sample_surface(V, body.faces(), points, generator=g)).numpy()
+            V = body(
+                torch.as_tensor(m.shape)[None],
+                torch.as_tensor(m.rotations[s : s + 64]),
+                torch.as_tensor(m.trans[s : s + 64]),
+            ).vertices
+            out[s * points : (s + len(V)) * points] = torch.cat(
+                sample_surface(V, body.faces(), points, generator=g)
+            ).numpy()
     np.savez(path, points=out, lengths=np.full(len(t_in), points, np.int64), timestamps=t_in)
 
 
@@ -87,8 +93,23 @@ def main():
         if path is None:
             path = a.keep or Path(tmp) / "long.npz"
             t0 = time.time()
-            subprocess.run([sys.executable, __file__, "--build", str(path), "--minutes", str(a.minutes), "--fps", str(a.fps),
-                            "--points", str(a.points), "--threads", str(a.threads)], check=True)  # fmt: skip
+            subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--build",
+                    str(path),
+                    "--minutes",
+                    str(a.minutes),
+                    "--fps",
+                    str(a.fps),
+                    "--points",
+                    str(a.points),
+                    "--threads",
+                    str(a.threads),
+                ],
+                check=True,
+            )
             print(f"built {path} ({path.stat().st_size / 2**20:.0f} MB) in {time.time() - t0:.0f} s", flush=True)
         run(path, a)
 
@@ -115,19 +136,34 @@ def run(path: Path, a) -> None:
     if a.no_trim:
         C.return_freed_memory = lambda: None
     t0 = time.time()
-    res = C.capture(seq, prior, enc, norm, body, body_full, C.CaptureSettings(iters=a.iters, refine_iters=a.refine_iters),
-                    C.output_timestamps(seq, 30.0, None), progress=True)  # fmt: skip
+    res = C.capture(
+        seq,
+        prior,
+        enc,
+        norm,
+        body,
+        body_full,
+        C.CaptureSettings(iters=a.iters, refine_iters=a.refine_iters),
+        C.output_timestamps(seq, 30.0, None),
+        progress=True,
+    )
     dt = time.time() - t0
     after = peak_mb()
     C.WindowFit.release = release
     mode = "whole input in memory" if a.eager else "streamed from disk"
-    print(f"capture ({mode}): {len(res.window_starts)} windows, {len(res.timestamps)} output frames, {dt:.0f} s "
-          f"({a.iters} + {a.refine_iters} iterations per window, {a.threads} thread)")  # fmt: skip
+    print(
+        f"capture ({mode}): {len(res.window_starts)} windows, {len(res.timestamps)} output frames, {dt:.0f} s "
+        f"({a.iters} + {a.refine_iters} iterations per window, {a.threads} thread)"
+    )
     print("resident MB after window k: " + ", ".join(f"{k}: {m:.0f}" for k, m in trace))
-    print("| input | reading | input file (MB) | RSS after reading (MB) | peak RSS before capture (MB) | peak RSS after capture (MB) | added by capture (MB) |")
+    print(
+        "| input | reading | input file (MB) | RSS after reading (MB) | peak RSS before capture (MB) | peak RSS after capture (MB) | added by capture (MB) |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|")
-    print(f"| {seq.duration / 60:.3g} min, {a.fps:g} fps, {a.points} pts/frame | {mode} | {path.stat().st_size / 2**20:.0f} | "
-          f"{rss_before:.0f} | {before:.0f} | {after:.0f} | {after - before:.0f} |")  # fmt: skip
+    print(
+        f"| {seq.duration / 60:.3g} min, {a.fps:g} fps, {a.points} pts/frame | {mode} | {path.stat().st_size / 2**20:.0f} | "
+        f"{rss_before:.0f} | {before:.0f} | {after:.0f} | {after - before:.0f} |"
+    )
 
 
 if __name__ == "__main__":

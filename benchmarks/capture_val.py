@@ -26,8 +26,12 @@ def main():
     ap.add_argument("--perframe", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--per-clip", action="store_true", help="also print one row per clip and cell")
-    ap.add_argument("--split", default="val", help="split of the clips (val; other splits for diagnosis only, never for choices)")
-    ap.add_argument("--names", default=None, help="comma-separated substrings of clip names (instead of --clips evenly spaced)")
+    ap.add_argument(
+        "--split", default="val", help="split of the clips (val; other splits for diagnosis only, never for choices)"
+    )
+    ap.add_argument(
+        "--names", default=None, help="comma-separated substrings of clip names (instead of --clips evenly spaced)"
+    )
     ap.add_argument("--encoder", default=None, help="point-cloud encoder checkpoint (default: the shipped one)")
     ap.add_argument("--cells", default="1000x10,100x5", help="points x fps cells")
     a = ap.parse_args()
@@ -52,8 +56,14 @@ def main():
         ids = cache.clip_indices(a.split)
         picked = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, a.clips).round()]
     motions = [cache.motion(c) for c in picked]
-    runs = {name: (lambda seq, t, kw=kw: capture(seq, prior, enc, norm, body, body_full, CaptureSettings(**kw), t, progress=False))
-            for name, kw in json.loads(a.configs).items()}  # fmt: skip
+    runs = {
+        name: (
+            lambda seq, t, kw=kw: capture(
+                seq, prior, enc, norm, body, body_full, CaptureSettings(**kw), t, progress=False
+            )
+        )
+        for name, kw in json.loads(a.configs).items()
+    }
     if a.perframe:
         pv, _ = load_pose_vae(asset_path("pose_vae_anny.safetensors"), body)
         runs["perframe-slerp"] = lambda seq, t: fit_perframe(seq, pv, body, body_full, t, iters=120)
@@ -65,18 +75,40 @@ def main():
             for p, f in cells:
                 seq, gt = synthesize(m, body_full, SynthSettings(points=p, fps=f, duration=min(4.0, m.duration - 0.05)))
                 r = run(seq, gt["timestamps"])
-                r = r if isinstance(r, dict) else {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
+                r = (
+                    r
+                    if isinstance(r, dict)
+                    else {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
+                )
                 sc = score(r, gt, body_full)
-                rot = roma.rotmat_geodesic_distance(torch.as_tensor(r["rotations"][:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float())
-                rows.append((sc["chamfer_mm"], sc["vertex_error_mm"], sc["vertex_error_area_mm"], float(rot.mean()) * 57.2958, r["seconds"]))
+                rot = roma.rotmat_geodesic_distance(
+                    torch.as_tensor(r["rotations"][:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float()
+                )
+                rows.append(
+                    (
+                        sc["chamfer_mm"],
+                        sc["vertex_error_mm"],
+                        sc["vertex_error_area_mm"],
+                        float(rot.mean()) * 57.2958,
+                        r["seconds"],
+                    )
+                )
                 if a.per_clip:
-                    print(f"| {name} {m.source.rsplit('/', 1)[-1][:28]} {p}/{f:g} | " + " | ".join(f"{v:.1f}" for v in rows[-1]) + " |", flush=True)
+                    print(
+                        f"| {name} {m.source.rsplit('/', 1)[-1][:28]} {p}/{f:g} | "
+                        + " | ".join(f"{v:.1f}" for v in rows[-1])
+                        + " |",
+                        flush=True,
+                    )
         c = np.mean(rows, axis=0)
         print(f"| {name} | {c[0]:.1f} | {c[1]:.0f} | {c[2]:.0f} | {c[3]:.0f} | {c[4]:.1f} |", flush=True)
         if len(cells) > 1:  # rows run clip by clip, cell by cell
             for k, (p, f) in enumerate(cells):
                 c = np.mean(rows[k :: len(cells)], axis=0)
-                print(f"| {name} at {p}/{f:g} | {c[0]:.1f} | {c[1]:.1f} | {c[2]:.1f} | {c[3]:.0f} | {c[4]:.1f} |", flush=True)
+                print(
+                    f"| {name} at {p}/{f:g} | {c[0]:.1f} | {c[1]:.1f} | {c[2]:.1f} | {c[3]:.0f} | {c[4]:.1f} |",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
 import torch
 
 
@@ -37,23 +36,42 @@ def main():
     cache = MotionCache.load(a.data)
     m = cache.motion(clips_named(cache, "val", a.clip)[0])
     seq, gt = synthesize(m, body_full, SynthSettings(points=1000, fps=10, duration=min(4.0, m.duration - 0.05)))
-    r = capture(seq, prior, enc, norm, body, body_full, CaptureSettings(**json.loads(a.settings)), seq.timestamps, progress=False)
+    r = capture(
+        seq,
+        prior,
+        enc,
+        norm,
+        body,
+        body_full,
+        CaptureSettings(**json.loads(a.settings)),
+        seq.timestamps,
+        progress=False,
+    )
     gi = nearest_frames(gt["timestamps"], seq.timestamps)
     with torch.no_grad():
         f = body_full(torch.as_tensor(r.shape)[None], torch.as_tensor(r.rotations), torch.as_tensor(r.trans))
-        g = body_full(torch.as_tensor(gt["shape"]).float()[None], torch.as_tensor(gt["rotations"][gi]).float(),
-                      torch.as_tensor(gt["trans"][gi]).float())  # fmt: skip
+        g = body_full(
+            torch.as_tensor(gt["shape"]).float()[None],
+            torch.as_tensor(gt["rotations"][gi]).float(),
+            torch.as_tensor(gt["trans"][gi]).float(),
+        )
     names = body_full.joint_names
     arm = [names.index(n) for n in ("LeftArm", "LeftForeArm", "LeftHand", "RightArm", "RightForeArm", "RightHand")]
     print(f"per-vertex error at the input frames: {float((f.vertices - g.vertices).norm(dim=-1).mean()) * 1000:.0f} mm")
-    print("| frame | L shoulder | L elbow | L wrist | R shoulder | R elbow | R wrist | points > 5 cm from fit | from truth |")
+    print(
+        "| frame | L shoulder | L elbow | L wrist | R shoulder | R elbow | R wrist | points > 5 cm from fit | from truth |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for k in range(0, seq.num_frames, 8):
         je = (f.joints[k, arm] - g.joints[k, arm]).norm(dim=-1) * 1000
         P = seq.points[k]
         d_fit, _ = cKDTree(f.vertices[k].numpy()).query(P)
         d_gt, _ = cKDTree(g.vertices[k].numpy()).query(P)
-        print(f"| {k} | " + " | ".join(f"{x:.0f}" for x in je) + f" | {int((d_fit > 0.05).sum())} | {int((d_gt > 0.05).sum())} |")
+        print(
+            f"| {k} | "
+            + " | ".join(f"{x:.0f}" for x in je)
+            + f" | {int((d_fit > 0.05).sum())} | {int((d_gt > 0.05).sum())} |"
+        )
     idx, w = body_full.skinning()
     dom = idx[torch.arange(len(idx)), w.argmax(1)]
     right_hand = torch.tensor([any(s in names[int(j)] for s in ("RightHand", "RFinger", "RThumb")) for j in dom])
@@ -63,7 +81,9 @@ def main():
         tree = cKDTree(seq.points[k])
         d_fit, _ = tree.query(f.vertices[k, right_hand].numpy())
         d_gt, _ = tree.query(g.vertices[k, right_hand].numpy())
-        print(f"frame {k}: right-hand vertices to the input points, fit {d_fit.mean() * 1000:.0f} mm, truth {d_gt.mean() * 1000:.0f} mm")
+        print(
+            f"frame {k}: right-hand vertices to the input points, fit {d_fit.mean() * 1000:.0f} mm, truth {d_gt.mean() * 1000:.0f} mm"
+        )
 
 
 if __name__ == "__main__":

@@ -48,7 +48,9 @@ def main():
     ap.add_argument("--split", default="val")
     ap.add_argument("--bvh", nargs="*", default=[], help="BVH files (retargeted onto the body) to capture too")
     ap.add_argument("--settings", default="{}", help="CaptureSettings overrides (JSON)")
-    ap.add_argument("--frames", action="store_true", help="per input frame: per-vertex error, Chamfer of fit and ground truth")
+    ap.add_argument(
+        "--frames", action="store_true", help="per input frame: per-vertex error, Chamfer of fit and ground truth"
+    )
     ap.add_argument("--encoder", default=None, help="point-cloud encoder checkpoint (default: the shipped one)")
     a = ap.parse_args()
     torch.set_num_threads(1)
@@ -68,17 +70,26 @@ def main():
     print("| clip | all | " + " | ".join(PARTS) + " |")
     print("|---|---:|" + "---:|" * len(PARTS))
     settings = CaptureSettings(**json.loads(a.settings))
-    motions = [(cache.clips[c]["name"], cache.motion(c)) for c in (clips_named(cache, a.split, a.clips) if a.clips else [])]
+    motions = [
+        (cache.clips[c]["name"], cache.motion(c)) for c in (clips_named(cache, a.split, a.clips) if a.clips else [])
+    ]
     motions += [(Path(f).name, load_motion_any(Path(f), body_full)) for f in a.bvh]
     if not motions:
         raise SystemExit("nothing to capture: name --clips or --bvh files")
     for name, m in motions:
-        seq, gt = synthesize(m, body_full, SynthSettings(points=a.points, fps=a.fps, duration=min(4.0, m.duration - 0.05)))
+        seq, gt = synthesize(
+            m, body_full, SynthSettings(points=a.points, fps=a.fps, duration=min(4.0, m.duration - 0.05))
+        )
         r = capture(seq, prior, enc, norm, body, body_full, settings, gt["timestamps"], progress=False)
         with torch.no_grad():
-            V = body_full(torch.as_tensor(r.shape)[None], torch.as_tensor(r.rotations), torch.as_tensor(r.trans)).vertices
-            G = body_full(torch.as_tensor(gt["shape"]).float()[None], torch.as_tensor(gt["rotations"]).float(),
-                          torch.as_tensor(gt["trans"]).float()).vertices  # fmt: skip
+            V = body_full(
+                torch.as_tensor(r.shape)[None], torch.as_tensor(r.rotations), torch.as_tensor(r.trans)
+            ).vertices
+            G = body_full(
+                torch.as_tensor(gt["shape"]).float()[None],
+                torch.as_tensor(gt["rotations"]).float(),
+                torch.as_tensor(gt["trans"]).float(),
+            ).vertices
         e = (V - G).norm(dim=-1).numpy() * 1000  # (T, V) mm
         print(f"| {name} | {e.mean():.0f} | " + " | ".join(f"{e[:, parts == p].mean():.0f}" for p in PARTS) + " |")
         print(f"|   per-frame mean, every 10th frame: {' '.join(f'{x:.0f}' for x in e.mean(1)[::10])} |", flush=True)
@@ -91,6 +102,7 @@ def main():
             print(f"|   per input frame, per-vertex: {' '.join(f'{x:.0f}' for x in e[k].mean(1))} |")
             print(f"|   per input frame, Chamfer of the fit: {' '.join(f'{x:.0f}' for x in cf)} |")
             print(f"|   per input frame, Chamfer of the ground truth: {' '.join(f'{x:.0f}' for x in cg)} |", flush=True)
+
 
 if __name__ == "__main__":
     main()

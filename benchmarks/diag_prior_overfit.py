@@ -23,7 +23,9 @@ import time
 import torch
 
 # name -> (preset overrides, training overrides), applied on top of the new recipe
-SHIPPED_MODEL = dict(query_time_bias=False, encoder_norm=False, encoder_time_frequencies=None, segment_time=False, time_frequencies=8)
+SHIPPED_MODEL = dict(
+    query_time_bias=False, encoder_norm=False, encoder_time_frequencies=None, segment_time=False, time_frequencies=8
+)
 RECIPES = {
     "shipped": (SHIPPED_MODEL, dict(canonical=False, vertex_frames=64, joints=0.0, lr=3e-4)),
     "new": ({}, {}),
@@ -50,8 +52,14 @@ def run(cache, body, name: str, a) -> list[dict]:
 
     model_over, train_over = RECIPES[name]
     defaults = TrainPriorConfig(data=a.cache, out=a.cache)
-    tr = dict(canonical=defaults.canonical_heading, vertex_frames=defaults.vertex_frames, joints=LossWeights().joints, lr=defaults.lr,
-              clip=defaults.grad_clip, trans=LossWeights().trans)
+    tr = dict(
+        canonical=defaults.canonical_heading,
+        vertex_frames=defaults.vertex_frames,
+        joints=LossWeights().joints,
+        lr=defaults.lr,
+        clip=defaults.grad_clip,
+        trans=LossWeights().trans,
+    )
     tr.update(train_over)
     torch.manual_seed(0)
     mod = body.modelled_indices
@@ -73,8 +81,11 @@ def run(cache, body, name: str, a) -> list[dict]:
             r = {"recipe": name, "step": step, "s": time.time() - t0, **batch_errors(body, d2, b, norm)}
             r.update(pose=float(L["rec_pose"].detach()), grad=float(L["grad_norm"]))
             rows.append(r)
-            print(f"| {name} | {step} | {r['s']:.0f} | {r['mpjpe_mm']:.0f} | {r['root_mm']:.0f} | {r['local_mm']:.0f} | "
-                  f"{r['root_deg']:.1f} | {r['pose']:.4f} | {r['grad']:.2f} |", flush=True)  # fmt: skip
+            print(
+                f"| {name} | {step} | {r['s']:.0f} | {r['mpjpe_mm']:.0f} | {r['root_mm']:.0f} | {r['local_mm']:.0f} | "
+                f"{r['root_deg']:.1f} | {r['pose']:.4f} | {r['grad']:.2f} |",
+                flush=True,
+            )
     return rows
 
 
@@ -98,8 +109,12 @@ def main():
         raise SystemExit(f"unknown recipe {', '.join(bad)}; choose from {', '.join(RECIPES)}")
     body = load_body("anny", resolution="decimated")
     cache = MotionCache.load(a.cache)
-    print(f"{a.batch} fixed training windows, {'VAE' if a.vae else 'plain auto-encoder'}, one seed, {a.threads} thread(s)\n")
-    print("| recipe | step | seconds | MPJPE (mm) | root pos (mm) | local (mm) | root (deg) | 6D pose loss | grad norm |")
+    print(
+        f"{a.batch} fixed training windows, {'VAE' if a.vae else 'plain auto-encoder'}, one seed, {a.threads} thread(s)\n"
+    )
+    print(
+        "| recipe | step | seconds | MPJPE (mm) | root pos (mm) | local (mm) | root (deg) | 6D pose loss | grad norm |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in names:
         run(cache, body, n, a)

@@ -23,8 +23,12 @@ import torch
 def standing_still(motion, seconds: float = 4.5, fps: float = 30.0):
     """The motion's first frame held for ``seconds`` (30 fps)."""
     n = int(round(seconds * fps)) + 1
-    return replace(motion, timestamps=np.arange(n) / fps, rotations=np.repeat(motion.rotations[:1], n, 0),
-                   trans=np.repeat(motion.trans[:1], n, 0))  # fmt: skip
+    return replace(
+        motion,
+        timestamps=np.arange(n) / fps,
+        rotations=np.repeat(motion.rotations[:1], n, 0),
+        trans=np.repeat(motion.trans[:1], n, 0),
+    )
 
 
 def main():
@@ -61,7 +65,10 @@ def main():
         model, meta = load_prior(ck, body)
         for name, motions in sets.items():
             r = evaluate_prior(model, meta, motions, body, durations, a.max_windows)
-            cells = [f"{g:.0f} / {lo:.0f} ({rp:.0f} / {rd:.1f})" for g, lo, rp, rd in zip(r["mpjpe_mm"], r["local_mm"], r["root_mm"], r["root_deg"])]
+            cells = [
+                f"{g:.0f} / {lo:.0f} ({rp:.0f} / {rd:.1f})"
+                for g, lo, rp, rd in zip(r["mpjpe_mm"], r["local_mm"], r["root_mm"], r["root_deg"])
+            ]
             print(f"| {Path(ck).name} | {name} | " + " | ".join(cells) + " |", flush=True)
 
 

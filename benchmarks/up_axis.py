@@ -40,23 +40,48 @@ def main():
         return r
 
     src = a.out / "synth"
-    cli("synth", ASSETS / "samples" / "01_03.bvh", "--out", src, "--points", a.points, "--fps", a.fps, "--duration", a.duration,
-        "--floor", "--force")  # fmt: skip
+    cli(
+        "synth",
+        ASSETS / "samples" / "01_03.bvh",
+        "--out",
+        src,
+        "--points",
+        a.points,
+        "--fps",
+        a.fps,
+        "--duration",
+        a.duration,
+        "--floor",
+        "--force",
+    )
     seq = read_sequence(src)
     t = np.radians(20)
     tilt = np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]])
-    cases = {"z up": (np.eye(3), "z"), "y up": (rotation_onto_z(np.array([0.0, 1.0, 0.0])).T, "y"), "tilted 20 deg": (tilt, "auto")}
+    cases = {
+        "z up": (np.eye(3), "z"),
+        "y up": (rotation_onto_z(np.array([0.0, 1.0, 0.0])).T, "y"),
+        "tilted 20 deg": (tilt, "auto"),
+    }
     body, verts = AnnyBody("decimated"), {}
     print("| input | --up | Chamfer to input (mm) | surface Chamfer to the Z-up capture (mm) |\n|---|---|---:|---:|")
     for name, (M, up) in cases.items():
         d, out = a.out / name.replace(" ", "_"), a.out / (name.replace(" ", "_") + ".npz")
-        write_sequence(d, seq.mapped(lambda p, i: (p.astype(np.float64) @ M.T).astype(np.float32)), format="ply", force=True)
-        summary = json.loads(cli("capture", d, "--out", out, "--up", up, "--json", "--force").stdout.strip().splitlines()[-1])
+        write_sequence(
+            d, seq.mapped(lambda p, i: (p.astype(np.float64) @ M.T).astype(np.float32)), format="ply", force=True
+        )
+        summary = json.loads(
+            cli("capture", d, "--out", out, "--up", up, "--json", "--force").stdout.strip().splitlines()[-1]
+        )
         m = load_result_motion(out)
         with torch.no_grad():
-            v = body(torch.as_tensor(m.shape)[None], *[torch.as_tensor(x) for x in (m.rotations, m.trans)]).vertices.numpy()
+            v = body(
+                torch.as_tensor(m.shape)[None], *[torch.as_tensor(x) for x in (m.rotations, m.trans)]
+            ).vertices.numpy()
         verts[name] = v @ M
-        cd = [0.5 * (cKDTree(y).query(x)[0].mean() + cKDTree(x).query(y)[0].mean()) for x, y in zip(verts[name], verts["z up"])]
+        cd = [
+            0.5 * (cKDTree(y).query(x)[0].mean() + cKDTree(x).query(y)[0].mean())
+            for x, y in zip(verts[name], verts["z up"])
+        ]
         print(f"| {name} | {up} | {summary['chamfer_mm']:.1f} | {1000 * np.mean(cd):.1f} |", flush=True)
 
 

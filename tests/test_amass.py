@@ -45,13 +45,25 @@ def test_read_smplh_clip(tmp_path):
 
 def test_smplx_and_smpl_layouts(tmp_path):
     rng = np.random.default_rng(1)
-    path = _write(tmp_path / "x.npz", poses=rng.normal(size=(5, 165)), trans=np.zeros((5, 3)),
-                  betas=np.zeros(16), mocap_frame_rate=np.array(30), gender=np.array(b"female"),
-                  surface_model_type=np.array("smplx"))  # fmt: skip
+    path = _write(
+        tmp_path / "x.npz",
+        poses=rng.normal(size=(5, 165)),
+        trans=np.zeros((5, 3)),
+        betas=np.zeros(16),
+        mocap_frame_rate=np.array(30),
+        gender=np.array(b"female"),
+        surface_model_type=np.array("smplx"),
+    )
     clip = read_amass_npz(path)
     assert clip.kind == "smplx" and clip.num_joints == 55 and clip.fps == 30.0 and clip.gender == "female"
-    path = _write(tmp_path / "s.npz", poses=np.zeros((2, 72), np.float32), trans=np.zeros((2, 3), np.float32),
-                  betas=np.zeros(10), mocap_framerate=60.0, gender=np.array("neutral"))  # fmt: skip
+    path = _write(
+        tmp_path / "s.npz",
+        poses=np.zeros((2, 72), np.float32),
+        trans=np.zeros((2, 3), np.float32),
+        betas=np.zeros(10),
+        mocap_framerate=60.0,
+        gender=np.array("neutral"),
+    )
     clip = read_amass_npz(path)
     assert clip.kind == "smpl" and clip.num_joints == 24
     assert torch.equal(clip.rotations, torch.eye(3).expand(2, 24, 3, 3))

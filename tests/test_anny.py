@@ -18,11 +18,38 @@ from primocap.data.jointmaps import BUILTIN_MAPS
 from primocap.errors import PrimocapError
 
 CMU_JOINTS = [
-    "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "LowerBack", "Spine", "Spine1",
-    "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LThumb", "LeftFingerBase", "LeftHandFinger1",
-    "Neck", "Neck1", "Head", "RightShoulder", "RightArm", "RightForeArm", "RightHand", "RThumb",
-    "RightFingerBase", "RightHandFinger1", "RHipJoint", "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase",
-]  # fmt: skip
+    "Hips",
+    "LHipJoint",
+    "LeftUpLeg",
+    "LeftLeg",
+    "LeftFoot",
+    "LeftToeBase",
+    "LowerBack",
+    "Spine",
+    "Spine1",
+    "LeftShoulder",
+    "LeftArm",
+    "LeftForeArm",
+    "LeftHand",
+    "LThumb",
+    "LeftFingerBase",
+    "LeftHandFinger1",
+    "Neck",
+    "Neck1",
+    "Head",
+    "RightShoulder",
+    "RightArm",
+    "RightForeArm",
+    "RightHand",
+    "RThumb",
+    "RightFingerBase",
+    "RightHandFinger1",
+    "RHipJoint",
+    "RightUpLeg",
+    "RightLeg",
+    "RightFoot",
+    "RightToeBase",
+]
 
 GEN = torch.Generator().manual_seed(0)
 
@@ -165,7 +192,9 @@ def test_decimated_and_full_share_joints(anny_decimated, anny_full):
     of = anny_full(shape, R, t)
     torch.testing.assert_close(od.joints, of.joints, atol=1e-5, rtol=0)
     torch.testing.assert_close(od.world_rotations, of.world_rotations, atol=1e-5, rtol=0)
-    torch.testing.assert_close(anny_decimated.rest_joints(shape[None]), anny_full.rest_joints(shape[None]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        anny_decimated.rest_joints(shape[None]), anny_full.rest_joints(shape[None]), atol=1e-5, rtol=0
+    )
     # same body: the decimated surface lies on (close to) the full one
     vd, vf = od.vertices[0], of.vertices[0]
     d = torch.cdist(vd, vf).min(dim=1).values

@@ -230,8 +230,11 @@ def test_bad_arguments(fake):
 
 def test_smplh_and_smplx_kinds(tmp_path):
     rng = np.random.default_rng(3)
-    smplh_parents = SMPL_PARENTS[:22] + [20, 22, 23, 20, 25, 26, 20, 28, 29, 20, 31, 32, 20, 34, 35] + [
-        21, 37, 38, 21, 40, 41, 21, 43, 44, 21, 46, 47, 21, 49, 50]  # fmt: skip
+    smplh_parents = (
+        SMPL_PARENTS[:22]
+        + [20, 22, 23, 20, 25, 26, 20, 28, 29, 20, 31, 32, 20, 34, 35]
+        + [21, 37, 38, 21, 40, 41, 21, 43, 44, 21, 46, 47, 21, 49, 50]
+    )
     a = _fake_arrays(rng, V=200, J=52, F=100, S=16, parents=smplh_parents)
     path = tmp_path / "male" / "model.npz"
     path.parent.mkdir()

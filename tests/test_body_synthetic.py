@@ -11,9 +11,14 @@ from primocap.errors import PrimocapError
 from primocap.geometry.rotations import axis_angle_to_rotmat
 
 SEMANTIC_LABELS = {
-    "pelvis", "spine_low", "spine_mid", "chest", "neck", "head",
+    "pelvis",
+    "spine_low",
+    "spine_mid",
+    "chest",
+    "neck",
+    "head",
     *(f"{s}_{p}" for s in "lr" for p in ("collar", "upperarm", "forearm", "hand", "thigh", "shin", "foot", "toe")),
-}  # fmt: skip
+}
 
 
 @pytest.fixture(scope="module")

@@ -224,9 +224,7 @@ def test_forward_kinematics_90_degrees():
     np.testing.assert_allclose(p[0, 0], [1, 2, 3])  # root position channels
     R0 = rz(10) @ rx(20) @ ry(30)
     np.testing.assert_allclose(p[0, 1], [1, 2, 3] + R0 @ [0, 10, 0], atol=1e-12)
-    np.testing.assert_allclose(
-        p[0, 2], p[0, 1] + R0 @ rx(40) @ ry(50) @ rz(60) @ [0, 5, 0], atol=1e-12
-    )
+    np.testing.assert_allclose(p[0, 2], p[0, 1] + R0 @ rx(40) @ ry(50) @ rz(60) @ [0, 5, 0], atol=1e-12)
 
 
 def test_position_channels_replace_offsets():
@@ -328,7 +326,11 @@ BAD_CASES = {
     "channel count too big": (_sub("CHANNELS 3 Xrotation", "CHANNELS 4 Xrotation"), 9, "says 4 but lists 3"),
     "channel count too small": (_sub("CHANNELS 3 Xrotation", "CHANNELS 2 Xrotation"), 9, "says 2 but lists 3"),
     "channel count not a number": (_sub("CHANNELS 3 Xrotation", "CHANNELS three Xrotation"), 9, "channel count"),
-    "duplicate channel": (_sub("Xrotation Yrotation Zrotation", "Xrotation Xrotation Zrotation"), 9, "duplicate channel"),
+    "duplicate channel": (
+        _sub("Xrotation Yrotation Zrotation", "Xrotation Xrotation Zrotation"),
+        9,
+        "duplicate channel",
+    ),
     "duplicate joint name": (_sub("JOINT Head", "JOINT Spine"), 10, "duplicate joint name 'Spine'"),
     "garbage in joint": (_sub("    OFFSET 0 10 0\n", "    OFFSET 0 10 0\n    BOGUS\n"), 9, "unexpected 'BOGUS'"),
     "two ROOTs": (_sub("}\nMOTION", "}\nROOT Other\n{\n OFFSET 0 0 0\n}\nMOTION"), 21, "more than one ROOT"),
@@ -419,12 +421,28 @@ def test_real_boxing_toes():
     assert b.num_frames == 3070
     assert b.frame_time == pytest.approx(0.01)
     assert b.names == [
-        "Hips", "Ab", "Chest", "Neck", "Head",
-        "LeftCollar", "LeftShoulder", "LeftElbow", "LeftWrist",
-        "RightCollar", "RightShoulder", "RightElbow", "RightWrist",
-        "LeftHip", "LeftKnee", "LeftAnkle", "LeftToes",
-        "RightHip", "RightKnee", "RightAnkle", "RightToes",
-    ]  # fmt: skip
+        "Hips",
+        "Ab",
+        "Chest",
+        "Neck",
+        "Head",
+        "LeftCollar",
+        "LeftShoulder",
+        "LeftElbow",
+        "LeftWrist",
+        "RightCollar",
+        "RightShoulder",
+        "RightElbow",
+        "RightWrist",
+        "LeftHip",
+        "LeftKnee",
+        "LeftAnkle",
+        "LeftToes",
+        "RightHip",
+        "RightKnee",
+        "RightAnkle",
+        "RightToes",
+    ]
     assert b.motion.shape == (3070, 66)
     _bone_lengths_preserved(b)
 
@@ -445,10 +463,38 @@ def test_real_bandai():
 
 # ---------------------------------------------------------------- fuzzing
 _VOCAB = [
-    "{", "}", "ROOT", "JOINT", "End", "Site", "OFFSET", "CHANNELS", "MOTION", "HIERARCHY",
-    "Frames:", "Frame", "Time:", "Xrotation", "Zposition", "3", "6", "0", "-1", "1e400",
-    "nan", "inf", "x", ":", "\n", "\t", "\r", "", "99999999999", "0.0", "End Site",
-]  # fmt: skip
+    "{",
+    "}",
+    "ROOT",
+    "JOINT",
+    "End",
+    "Site",
+    "OFFSET",
+    "CHANNELS",
+    "MOTION",
+    "HIERARCHY",
+    "Frames:",
+    "Frame",
+    "Time:",
+    "Xrotation",
+    "Zposition",
+    "3",
+    "6",
+    "0",
+    "-1",
+    "1e400",
+    "nan",
+    "inf",
+    "x",
+    ":",
+    "\n",
+    "\t",
+    "\r",
+    "",
+    "99999999999",
+    "0.0",
+    "End Site",
+]
 _CHARS = "{} \n\t\r0123456789.-eE+:xXYZ\ufffd\x00"
 
 
@@ -456,7 +502,9 @@ _CHARS = "{} \n\t\r0123456789.-eE+:xXYZ\ufffd\x00"
 def mutated_bvh(draw):
     text = BASE
     for _ in range(draw(st.integers(1, 4))):
-        op = draw(st.sampled_from(["del_tok", "dup_tok", "rep_tok", "del_chr", "ins_chr", "rep_chr", "trunc", "dup_line"]))
+        op = draw(
+            st.sampled_from(["del_tok", "dup_tok", "rep_tok", "del_chr", "ins_chr", "rep_chr", "trunc", "dup_line"])
+        )
         if op.endswith("tok"):
             toks = text.split(" ")
             i = draw(st.integers(0, len(toks) - 1))

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +28,26 @@ CMU_DEV = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "cmu-
 CLIPS = ("01_01.bvh", "01_03.bvh", "Boxing_Toes.bvh")
 
 RESULT_KEYS = {
-    "timestamps", "mocap_framerate", "body_model", "joint_names", "shape", "rotations", "poses", "trans",
-    "latents", "window_starts", "window_ends", "chamfer_mm_init", "chamfer_mm", "settings", "source",
-    "licence", "frames_in", "seconds", "orientation_margin",
-}  # fmt: skip
+    "timestamps",
+    "mocap_framerate",
+    "body_model",
+    "joint_names",
+    "shape",
+    "rotations",
+    "poses",
+    "trans",
+    "latents",
+    "window_starts",
+    "window_ends",
+    "chamfer_mm_init",
+    "chamfer_mm",
+    "settings",
+    "source",
+    "licence",
+    "frames_in",
+    "seconds",
+    "orientation_margin",
+}
 
 
 def _need_data():
@@ -68,8 +84,16 @@ def models(tmp_path_factory, _dec):
         cache = prepare_cache([CMU_DEV / c for c in CLIPS], root / "cache", workers=1)
     common = dict(steps=2, batch_size=2, log_every=1, ckpt_every=2, warmup_steps=2, bf16=False, threads=1)
     train_prior(TrainPriorConfig(data=cache, out=root / "prior", preset="tiny", frames=16, vertex_frames=8, **common))
-    train_mapping(TrainMappingConfig(prior=root / "prior" / "last.safetensors", data=cache, out=root / "enc",
-                                     max_frames=8, points_range=(16, 32), **common))  # fmt: skip
+    train_mapping(
+        TrainMappingConfig(
+            prior=root / "prior" / "last.safetensors",
+            data=cache,
+            out=root / "enc",
+            max_frames=8,
+            points_range=(16, 32),
+            **common,
+        )
+    )
     prior, meta = load_prior(root / "prior" / "last.safetensors", _dec)
     enc, _ = load_encoder(root / "enc" / "last.safetensors", _dec)
     return prior, enc, Normalisation(**meta["normalisation"]), meta["licence"]
@@ -149,7 +173,17 @@ def test_capture_chamfer_does_not_increase(captured):
 
 def test_capture_iters_zero_is_encoder_only(models, seq, _dec, _full):
     prior, enc, norm, _ = models
-    res = capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(iters=0, refine_iters=0, surface_samples=300), np.array([seq.timestamps[0]]), progress=False)
+    res = capture(
+        seq,
+        prior,
+        enc,
+        norm,
+        _dec,
+        _full,
+        CaptureSettings(iters=0, refine_iters=0, surface_samples=300),
+        np.array([seq.timestamps[0]]),
+        progress=False,
+    )
     assert res.chamfer_mm == res.chamfer_mm_init
     assert res.rotations.shape == (1, 31, 3, 3)
     assert res.history == [[]]
@@ -158,16 +192,46 @@ def test_capture_iters_zero_is_encoder_only(models, seq, _dec, _full):
 def test_capture_negative_iters_refused(models, seq, _dec, _full):
     prior, enc, norm, _ = models
     with pytest.raises(PrimocapError, match="iters"):
-        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(iters=-1), output_timestamps(seq, 30.0, None), progress=False)
+        capture(
+            seq,
+            prior,
+            enc,
+            norm,
+            _dec,
+            _full,
+            CaptureSettings(iters=-1),
+            output_timestamps(seq, 30.0, None),
+            progress=False,
+        )
     with pytest.raises(PrimocapError, match="refine-iters"):
-        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(refine_iters=-1), output_timestamps(seq, 30.0, None), progress=False)
+        capture(
+            seq,
+            prior,
+            enc,
+            norm,
+            _dec,
+            _full,
+            CaptureSettings(refine_iters=-1),
+            output_timestamps(seq, 30.0, None),
+            progress=False,
+        )
 
 
 @pytest.mark.parametrize("w", [0.0, 1.0, -0.2, 1.5])
 def test_capture_points_weight_out_of_range_refused(models, seq, _dec, _full, w):
     prior, enc, norm, _ = models
     with pytest.raises(PrimocapError, match="points_weight"):
-        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(points_weight=w), output_timestamps(seq, 30.0, None), progress=False)
+        capture(
+            seq,
+            prior,
+            enc,
+            norm,
+            _dec,
+            _full,
+            CaptureSettings(points_weight=w),
+            output_timestamps(seq, 30.0, None),
+            progress=False,
+        )
 
 
 def test_window_loss_weights_the_two_chamfer_directions(models, seq, _dec):
@@ -179,11 +243,23 @@ def test_window_loss_weights_the_two_chamfer_directions(models, seq, _dec):
     idx = np.arange(seq.num_frames)
 
     def fit_and_loss(w):
-        f = WindowFit(prior, enc, _dec, norm, seq, idx, float(seq.timestamps[0]), float(seq.timestamps[-1]), CaptureSettings(points_weight=w, surface_samples=300))
+        f = WindowFit(
+            prior,
+            enc,
+            _dec,
+            norm,
+            seq,
+            idx,
+            float(seq.timestamps[0]),
+            float(seq.timestamps[-1]),
+            CaptureSettings(points_weight=w, surface_samples=300),
+        )
         cd, _ = f.loss(torch.Generator().manual_seed(3))
         with torch.no_grad():
             S = f.surface(_dec, f.t_in, torch.Generator().manual_seed(3), 300)
-        one_way = [float(chamfer_distance(f.fit_pts, S, directions=d)) for d in ("points_to_surface", "surface_to_points")]
+        one_way = [
+            float(chamfer_distance(f.fit_pts, S, directions=d)) for d in ("points_to_surface", "surface_to_points")
+        ]
         return float(cd), one_way
 
     for w in (0.5, 0.8, 0.2):
@@ -210,8 +286,17 @@ def test_capture_sparse_frames(models, seq, _dec, _full):
     rng = np.random.default_rng(0)
     pts = [p[rng.choice(len(p), int(rng.integers(18, 23)), replace=False)] for p in seq.points]
     sparse = sequence_from_arrays(pts, seq.timestamps)
-    res = capture(sparse, prior, enc, norm, _dec, _full, CaptureSettings(iters=1, refine_iters=1, surface_samples=300),
-                  output_timestamps(sparse, 30.0, None), progress=False)  # fmt: skip
+    res = capture(
+        sparse,
+        prior,
+        enc,
+        norm,
+        _dec,
+        _full,
+        CaptureSettings(iters=1, refine_iters=1, surface_samples=300),
+        output_timestamps(sparse, 30.0, None),
+        progress=False,
+    )
     assert np.isfinite(res.rotations).all() and np.isfinite(res.trans).all()
     assert np.isfinite(res.chamfer_mm) and np.isfinite(res.chamfer_mm_init)
 
@@ -248,15 +333,25 @@ def test_capture_without_encoder_starts_at_prior_mean(models, seq, _dec, _full):
     s = CaptureSettings(iters=0, refine_iters=0, surface_samples=300, fit_points=100)
     res = capture(seq, prior, None, norm, _dec, _full, s, np.array([seq.timestamps[0]]), progress=False)
     assert np.all(res.latents == 0)
-    res = capture(seq, prior, None, norm, _dec, _full, CaptureSettings(iters=2, refine_iters=0, surface_samples=300), np.array([seq.timestamps[0]]), progress=False)
+    res = capture(
+        seq,
+        prior,
+        None,
+        norm,
+        _dec,
+        _full,
+        CaptureSettings(iters=2, refine_iters=0, surface_samples=300),
+        np.array([seq.timestamps[0]]),
+        progress=False,
+    )
     assert np.abs(res.latents).max() > 0
 
 
 def test_refinement_fits_what_the_prior_cannot(_dec, _full):
     """Clouds of a pose outside a (random, untrained) prior: the smooth residual stage brings the
     Chamfer far below the latent-only fit with the same number of iterations."""
-    from primocap.data.synth import SynthSettings, synthesize
     from primocap.data.motion import Motion
+    from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.config import preset
     from primocap.model.prior import MotionPrior
 
@@ -269,13 +364,40 @@ def test_refinement_fits_what_the_prior_cannot(_dec, _full):
     arm = _dec.joint_names.index("LeftArm")
     for i in range(T):  # the left arm swings up over one second
         R[i, arm] = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, 1.2 * i / (T - 1)])).numpy()
-    motion = Motion(np.arange(T) / 10.0, R, np.tile([0.0, 0.0, 0.95], (T, 1)).astype(np.float32), np.zeros(_dec.shape_dim, np.float32),
-                    _dec.body_id, list(_dec.joint_names), source="test")
+    motion = Motion(
+        np.arange(T) / 10.0,
+        R,
+        np.tile([0.0, 0.0, 0.95], (T, 1)).astype(np.float32),
+        np.zeros(_dec.shape_dim, np.float32),
+        _dec.body_id,
+        list(_dec.joint_names),
+        source="test",
+    )
     seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
     norm = Normalisation()
     base = dict(surface_samples=600, fit_points=300, headings=1)
-    paper = capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(iters=80, refine_iters=0, **base), seq.timestamps, progress=False)
-    refined = capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(iters=40, refine_iters=40, **base), seq.timestamps, progress=False)
+    paper = capture(
+        seq,
+        prior,
+        None,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(iters=80, refine_iters=0, **base),
+        seq.timestamps,
+        progress=False,
+    )
+    refined = capture(
+        seq,
+        prior,
+        None,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(iters=40, refine_iters=40, **base),
+        seq.timestamps,
+        progress=False,
+    )
     print(f"latent-only {paper.chamfer_mm:.1f} mm, refined {refined.chamfer_mm:.1f} mm")
     assert refined.chamfer_mm < 0.7 * paper.chamfer_mm
 
@@ -286,14 +408,23 @@ def _static_motion(body, root_yaw: float, T: int = 11):
 
     R = np.broadcast_to(np.eye(3, dtype=np.float32), (T, body.num_joints, 3, 3)).copy()
     R[:, 0] = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, root_yaw])).numpy()
-    return Motion(np.arange(T) / 10.0, R, np.tile([0.3, -0.2, 0.95], (T, 1)).astype(np.float32), np.zeros(body.shape_dim, np.float32),
-                  body.body_id, list(body.joint_names), source="test")  # fmt: skip
+    return Motion(
+        np.arange(T) / 10.0,
+        R,
+        np.tile([0.3, -0.2, 0.95], (T, 1)).astype(np.float32),
+        np.zeros(body.shape_dim, np.float32),
+        body.body_id,
+        list(body.joint_names),
+        source="test",
+    )
 
 
 def _root_yaw_error_deg(res, gt) -> float:
     import roma
 
-    d = roma.rotmat_geodesic_distance(torch.as_tensor(res.rotations[:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float())
+    d = roma.rotmat_geodesic_distance(
+        torch.as_tensor(res.rotations[:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float()
+    )
     return float(d.mean()) * 57.2958
 
 
@@ -318,14 +449,38 @@ def test_flip_probe_turns_a_body_seen_from_behind(_dec):
     turned = replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32))
     seq, gt = synthesize(turned, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))
     base = dict(surface_samples=600, fit_points=300, headings=1, iters=30, refine_iters=0)
-    plain = capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=0, **base), gt["timestamps"], progress=False)
-    probed = capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=10, **base), gt["timestamps"], progress=False)
-    print(f"root error without probe {_root_yaw_error_deg(plain, gt):.0f} deg, with {_root_yaw_error_deg(probed, gt):.0f} deg")
+    plain = capture(
+        seq,
+        prior,
+        None,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(flip_probe_iters=0, **base),
+        gt["timestamps"],
+        progress=False,
+    )
+    probed = capture(
+        seq,
+        prior,
+        None,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(flip_probe_iters=10, **base),
+        gt["timestamps"],
+        progress=False,
+    )
+    print(
+        f"root error without probe {_root_yaw_error_deg(plain, gt):.0f} deg, with {_root_yaw_error_deg(probed, gt):.0f} deg"
+    )
     assert _root_yaw_error_deg(plain, gt) > 120
     assert _root_yaw_error_deg(probed, gt) < 30
     assert probed.chamfer_mm < 0.5 * plain.chamfer_mm
     with pytest.raises(PrimocapError, match="flip_probe_iters must be >= 0"):
-        capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=-1), seq.timestamps, progress=False)
+        capture(
+            seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=-1), seq.timestamps, progress=False
+        )
 
 
 def _encoder_reading(prior, heading: float, centre_xy: tuple[float, float]):
@@ -350,15 +505,21 @@ def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
 
     torch.manual_seed(0)
     prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
-    seq, gt = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
+    seq, gt = synthesize(
+        _static_motion(_dec, 0.0), _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0)
+    )
     h0, c = 2.0, (0.05, -0.1)
     enc = _encoder_reading(prior, h0, c)
     norm = Normalisation()
-    res = capture(seq, prior, enc, norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0), seq.timestamps, progress=False)
+    res = capture(
+        seq, prior, enc, norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0), seq.timestamps, progress=False
+    )
     cents = np.stack([p.mean(0) for p in seq.points])
     centre = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
     pts = (torch.as_tensor(np.stack(seq.points)) - centre)[None] / norm.trans_scale  # 300 points: all read
-    t = torch.as_tensor((seq.timestamps - seq.timestamps[0]) / (seq.timestamps[-1] - seq.timestamps[0]), dtype=torch.float32)
+    t = torch.as_tensor(
+        (seq.timestamps - seq.timestamps[0]) / (seq.timestamps[-1] - seq.timestamps[0]), dtype=torch.float32
+    )
     with torch.no_grad():
         mu = enc.hypotheses(pts, torch.ones(pts.shape[:3], dtype=torch.bool), t[None])[1]
         dec = prior.decoder(mu[:, 0], torch.zeros(1, _dec.shape_dim), t[None])
@@ -380,15 +541,48 @@ def test_flip_probe_tries_the_encoders_other_reading(_dec):
     torch.manual_seed(0)
     prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
     norm = Normalisation()
-    seq0, _ = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
-    front = capture(seq0, prior, _encoder_reading(prior, 0.0, (0.0, 0.0)), norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0),
-                    seq0.timestamps, progress=False)  # fmt: skip
-    motion = replace(_static_motion(_dec, 0.0), rotations=front.rotations.astype(np.float32), trans=front.trans.astype(np.float32))
+    seq0, _ = synthesize(
+        _static_motion(_dec, 0.0), _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0)
+    )
+    front = capture(
+        seq0,
+        prior,
+        _encoder_reading(prior, 0.0, (0.0, 0.0)),
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(iters=0, refine_iters=0),
+        seq0.timestamps,
+        progress=False,
+    )
+    motion = replace(
+        _static_motion(_dec, 0.0), rotations=front.rotations.astype(np.float32), trans=front.trans.astype(np.float32)
+    )
     seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))
     backwards = _encoder_reading(prior, math.pi, (0.0, 0.0))
     base = dict(surface_samples=600, fit_points=300, iters=30, refine_iters=0)
-    plain = capture(seq, prior, backwards, norm, _dec, _dec, CaptureSettings(flip_probe_iters=0, **base), gt["timestamps"], progress=False)
-    probed = capture(seq, prior, backwards, norm, _dec, _dec, CaptureSettings(flip_probe_iters=10, **base), gt["timestamps"], progress=False)
+    plain = capture(
+        seq,
+        prior,
+        backwards,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(flip_probe_iters=0, **base),
+        gt["timestamps"],
+        progress=False,
+    )
+    probed = capture(
+        seq,
+        prior,
+        backwards,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(flip_probe_iters=10, **base),
+        gt["timestamps"],
+        progress=False,
+    )
     assert _root_yaw_error_deg(plain, gt) > 120
     assert _root_yaw_error_deg(probed, gt) < 30
     assert probed.orientation_margin[0] > 0.05
@@ -400,11 +594,15 @@ def test_capture_of_a_streamed_file_equals_in_memory(models, _dec, tmp_path):
     from primocap.io.pointclouds import LazyFrames, read_sequence, write_sequence
 
     prior, enc, norm, _ = models
-    seq, _ = synthesize(_static_motion(_dec, 0.5, T=31), _dec, SynthSettings(points=200, fps=10.0, start=0.0, duration=3.0, seed=1))
+    seq, _ = synthesize(
+        _static_motion(_dec, 0.5, T=31), _dec, SynthSettings(points=200, fps=10.0, start=0.0, duration=3.0, seed=1)
+    )
     path = write_sequence(tmp_path / "s.npz", seq)
     lazy = read_sequence(path, stream=True)
     assert isinstance(lazy.points, LazyFrames)
-    s = CaptureSettings(iters=3, refine_iters=2, flip_probe_iters=1, surface_samples=300, fit_points=100, window_s=1.5, overlap_s=0.5)
+    s = CaptureSettings(
+        iters=3, refine_iters=2, flip_probe_iters=1, surface_samples=300, fit_points=100, window_s=1.5, overlap_s=0.5
+    )
     a = capture(read_sequence(path), prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
     b = capture(lazy, prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
     assert len(a.window_starts) > 1
@@ -421,7 +619,9 @@ def test_knot_interp_matches_numpy():
     t = torch.tensor([-0.5, 0.0, 0.1, 0.25, 0.6, 0.99, 1.0, 2.0], dtype=torch.float64)
     out = knot_interp(v, t)
     xs = np.linspace(0, 1, 5)
-    ref = np.stack([[np.interp(t.numpy(), xs, v[:, a, b].numpy()) for b in range(3)] for a in range(2)]).transpose(2, 0, 1)
+    ref = np.stack([[np.interp(t.numpy(), xs, v[:, a, b].numpy()) for b in range(3)] for a in range(2)]).transpose(
+        2, 0, 1
+    )
     np.testing.assert_allclose(out.numpy(), ref, atol=1e-12)
     assert torch.autograd.gradcheck(lambda x: knot_interp(x, t[1:-1]), (v.clone().requires_grad_(True),))
 
@@ -525,9 +725,9 @@ def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
     """Clouds of a body with the left forearm straight and the right one bent; the fit starts
     with the left forearm folded back (through the residual) and the right one as in the clouds:
     the unfold probe straightens the left and keeps the right."""
-    import roma
-
     from dataclasses import replace
+
+    import roma
 
     from primocap.capture.capture import WindowFit, unfold_joints
     from primocap.data.synth import SynthSettings, synthesize
@@ -542,16 +742,31 @@ def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
     motion = _static_motion(_dec, 0.0)
     norm = Normalisation()
     seq0, _ = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
-    start = capture(seq0, prior, None, norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0, headings=1), motion.timestamps, progress=False)
+    start = capture(
+        seq0,
+        prior,
+        None,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(iters=0, refine_iters=0, headings=1),
+        motion.timestamps,
+        progress=False,
+    )
     left, right = _dec.joint_names.index("LeftForeArm"), _dec.joint_names.index("RightForeArm")
     bent = axis_angle_to_rotmat(torch.tensor([0.0, 1.4, 0.0]))
     fold = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, 2.8]))
     R = start.rotations.copy()
     R[:, left], R[:, right] = np.eye(3, dtype=np.float32), bent.numpy()
-    seq, gt = synthesize(replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32)), _dec,
-                         SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))  # fmt: skip
+    seq, gt = synthesize(
+        replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32)),
+        _dec,
+        SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1),
+    )
     s = CaptureSettings(surface_samples=600, fit_points=300, headings=1)
-    f = WindowFit(prior, None, _dec, norm, seq, np.arange(seq.num_frames), float(seq.timestamps[0]), float(seq.timestamps[-1]), s)
+    f = WindowFit(
+        prior, None, _dec, norm, seq, np.arange(seq.num_frames), float(seq.timestamps[0]), float(seq.timestamps[-1]), s
+    )
     mod = _dec.modelled_indices
     jl, jr = mod.index(left), mod.index(right)
     assert unfold_joints(_dec, s.unfold) == sorted([jl, jr])
@@ -578,13 +793,27 @@ def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
 def test_unfold_settings_refused(models, seq, _dec, _full):
     prior, enc, norm, _ = models
     with pytest.raises(PrimocapError, match="unfold_probe_iters must be >= 0"):
-        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_probe_iters=-1), seq.timestamps, progress=False)
+        capture(
+            seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_probe_iters=-1), seq.timestamps, progress=False
+        )
     with pytest.raises(PrimocapError, match="unfold_group_s must be > 0"):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_group_s=0.0), seq.timestamps, progress=False)
     with pytest.raises(PrimocapError, match="at most 4 unfold labels"):
-        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold=("l_forearm", "r_forearm", "l_shin", "r_shin", "l_hand")), seq.timestamps, progress=False)
+        capture(
+            seq,
+            prior,
+            enc,
+            norm,
+            _dec,
+            _full,
+            CaptureSettings(unfold=("l_forearm", "r_forearm", "l_shin", "r_shin", "l_hand")),
+            seq.timestamps,
+            progress=False,
+        )
     with pytest.raises(PrimocapError, match="unknown unfold label 'l_elbow'"):
-        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold=("l_elbow",)), seq.timestamps, progress=False)
+        capture(
+            seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold=("l_elbow",)), seq.timestamps, progress=False
+        )
 
 
 def test_capture_on_a_body_without_forearm_labels_skips_the_unfold_probe():
@@ -599,7 +828,9 @@ def test_capture_on_a_body_without_forearm_labels_skips_the_unfold_probe():
     torch.manual_seed(0)
     prior = MotionPrior(preset("tiny", num_joints=len(body.modelled_indices), shape_dim=body.shape_dim)).eval()
     rng = np.random.default_rng(0)
-    seq = sequence_from_arrays([rng.normal(size=(60, 3)).astype(np.float32) * 0.3 for _ in range(6)], np.arange(6) / 10.0)
+    seq = sequence_from_arrays(
+        [rng.normal(size=(60, 3)).astype(np.float32) * 0.3 for _ in range(6)], np.arange(6) / 10.0
+    )
     s = CaptureSettings(iters=2, refine_iters=2, headings=1, surface_samples=100, fit_points=60, report_points=60)
     assert unfold_joints(body, s.unfold) == []
     res = capture(seq, prior, None, Normalisation(), body, body, s, seq.timestamps, progress=False)
@@ -617,6 +848,26 @@ def test_capture_reports_the_orientation_margin_and_warns_when_small(models, seq
         res = capture(seq, prior, enc, norm, _dec, _full, s, output_timestamps(seq, 10.0, None), progress=False)
     assert res.orientation_margin.shape == (len(res.window_starts),) and np.all(res.orientation_margin >= 0)
     with pytest.warns(UserWarning, match="back to front"):
-        capture(seq, prior, enc, norm, _dec, _full, replace(s, margin_warn=1e9), output_timestamps(seq, 10.0, None), progress=False)
-    res = capture(seq, prior, enc, norm, _dec, _full, replace(s, flip_probe_iters=0), output_timestamps(seq, 10.0, None), progress=False)
+        capture(
+            seq,
+            prior,
+            enc,
+            norm,
+            _dec,
+            _full,
+            replace(s, margin_warn=1e9),
+            output_timestamps(seq, 10.0, None),
+            progress=False,
+        )
+    res = capture(
+        seq,
+        prior,
+        enc,
+        norm,
+        _dec,
+        _full,
+        replace(s, flip_probe_iters=0),
+        output_timestamps(seq, 10.0, None),
+        progress=False,
+    )
     assert np.isnan(res.orientation_margin).all()

@@ -24,9 +24,37 @@ def test_torchrun_two_processes(tmp_path):
     torchrun = shutil.which("torchrun") or str(Path(sys.executable).parent / "torchrun")
     env = dict(os.environ, OMP_NUM_THREADS="1")
     out = tmp_path / "run"
-    cmd = [torchrun, "--nproc_per_node", "2", "--master_port", "29533", "-m", "primocap.cli", "train", "prior",
-           "--data", str(cache), "--out", str(out), "--preset", "tiny", "--steps", "4", "--batch-size", "2",
-           "--frames", "8", "--vertex-frames", "4", "--log-every", "2", "--ckpt-every", "2", "--val-every", "100"]  # fmt: skip
+    cmd = [
+        torchrun,
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "29533",
+        "-m",
+        "primocap.cli",
+        "train",
+        "prior",
+        "--data",
+        str(cache),
+        "--out",
+        str(out),
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--batch-size",
+        "2",
+        "--frames",
+        "8",
+        "--vertex-frames",
+        "4",
+        "--log-every",
+        "2",
+        "--ckpt-every",
+        "2",
+        "--val-every",
+        "100",
+    ]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]

@@ -17,8 +17,15 @@ import pytest
 
 def _cli(*args, timeout=600, **kw):
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
-    return subprocess.run([sys.executable, "-m", "primocap.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, env=env, check=False, **kw)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "primocap.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        check=False,
+        **kw,
+    )
 
 
 def _free_port() -> int:
@@ -109,10 +116,25 @@ def test_live_viewer_scene(anny_decimated, sliding_body):
 def test_view_cli_serves_and_stops(demo_dir):
     pytest.importorskip("viser")
     port = _free_port()
-    p = subprocess.Popen([sys.executable, "-m", "primocap.cli", "view", str(demo_dir / "result.npz"), "--points",
-                          str(demo_dir / "input"), "--port", str(port), "--max-seconds", "20"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=dict(os.environ, OMP_NUM_THREADS="1"))  # fmt: skip
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "primocap.cli",
+            "view",
+            str(demo_dir / "result.npz"),
+            "--points",
+            str(demo_dir / "input"),
+            "--port",
+            str(port),
+            "--max-seconds",
+            "20",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     try:
         deadline, html = time.time() + 90, None
         while time.time() < deadline and html is None and p.poll() is None:

@@ -56,7 +56,9 @@ def test_backprojection_reproduces_known_points(tmp_path):
 def test_camera_to_world_convention():
     """The documented horizontal camera: at (0, -3, 1.2), looking along +y; image down is world -z."""
     cam = look_at([0.0, -3.0, 1.2], [0.0, 0.0, 1.2])
-    np.testing.assert_allclose(cam.camera_to_world, [[1, 0, 0, 0], [0, 0, 1, -3], [0, -1, 0, 1.2], [0, 0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(
+        cam.camera_to_world, [[1, 0, 0, 0], [0, 0, 1, -3], [0, -1, 0, 1.2], [0, 0, 0, 1]], atol=1e-12
+    )
     u, v, z = cam.project(np.array([[0.0, 0.0, 1.2], [0.0, 0.0, 2.0]]))
     assert z[0] == pytest.approx(3.0) and u[0] == pytest.approx(cam.cx) and v[0] == pytest.approx(cam.cy)
     assert v[1] < cam.cy  # higher in the world is higher in the image (smaller row)
@@ -81,7 +83,18 @@ def test_several_cameras_merge_per_timestamp(tmp_path):
         ({"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 4}, "lacks height"),
         ({"fx": -1, "fy": 1, "cx": 0, "cy": 0, "width": 4, "height": 4}, "fx must be positive"),
         ({"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 4.5, "height": 4}, "width must be a positive whole number"),
-        ({"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 4, "height": 4, "camera_to_world": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "rigid"),
+        (
+            {
+                "fx": 1,
+                "fy": 1,
+                "cx": 0,
+                "cy": 0,
+                "width": 4,
+                "height": 4,
+                "camera_to_world": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+            },
+            "rigid",
+        ),
         ({"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 4, "height": 4, "camera_to_world": [1, 2, 3]}, "4x4"),
         ("[1, 2]", "JSON object"),
     ],
@@ -131,7 +144,20 @@ def test_synth_depth_cameras_and_capture_end_to_end(tmp_path):
 
     for k in (1, 4):
         out = tmp_path / f"synth{k}"
-        cli("synth", ASSETS / "samples" / "01_03.bvh", "--out", out, "--points", 300, "--fps", 5, "--duration", 1.0, "--depth-cameras", k)
+        cli(
+            "synth",
+            ASSETS / "samples" / "01_03.bvh",
+            "--out",
+            out,
+            "--points",
+            300,
+            "--fps",
+            5,
+            "--duration",
+            1.0,
+            "--depth-cameras",
+            k,
+        )
         cams = sorted((out / "depth").iterdir())
         assert len(cams) == k and all((c / "camera.json").is_file() for c in cams)
         seq = read_sequence(out / "depth")

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+from primocap.data.export import export_motion
 from primocap.data.motion import Motion
 from primocap.errors import PrimocapError
-from primocap.data.export import export_motion
 
 
 @pytest.fixture(scope="module")
@@ -35,8 +35,12 @@ def test_bvh_round_trip(motion, anny_full, tmp_path):
     back = retarget_bvh(read_bvh(out), anny_full, shape=torch.as_tensor(motion.shape), ground=False)
     assert back.meta["retarget"].map_name == "cmu"
     with torch.no_grad():
-        a = anny_full(torch.as_tensor(motion.shape)[None], *[torch.as_tensor(x) for x in (motion.rotations, motion.trans)]).joints
-        b = anny_full(torch.as_tensor(back.shape)[None], *[torch.as_tensor(x) for x in (back.rotations, back.trans)]).joints
+        a = anny_full(
+            torch.as_tensor(motion.shape)[None], *[torch.as_tensor(x) for x in (motion.rotations, motion.trans)]
+        ).joints
+        b = anny_full(
+            torch.as_tensor(back.shape)[None], *[torch.as_tensor(x) for x in (back.rotations, back.trans)]
+        ).joints
     # per-bone alignments are refitted on the clip and the pelvis follows the hip axis and the
     # trunk: random poses on every joint leave ~3 mm
     assert float((a - b).norm(dim=-1).mean()) < 4e-3
@@ -97,8 +101,16 @@ def test_glb_skinning_matches_body(motion, anny_full, tmp_path):
     Vh = np.concatenate([V, np.ones((len(V), 1))], 1)
     skinned = np.einsum("vk,vkij,vj->vi", W, mats[Jidx], Vh)[:, :3]
     with torch.no_grad():
-        ref = anny_full(torch.as_tensor(motion.shape)[None], torch.as_tensor(motion.rotations[frame : frame + 1]),
-                        torch.as_tensor(motion.trans[frame : frame + 1])).vertices[0].double().numpy()  # fmt: skip
+        ref = (
+            anny_full(
+                torch.as_tensor(motion.shape)[None],
+                torch.as_tensor(motion.rotations[frame : frame + 1]),
+                torch.as_tensor(motion.trans[frame : frame + 1]),
+            )
+            .vertices[0]
+            .double()
+            .numpy()
+        )
     assert np.abs(skinned - ref).max() < 2e-3
 
 
@@ -146,7 +158,9 @@ open(out, "w").write(json.dumps(res))
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(__import__("shutil").which("blender") is None, reason="blender not installed (apt-get install blender)")
+@pytest.mark.skipif(
+    __import__("shutil").which("blender") is None, reason="blender not installed (apt-get install blender)"
+)
 def test_blender_imports_glb_and_bvh(motion, anny_full, tmp_path):
     """Blender (headless) opens the animated GLB (armature, skinned mesh, action) and the BVH."""
     import subprocess
@@ -156,12 +170,18 @@ def test_blender_imports_glb_and_bvh(motion, anny_full, tmp_path):
     script = tmp_path / "check.py"
     script.write_text(BLENDER_SCRIPT)
     out = tmp_path / "res.json"
-    r = subprocess.run(["blender", "-b", "--factory-startup", "--python", str(script), "--", str(glb), str(bvh), str(out)],
-                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    r = subprocess.run(
+        ["blender", "-b", "--factory-startup", "--python", str(script), "--", str(glb), str(bvh), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.exists(), r.stdout[-3000:] + r.stderr[-3000:]
     res = json.loads(out.read_text())
     assert res["glb_armatures"] == 1 and res["glb_bones"] == anny_full.num_joints, res
     assert res["glb_mesh_vertices"] > 0 and res["glb_skinned"], res
     a, b = res["glb_action_frames"]  # Blender resamples the glTF animation at its scene rate
-    assert (b - a) / res["fps"] == pytest.approx(motion.timestamps[-1] - motion.timestamps[0], abs=1.5 / res["fps"]), res
+    assert (b - a) / res["fps"] == pytest.approx(motion.timestamps[-1] - motion.timestamps[0], abs=1.5 / res["fps"]), (
+        res
+    )
     assert res["bvh_bones"] == anny_full.num_joints and res["bvh_action_frames"] is not None, res

@@ -45,8 +45,14 @@ def make_seq(counts=(50, 80, 65), dt=0.1) -> PointCloudSequence:
 # ------------------------------------------------------------------ hand-written PLY bytes
 
 # vertex properties of mixed types around x, y, z (name, PLY type, struct code)
-PROPS = [("x", "double", "d"), ("red", "uchar", "B"), ("y", "float", "f"), ("idx", "int", "i"),
-         ("z", "float", "f"), ("w", "ushort", "H")]
+PROPS = [
+    ("x", "double", "d"),
+    ("red", "uchar", "B"),
+    ("y", "float", "f"),
+    ("idx", "int", "i"),
+    ("z", "float", "f"),
+    ("w", "ushort", "H"),
+]
 
 
 def hand_ply(points: np.ndarray, fmt: str, faces=None, pre_element=None) -> bytes:
@@ -126,11 +132,15 @@ def test_read_ply_list_element_before_vertex(tmp_path):
 
 def test_read_ply_zero_vertices_and_crlf(tmp_path):
     f = tmp_path / "e.ply"
-    f.write_bytes(b"ply\r\nformat ascii 1.0\r\nelement vertex 0\r\nproperty float x\r\n"
-                  b"property float y\r\nproperty float z\r\nend_header\r\n")
+    f.write_bytes(
+        b"ply\r\nformat ascii 1.0\r\nelement vertex 0\r\nproperty float x\r\n"
+        b"property float y\r\nproperty float z\r\nend_header\r\n"
+    )
     assert read_ply_vertices(f).shape == (0, 3)
-    f.write_bytes(b"ply\r\nformat ascii 1.0\r\nelement vertex 1\r\nproperty float x\r\n"
-                  b"property float y\r\nproperty float z\r\nend_header\r\n1 2 3\r\n")
+    f.write_bytes(
+        b"ply\r\nformat ascii 1.0\r\nelement vertex 1\r\nproperty float x\r\n"
+        b"property float y\r\nproperty float z\r\nend_header\r\n1 2 3\r\n"
+    )
     np.testing.assert_array_equal(read_ply_vertices(f), [[1, 2, 3]])
 
 
@@ -178,8 +188,10 @@ HEADER = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty f
         (b"", "not a PLY file"),
         (HEADER + b"1 2 3\n4 5 6\n", "no 'end_header'"),
         (HEADER.replace(b"property float z\n", b"") + b"end_header\n1 2\n3 4\n", "no z property"),
-        (HEADER.replace(b"property float y\nproperty float z\n", b"property float q\n")
-         + b"end_header\n1 2\n3 4\n", "no y/z properties"),
+        (
+            HEADER.replace(b"property float y\nproperty float z\n", b"property float q\n") + b"end_header\n1 2\n3 4\n",
+            "no y/z properties",
+        ),
         (HEADER + b"end_header\n1 2 3\n", "header says 2 vertices, the data holds 1"),
         (HEADER + b"end_header\n1 2 3\n4 five 6\n", "line 9: non-numeric value 'five'"),
         (HEADER + b"end_header\n1 2 3\n4 5\n", "line 9: vertex 1 has 2 values, expected 3"),
@@ -305,8 +317,12 @@ def test_streamed_reading_matches_eager(tmp_path, layout):
         path = write_sequence(tmp_path / "s", seq, format="ply")
     else:
         pts, lengths = seq.packed()
-        path = _npz(tmp_path / "s.npz", points=pts.astype(np.float64 if layout == "npz-f8" else np.float32),
-                    lengths=lengths, timestamps=seq.timestamps)  # fmt: skip
+        path = _npz(
+            tmp_path / "s.npz",
+            points=pts.astype(np.float64 if layout == "npz-f8" else np.float32),
+            lengths=lengths,
+            timestamps=seq.timestamps,
+        )
     eager, lazy = read_sequence(path), read_sequence(path, stream=True)
     assert isinstance(lazy.points, LazyFrames) and not isinstance(eager.points, LazyFrames)
     assert lazy.num_frames == 4 and lazy.source == eager.source

@@ -11,7 +11,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from primocap.errors import PrimocapError
-from primocap.evaluate import metrics
 from primocap.evaluate.metrics import (
     chamfer_distance,
     chamfer_mm,
@@ -92,16 +91,22 @@ def test_ragged_kdtree_dense_naive_agree(directions):
     for method in ("kdtree", "dense"):
         for pts, plen in ((P, None), (Pp, lp)):
             got = chamfer_distance(
-                pts, Qp, lengths=plen, surface_lengths=lq, method=method,
-                directions=directions, reduction="none",
+                pts,
+                Qp,
+                lengths=plen,
+                surface_lengths=lq,
+                method=method,
+                directions=directions,
+                reduction="none",
             )
             assert got.shape == (5,) and got.dtype == torch.float64
             np.testing.assert_allclose(got.numpy(), expect, rtol=0, atol=1e-9)
         got = chamfer_distance(P, Q, method=method, directions=directions)  # lists both sides
         assert got.ndim == 0
         assert abs(got.item() - expect.mean()) < 1e-9
-    dense_1 = chamfer_distance(P, Qp, surface_lengths=lq, method="dense", dense_chunk_frames=1,
-                               directions=directions, reduction="none")
+    dense_1 = chamfer_distance(
+        P, Qp, surface_lengths=lq, method="dense", dense_chunk_frames=1, directions=directions, reduction="none"
+    )
     np.testing.assert_allclose(dense_1.numpy(), expect, rtol=0, atol=1e-9)
 
 
@@ -124,7 +129,10 @@ def test_kdtree_threads_agree_with_serial_and_naive(workers):
 def test_points_weight_mixes_the_two_directions(method):
     rng = np.random.default_rng(5)
     P, Q = ragged(rng, 4, 3, 40), ragged(rng, 4, 2, 60)
-    a, b = (chamfer_distance(P, Q, method=method, directions=d, reduction="none") for d in ("points_to_surface", "surface_to_points"))
+    a, b = (
+        chamfer_distance(P, Q, method=method, directions=d, reduction="none")
+        for d in ("points_to_surface", "surface_to_points")
+    )
     assert not torch.allclose(a, b)  # so that a wrong weighting shows
     for w in (0.5, 0.85, 0.1):
         got = chamfer_distance(P, Q, method=method, reduction="none", points_weight=w)
@@ -162,8 +170,14 @@ def test_property_methods_agree(seed, T, directions):
 
 
 @pytest.mark.parametrize(
-    "robust", [dict(kind="trim", keep=0.9), dict(kind="trim", keep=0.5), dict(kind="trim", keep=1.0),
-               dict(kind="huber", delta=0.02), dict(kind="huber", delta=0.5)]
+    "robust",
+    [
+        dict(kind="trim", keep=0.9),
+        dict(kind="trim", keep=0.5),
+        dict(kind="trim", keep=1.0),
+        dict(kind="huber", delta=0.02),
+        dict(kind="huber", delta=0.5),
+    ],
 )
 @pytest.mark.parametrize("directions", DIRECTIONS)
 def test_robust_variants_match_naive(robust, directions):
@@ -176,8 +190,9 @@ def test_robust_variants_match_naive(robust, directions):
     expect = naive_chamfer(P, Q, directions, robust=robust, reduction="none")
     Qp, lq = pad(Q)
     for method in ("kdtree", "dense"):
-        got = chamfer_distance(P, Qp, surface_lengths=lq, method=method, directions=directions,
-                               robust=robust, reduction="none")
+        got = chamfer_distance(
+            P, Qp, surface_lengths=lq, method=method, directions=directions, robust=robust, reduction="none"
+        )
         np.testing.assert_allclose(got.numpy(), expect, rtol=0, atol=1e-9)
 
 
@@ -323,7 +338,7 @@ def test_gradients_match_naive_autograd_ragged():
             torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
         for t in range(3):
             torch.testing.assert_close(g[3][t, : lq[t]], gn[3 + t], rtol=0, atol=1e-12)
-            assert (g[3][t, lq[t]:] == 0).all()
+            assert (g[3][t, lq[t] :] == 0).all()
 
 
 # ---------------------------------------------------------------------------- errors

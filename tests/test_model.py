@@ -7,11 +7,17 @@ import math
 import pytest
 import torch
 
+from primocap.errors import PrimocapError
 from primocap.geometry.rotations import rotmat_to_6d
 from primocap.model.config import PRESETS, PriorConfig, preset
-from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig, heading_pair, heading_targets, subsample_points
+from primocap.model.pointnet import (
+    PointCloudEncoder,
+    PointEncoderConfig,
+    heading_pair,
+    heading_targets,
+    subsample_points,
+)
 from primocap.model.prior import ImplicitDecoder, MotionPrior, kl_gaussians, kl_standard_normal
-from primocap.errors import PrimocapError
 
 J, S = 21, 6
 
@@ -103,7 +109,9 @@ def test_padding_mask_invariance(prior):
         mu, lv = prior.encoder(pose6d, trans, t, torch.ones(B, n, dtype=torch.bool))
         mu0, lv0 = prior.encoder(pose6d, trans, t)  # mask None == all valid
         mask = torch.cat([torch.ones(B, n, dtype=torch.bool), torch.zeros(B, extra, dtype=torch.bool)], 1)
-        mu_p, lv_p = prior.encoder(torch.cat([pose6d, p2 * 10], 1), torch.cat([trans, tr2 * 10], 1), torch.cat([t, t2], 1), mask)
+        mu_p, lv_p = prior.encoder(
+            torch.cat([pose6d, p2 * 10], 1), torch.cat([trans, tr2 * 10], 1), torch.cat([t, t2], 1), mask
+        )
     torch.testing.assert_close(mu, mu0, atol=1e-6, rtol=0)
     torch.testing.assert_close(mu_p, mu, atol=1e-5, rtol=0)
     torch.testing.assert_close(lv_p, lv, atol=1e-5, rtol=0)
@@ -233,7 +241,15 @@ def test_single_primitive_blend_is_the_segment():
 def test_decoder_gradcheck_float64(small):
     torch.manual_seed(0)
     if small:
-        cfg = _cfg(num_primitives=2, latent_dim=3, primitive_hidden=8, segment_hidden=8, time_frequencies=2, num_joints=2, shape_dim=2)
+        cfg = _cfg(
+            num_primitives=2,
+            latent_dim=3,
+            primitive_hidden=8,
+            segment_hidden=8,
+            time_frequencies=2,
+            num_joints=2,
+            shape_dim=2,
+        )
     else:
         cfg = _cfg()
     dec_mod = MotionPrior(cfg).double().decoder
@@ -289,9 +305,15 @@ def test_kl_gaussians():
     naive = (torch.log(sq / sp) + (sp**2 + (mp - mq) ** 2) / (2 * sq**2) - 0.5).sum(-1).mean()
     assert kl == pytest.approx(float(naive), rel=1e-10)
     # against the standard normal
-    torch.testing.assert_close(kl_gaussians(mp, lp, torch.zeros_like(mp), torch.zeros_like(lp)), kl_standard_normal(mp, lp))
+    torch.testing.assert_close(
+        kl_gaussians(mp, lp, torch.zeros_like(mp), torch.zeros_like(lp)), kl_standard_normal(mp, lp)
+    )
     # against torch.distributions
-    ref = torch.distributions.kl_divergence(torch.distributions.Normal(mp, sp), torch.distributions.Normal(mq, sq)).sum(-1).mean()
+    ref = (
+        torch.distributions.kl_divergence(torch.distributions.Normal(mp, sp), torch.distributions.Normal(mq, sq))
+        .sum(-1)
+        .mean()
+    )
     assert kl == pytest.approx(float(ref), rel=1e-10)
 
 
@@ -390,7 +412,14 @@ def test_heading_pair_takes_the_axis_side_nearer_the_direction():
     # the axis (2h) says 30 degrees; a direction pointing backwards (200 degrees) flips it
     axis = torch.tensor(math.radians(30.0))
     for direction, expect in ((math.radians(10.0), 30.0), (math.radians(200.0), 210.0)):
-        out = torch.stack([torch.tensor(math.cos(direction)), torch.tensor(math.sin(direction)), torch.cos(2 * axis), torch.sin(2 * axis)])[None]
+        out = torch.stack(
+            [
+                torch.tensor(math.cos(direction)),
+                torch.tensor(math.sin(direction)),
+                torch.cos(2 * axis),
+                torch.sin(2 * axis),
+            ]
+        )[None]
         got = math.degrees(float(heading_pair(out)[0, 0])) % 360
         assert got == pytest.approx(expect, abs=1e-4)
 
@@ -422,7 +451,11 @@ def test_hypotheses_are_the_codes_of_the_turned_clouds(heading_encoder):
         h, mu, lv, c = enc.hypotheses(pts, mask, t, gen=g)
         sub, smask = subsample_points(pts, mask, 8, torch.Generator().manual_seed(3))
         out = enc.read(sub, smask, t)[2]
-    assert h.shape == (2, 2) and mu.shape == lv.shape == (2, 2, enc.cfg.num_primitives, enc.cfg.latent_dim) and c.shape == (2, 2, 3)
+    assert (
+        h.shape == (2, 2)
+        and mu.shape == lv.shape == (2, 2, enc.cfg.num_primitives, enc.cfg.latent_dim)
+        and c.shape == (2, 2, 3)
+    )
     torch.testing.assert_close(h, heading_pair(out))
     for b in range(2):
         for k in range(2):

@@ -58,7 +58,9 @@ def test_save_load_round_trip(tmp_path):
     assert p == tmp_path / "m.npz" and p.is_file()
     with np.load(p, allow_pickle=False) as d:  # no pickled objects anywhere
         arrays = {k: d[k] for k in d.files}
-    assert {"timestamps", "rotations", "trans", "shape", "body_model", "joint_names", "source", "licence"} <= set(arrays)
+    assert {"timestamps", "rotations", "trans", "shape", "body_model", "joint_names", "source", "licence"} <= set(
+        arrays
+    )
     assert all(a.dtype != object for a in arrays.values())
     assert str(arrays["body_model"]) == "anny-cmu_mb" and list(arrays["joint_names"]) == NAMES
     m2 = Motion.load(p)
@@ -85,8 +87,15 @@ def test_save_refuses_to_overwrite(tmp_path):
 def test_from_npz_defaults(tmp_path):
     m = make_motion()
     p = tmp_path / "min.npz"
-    np.savez(p, timestamps=m.timestamps, rotations=m.rotations, trans=m.trans, shape=m.shape,
-             body_model=np.array(m.body_id), joint_names=np.array(m.joint_names))  # fmt: skip
+    np.savez(
+        p,
+        timestamps=m.timestamps,
+        rotations=m.rotations,
+        trans=m.trans,
+        shape=m.shape,
+        body_model=np.array(m.body_id),
+        joint_names=np.array(m.joint_names),
+    )
     m2 = Motion.load(p)
     assert m2.source == str(p) and m2.licence == "unknown"
 
@@ -105,8 +114,15 @@ def test_from_npz_defaults(tmp_path):
 )
 def test_validation_errors(change, match):
     m = make_motion()
-    fields = dict(timestamps=m.timestamps, rotations=m.rotations, trans=m.trans, shape=m.shape,
-                  body_id=m.body_id, joint_names=m.joint_names, source="clip.bvh")  # fmt: skip
+    fields = dict(
+        timestamps=m.timestamps,
+        rotations=m.rotations,
+        trans=m.trans,
+        shape=m.shape,
+        body_id=m.body_id,
+        joint_names=m.joint_names,
+        source="clip.bvh",
+    )
     fields.update(change)
     with pytest.raises(PrimocapError, match=match) as e:
         Motion(**fields)
@@ -154,8 +170,15 @@ def test_load_not_a_motion(tmp_path):
 def test_load_refuses_pickled_arrays(tmp_path):
     m = make_motion()
     p = tmp_path / "pickled.npz"
-    np.savez(p, timestamps=m.timestamps, rotations=m.rotations, trans=m.trans, shape=m.shape,
-             body_model=np.array(m.body_id), joint_names=np.array(m.joint_names, dtype=object))  # fmt: skip
+    np.savez(
+        p,
+        timestamps=m.timestamps,
+        rotations=m.rotations,
+        trans=m.trans,
+        shape=m.shape,
+        body_model=np.array(m.body_id),
+        joint_names=np.array(m.joint_names, dtype=object),
+    )
     with pytest.raises(PrimocapError, match="joint_names"):
         Motion.load(p)
 

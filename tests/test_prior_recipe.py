@@ -25,10 +25,15 @@ def test_heading_of_a_turned_swing():
     """heading(R_z(a) @ swing about a horizontal axis) == a, for swings short of 90 degrees."""
     g = torch.Generator().manual_seed(0)
     a = (torch.rand(50, generator=g, dtype=torch.float64) * 2 - 1) * math.pi
-    axis = torch.nn.functional.normalize(torch.cat([torch.randn(50, 2, generator=g, dtype=torch.float64), torch.zeros(50, 1, dtype=torch.float64)], -1), dim=-1)
+    axis = torch.nn.functional.normalize(
+        torch.cat([torch.randn(50, 2, generator=g, dtype=torch.float64), torch.zeros(50, 1, dtype=torch.float64)], -1),
+        dim=-1,
+    )
     swing = axis_angle_to_rotmat(axis * (torch.rand(50, 1, generator=g, dtype=torch.float64) * 1.2))
     h = heading(rotation_z(a) @ swing)
-    torch.testing.assert_close(torch.atan2(torch.sin(h - a), torch.cos(h - a)), torch.zeros(50, dtype=torch.float64), atol=1e-9, rtol=0)
+    torch.testing.assert_close(
+        torch.atan2(torch.sin(h - a), torch.cos(h - a)), torch.zeros(50, dtype=torch.float64), atol=1e-9, rtol=0
+    )
 
 
 def test_window_heading_mean_and_spin_fallback():
@@ -44,7 +49,9 @@ def test_window_heading_mean_and_spin_fallback():
 def test_normalisation_window_round_trip(canonical):
     g = torch.Generator().manual_seed(1)
     n = 20
-    root = rotation_z(torch.rand(n, generator=g) * 0.5 + 2.0) @ axis_angle_to_rotmat(torch.randn(n, 3, generator=g) * 0.1)
+    root = rotation_z(torch.rand(n, generator=g) * 0.5 + 2.0) @ axis_angle_to_rotmat(
+        torch.randn(n, 3, generator=g) * 0.1
+    )
     trans = torch.randn(n, 3, generator=g) + torch.tensor([5.0, -3.0, 1.0])
     norm = Normalisation(canonical_heading=canonical)
     r2, trn, center, h = norm.window(root, trans)
@@ -63,14 +70,23 @@ def test_query_time_bias_values():
     b = query_time_bias(t, 4)
     assert b.shape == (1, 4, 4)
     assert float(b[0, 0, 1]) == pytest.approx(0.0)  # query 0's centre is 1/8
-    assert float(b[0, 3, 3]) == pytest.approx(-(0.125 * 4) ** 2)
-    assert float(b[0, 0, 3]) == pytest.approx(-(0.875 * 4) ** 2)
+    assert float(b[0, 3, 3]) == pytest.approx(-((0.125 * 4) ** 2))
+    assert float(b[0, 0, 3]) == pytest.approx(-((0.875 * 4) ** 2))
     assert torch.all(b <= 0)
 
 
 def _seq(**kw):
-    cfg = PriorConfig(num_primitives=3, latent_dim=4, d_model=16, num_heads=2, encoder_layers=1, decoder_layers=1, ff_dim=16,
-                      time_frequencies=3, **kw)  # fmt: skip
+    cfg = PriorConfig(
+        num_primitives=3,
+        latent_dim=4,
+        d_model=16,
+        num_heads=2,
+        encoder_layers=1,
+        decoder_layers=1,
+        ff_dim=16,
+        time_frequencies=3,
+        **kw,
+    )
     torch.manual_seed(0)
     return SequenceToPrimitives(5, cfg).eval()
 
@@ -112,7 +128,10 @@ def test_query_time_bias_ties_queries_to_their_segment():
 def test_encoder_norm_and_presets_state_dict():
     """The final encoder norm is a module only when asked for: a first-prior config loads unchanged."""
     old = {k: v for k, v in vars(preset("cpu-v1")).items()}
-    assert not any(old[k] for k in ("query_time_bias", "encoder_norm", "segment_time")) and old["encoder_time_frequencies"] is None
+    assert (
+        not any(old[k] for k in ("query_time_bias", "encoder_norm", "segment_time"))
+        and old["encoder_time_frequencies"] is None
+    )
     names = set(_seq(encoder_norm=True).state_dict()) - set(_seq().state_dict())
     assert names == {"encoder.norm.weight", "encoder.norm.bias"}
 
@@ -168,7 +187,15 @@ def test_window_sampler_canonical_and_speed(sample_cache, anny_decimated):
     hs = torch.stack([window_heading(sixd_to_rotmat(b.pose6d[i, :, 0])) for i in range(6)])
     assert float(hs.abs().max()) < 1e-4 and b.heading.shape == (6,)
     # speed: a window played at 2x shows twice as much clip in the same presented duration
-    fast = WindowSampler(cache, "train", mod, Normalisation(frames=16, window_min_s=1.0, window_max_s=1.0), mirror=False, seed=0, speed=(2.0, 2.0))
+    fast = WindowSampler(
+        cache,
+        "train",
+        mod,
+        Normalisation(frames=16, window_min_s=1.0, window_max_s=1.0),
+        mirror=False,
+        seed=0,
+        speed=(2.0, 2.0),
+    )
     rng = np.random.default_rng(0)
     c = fast.clips[0]
     out = fast.window(rng, clip=c)
@@ -176,10 +203,10 @@ def test_window_sampler_canonical_and_speed(sample_cache, anny_decimated):
 
 
 def test_training_step_gradient_shares(sample_cache, anny_decimated):
+    from primocap.data.prepare import MotionCache
     from primocap.model.prior import MotionPrior
     from primocap.train.data import WindowSampler
     from primocap.train.losses import LossWeights
-    from primocap.data.prepare import MotionCache
     from primocap.train.prior import training_step
 
     cache, body = MotionCache.load(sample_cache), anny_decimated
@@ -189,15 +216,26 @@ def test_training_step_gradient_shares(sample_cache, anny_decimated):
     model = MotionPrior(preset("tiny", num_joints=len(mod), shape_dim=body.shape_dim))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     b = WindowSampler(cache, "train", mod, norm, seed=0).batch(0, 2)
-    L = training_step(model, model, opt, b, body, mod, norm, LossWeights(), 10, 0, torch.Generator(), bf16=False, grad_shares=True)
+    L = training_step(
+        model, model, opt, b, body, mod, norm, LossWeights(), 10, 0, torch.Generator(), bf16=False, grad_shares=True
+    )
     shares = {k: float(v) for k, v in L.items() if k.startswith("share_")}
-    assert set(shares) == {"share_rec_pose", "share_rec_trans", "share_segment", "share_kl", "share_reg", "share_joints"}
+    assert set(shares) == {
+        "share_rec_pose",
+        "share_rec_trans",
+        "share_segment",
+        "share_kl",
+        "share_reg",
+        "share_joints",
+    }
     assert sum(shares.values()) == pytest.approx(1.0, abs=1e-4) and all(v >= 0 for v in shares.values())
     assert float(L["joints"].detach()) > 0
     # fixed segments: the duration prior is a constant, its share 0 (it used to raise)
     fixed = MotionPrior(preset("tiny", num_joints=len(mod), shape_dim=body.shape_dim, fixed_segments=True))
     opt = torch.optim.AdamW(fixed.parameters(), lr=1e-3)
-    L = training_step(fixed, fixed, opt, b, body, mod, norm, LossWeights(), 10, 0, torch.Generator(), bf16=False, grad_shares=True)
+    L = training_step(
+        fixed, fixed, opt, b, body, mod, norm, LossWeights(), 10, 0, torch.Generator(), bf16=False, grad_shares=True
+    )
     assert float(L["share_reg"]) == 0.0
 
 
@@ -215,8 +253,14 @@ def test_evaluate_prior_window_of_the_whole_clip(anny_decimated):
     model = MotionPrior(cfg).eval()
     n = 120  # 4.0 s at 30 fps: last timestamp 3.967 s
     rot = np.broadcast_to(np.eye(3, dtype=np.float32), (n, body.num_joints, 3, 3)).copy()
-    m = Motion(timestamps=np.arange(n) / 30.0, rotations=rot, trans=np.zeros((n, 3), np.float32), shape=np.zeros(body.shape_dim, np.float32),
-               joint_names=body.joint_names, body_id=body.body_id)  # fmt: skip
+    m = Motion(
+        timestamps=np.arange(n) / 30.0,
+        rotations=rot,
+        trans=np.zeros((n, 3), np.float32),
+        shape=np.zeros(body.shape_dim, np.float32),
+        joint_names=body.joint_names,
+        body_id=body.body_id,
+    )
     meta = prior_meta(cfg, Normalisation(canonical_heading=True), body, "test", 0)
     res = evaluate_prior(model, meta, [m], body, durations=(4.0, 4.2))
     assert res["windows"] == [1, 0] and np.isfinite(res["mpjpe_mm"][0]) and np.isnan(res["mpjpe_mm"][1])

@@ -139,7 +139,12 @@ def test_chest_twist_follows_the_source_with_collars_at_the_neck(boxing_text, an
     motion[:, 1] = 92.0  # hips height (cm)
     chest = names.index("Chest")
     motion[:, 6 + 3 * (chest - 1) + 2] = yaw  # Chest Yrotation (Y is up in the file)
-    text = header + f"MOTION\nFrames: {F}\nFrame Time: 0.033333\n" + "\n".join(" ".join(f"{v:.4f}" for v in row) for row in motion) + "\n"
+    text = (
+        header
+        + f"MOTION\nFrames: {F}\nFrame Time: 0.033333\n"
+        + "\n".join(" ".join(f"{v:.4f}" for v in row) for row in motion)
+        + "\n"
+    )
     body = anny_decimated
     m = retarget_bvh(parse_bvh_text(text, "collars_at_neck.bvh"), body)
     R, tr, sh = m.torch()
@@ -149,7 +154,9 @@ def test_chest_twist_follows_the_source_with_collars_at_the_neck(boxing_text, an
     pelvis, chest_t, head = (body.joint_names.index(inv[lab]) for lab in ("pelvis", "chest", "head"))
     for j in (chest_t, head):
         rel = W[:, pelvis].transpose(-1, -2) @ W[:, j]
-        twist = torch.rad2deg(torch.atan2(rel[:, 1, 0] - rel[:, 0, 1], rel[:, 0, 0] + rel[:, 1, 1]))  # about the vertical
+        twist = torch.rad2deg(
+            torch.atan2(rel[:, 1, 0] - rel[:, 0, 1], rel[:, 0, 0] + rel[:, 1, 1])
+        )  # about the vertical
         np.testing.assert_allclose(twist.numpy(), yaw, atol=8.0, err_msg=body.joint_names[j])
 
 
@@ -213,28 +220,90 @@ def _sided(table, left, right):
 #: Boxing_Toes joint names: Hips, Ab, Chest, Neck, Head, {Left,Right}{Collar,Shoulder,Elbow,Wrist,Hip,Knee,Ankle,Toes}
 RENAMES = {
     "mixamo": {
-        "Hips": "mixamorig:Hips", "Ab": "mixamorig:Spine", "Chest": "mixamorig:Spine2",
-        "Neck": "mixamorig:Neck", "Head": "mixamorig:Head",
-        **_sided({"Collar": "mixamorig:{}Shoulder", "Shoulder": "mixamorig:{}Arm", "Elbow": "mixamorig:{}ForeArm",
-                  "Wrist": "mixamorig:{}Hand", "Hip": "mixamorig:{}UpLeg", "Knee": "mixamorig:{}Leg",
-                  "Ankle": "mixamorig:{}Foot", "Toes": "mixamorig:{}ToeBase"}, "Left", "Right"),
+        "Hips": "mixamorig:Hips",
+        "Ab": "mixamorig:Spine",
+        "Chest": "mixamorig:Spine2",
+        "Neck": "mixamorig:Neck",
+        "Head": "mixamorig:Head",
+        **_sided(
+            {
+                "Collar": "mixamorig:{}Shoulder",
+                "Shoulder": "mixamorig:{}Arm",
+                "Elbow": "mixamorig:{}ForeArm",
+                "Wrist": "mixamorig:{}Hand",
+                "Hip": "mixamorig:{}UpLeg",
+                "Knee": "mixamorig:{}Leg",
+                "Ankle": "mixamorig:{}Foot",
+                "Toes": "mixamorig:{}ToeBase",
+            },
+            "Left",
+            "Right",
+        ),
     },
     "cmu-daz": {
-        "Hips": "hip", "Ab": "abdomen", "Chest": "chest", "Neck": "neck", "Head": "head",
-        **_sided({"Collar": "{}Collar", "Shoulder": "{}Shldr", "Elbow": "{}ForeArm", "Wrist": "{}Hand",
-                  "Hip": "{}Thigh", "Knee": "{}Shin", "Ankle": "{}Foot", "Toes": "{}Toe"}, "l", "r"),
+        "Hips": "hip",
+        "Ab": "abdomen",
+        "Chest": "chest",
+        "Neck": "neck",
+        "Head": "head",
+        **_sided(
+            {
+                "Collar": "{}Collar",
+                "Shoulder": "{}Shldr",
+                "Elbow": "{}ForeArm",
+                "Wrist": "{}Hand",
+                "Hip": "{}Thigh",
+                "Knee": "{}Shin",
+                "Ankle": "{}Foot",
+                "Toes": "{}Toe",
+            },
+            "l",
+            "r",
+        ),
     },
     "asf": {
-        "Hips": "hips", "Ab": "lowerback", "Chest": "thorax", "Neck": "lowerneck", "Head": "head",
-        **_sided({"Collar": "{}clavicle", "Shoulder": "{}humerus", "Elbow": "{}radius", "Wrist": "{}wrist",
-                  "Hip": "{}femur", "Knee": "{}tibia", "Ankle": "{}foot", "Toes": "{}toes"}, "l", "r"),
+        "Hips": "hips",
+        "Ab": "lowerback",
+        "Chest": "thorax",
+        "Neck": "lowerneck",
+        "Head": "head",
+        **_sided(
+            {
+                "Collar": "{}clavicle",
+                "Shoulder": "{}humerus",
+                "Elbow": "{}radius",
+                "Wrist": "{}wrist",
+                "Hip": "{}femur",
+                "Knee": "{}tibia",
+                "Ankle": "{}foot",
+                "Toes": "{}toes",
+            },
+            "l",
+            "r",
+        ),
     },
     "xsens": {
-        "Hips": "Pelvis", "Ab": "L5", "Chest": "T8", "Neck": "Neck", "Head": "Head",
-        **_sided({"Collar": "{}Shoulder", "Shoulder": "{}UpperArm", "Elbow": "{}ForeArm", "Wrist": "{}Hand",
-                  "Hip": "{}UpperLeg", "Knee": "{}LowerLeg", "Ankle": "{}Foot", "Toes": "{}Toe"}, "Left", "Right"),
+        "Hips": "Pelvis",
+        "Ab": "L5",
+        "Chest": "T8",
+        "Neck": "Neck",
+        "Head": "Head",
+        **_sided(
+            {
+                "Collar": "{}Shoulder",
+                "Shoulder": "{}UpperArm",
+                "Elbow": "{}ForeArm",
+                "Wrist": "{}Hand",
+                "Hip": "{}UpperLeg",
+                "Knee": "{}LowerLeg",
+                "Ankle": "{}Foot",
+                "Toes": "{}Toe",
+            },
+            "Left",
+            "Right",
+        ),
     },
-}  # fmt: skip
+}
 EXPECTED_MAP = {"mixamo": "mixamo", "cmu-daz": "cmu-daz", "asf": "auto", "xsens": "auto"}
 BOXING_LABELS = jointmaps.BUILTIN_MAPS["boxing"]
 
@@ -290,13 +359,28 @@ def test_user_map_file(tmp_path, boxing_text, anny_decimated):
     bvh = parse_bvh_text(boxing_text, "Boxing_Toes.bvh", max_frames=200)
     # semantic labels and Anny joint names may be mixed
     user = {
-        "Hips": "Hips", "Ab": "spine_low", "Chest": "Spine1", "Neck": "neck", "Head": "Head",
-        "LeftCollar": "l_collar", "LeftShoulder": "LeftArm", "LeftElbow": "l_forearm", "LeftWrist": "LeftHand",
-        "RightCollar": "RightShoulder", "RightShoulder": "r_upperarm", "RightElbow": "RightForeArm",
-        "RightWrist": "r_hand", "LeftHip": "l_thigh", "LeftKnee": "LeftLeg", "LeftAnkle": "l_foot",
-        "LeftToes": "LeftToeBase", "RightHip": "RightUpLeg", "RightKnee": "r_shin", "RightAnkle": "RightFoot",
+        "Hips": "Hips",
+        "Ab": "spine_low",
+        "Chest": "Spine1",
+        "Neck": "neck",
+        "Head": "Head",
+        "LeftCollar": "l_collar",
+        "LeftShoulder": "LeftArm",
+        "LeftElbow": "l_forearm",
+        "LeftWrist": "LeftHand",
+        "RightCollar": "RightShoulder",
+        "RightShoulder": "r_upperarm",
+        "RightElbow": "RightForeArm",
+        "RightWrist": "r_hand",
+        "LeftHip": "l_thigh",
+        "LeftKnee": "LeftLeg",
+        "LeftAnkle": "l_foot",
+        "LeftToes": "LeftToeBase",
+        "RightHip": "RightUpLeg",
+        "RightKnee": "r_shin",
+        "RightAnkle": "RightFoot",
         "RightToes": "r_toe",
-    }  # fmt: skip
+    }
     path = tmp_path / "map.json"
     path.write_text(json.dumps(user))
     m = retarget_bvh(bvh, anny_decimated, joint_map=path)
@@ -338,16 +422,44 @@ def test_missing_user_map_file(tmp_path, boxing_text, anny_decimated):
 @pytest.mark.parametrize(
     "name, side",
     [
-        ("LeftArm", "l"), ("RightUpLeg", "r"), ("lfemur", "l"), ("rShldr", "r"), ("UpperArm_L", "l"),
-        ("Hand_R", "r"), ("mixamorig:LeftHand", "l"), ("Bip01 L Thigh", "l"), ("Bip01 R Calf", "r"),
-        ("L_Hip", "l"), ("R_Ankle", "r"), ("thigh.L", "l"), ("hand.R", "r"), ("upperarm_l", "l"),
-        ("clavicle_r", "r"), ("LHipJoint", "l"), ("RThumb", "r"), ("lclavicle", "l"), ("rtibia", "r"),
-        ("right_wrist", "r"), ("LeftToe", "l"), ("RIGHTHAND", "r"),
-        ("Spine", None), ("LowerBack", None), ("lowerback", None), ("lowerneck", None), ("Neck1", None),
-        ("Hips", None), ("Head", None), ("L5", None), ("T8", None), ("Ribs", None), ("Root", None),
-        ("Chest", None), ("joint_Root", None), ("Reference", None),
+        ("LeftArm", "l"),
+        ("RightUpLeg", "r"),
+        ("lfemur", "l"),
+        ("rShldr", "r"),
+        ("UpperArm_L", "l"),
+        ("Hand_R", "r"),
+        ("mixamorig:LeftHand", "l"),
+        ("Bip01 L Thigh", "l"),
+        ("Bip01 R Calf", "r"),
+        ("L_Hip", "l"),
+        ("R_Ankle", "r"),
+        ("thigh.L", "l"),
+        ("hand.R", "r"),
+        ("upperarm_l", "l"),
+        ("clavicle_r", "r"),
+        ("LHipJoint", "l"),
+        ("RThumb", "r"),
+        ("lclavicle", "l"),
+        ("rtibia", "r"),
+        ("right_wrist", "r"),
+        ("LeftToe", "l"),
+        ("RIGHTHAND", "r"),
+        ("Spine", None),
+        ("LowerBack", None),
+        ("lowerback", None),
+        ("lowerneck", None),
+        ("Neck1", None),
+        ("Hips", None),
+        ("Head", None),
+        ("L5", None),
+        ("T8", None),
+        ("Ribs", None),
+        ("Root", None),
+        ("Chest", None),
+        ("joint_Root", None),
+        ("Reference", None),
     ],
-)  # fmt: skip
+)
 def test_side_of(name, side):
     assert jointmaps.side_of(name) == side
 
@@ -386,4 +498,6 @@ def test_pelvis_convention_is_the_same_from_every_skeleton(cmu_dev, bandai_files
     for path in clips:
         m = retarget_bvh(read_bvh(path, max_frames=30), body)
         assert _pelvis_tilt_deg(m)[0] < 15, (path.name, _pelvis_tilt_deg(m)[0])
-        np.testing.assert_allclose(m.rotations[:, passive], np.broadcast_to(np.eye(3), m.rotations[:, passive].shape), atol=1e-5)
+        np.testing.assert_allclose(
+            m.rotations[:, passive], np.broadcast_to(np.eye(3), m.rotations[:, passive].shape), atol=1e-5
+        )

@@ -50,8 +50,12 @@ def run_cli(*args, timeout=120) -> subprocess.CompletedProcess:
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
     return subprocess.run(
         [sys.executable, "-m", "primocap.cli", *map(str, args)],
-        capture_output=True, text=True, timeout=timeout, env=env, check=False,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        check=False,
+    )
 
 
 _CLI_CACHE: dict[str, subprocess.CompletedProcess] = {}
@@ -114,8 +118,11 @@ def person_cloud(n: int = 200, scale: float = 1.0) -> np.ndarray:
 
 
 def write_seq_npz(path: Path, frames, timestamps, **override) -> Path:
-    arrays = {"points": np.concatenate(frames), "lengths": np.array([len(f) for f in frames], np.int64),
-              "timestamps": np.asarray(timestamps, np.float64)}  # fmt: skip
+    arrays = {
+        "points": np.concatenate(frames),
+        "lengths": np.array([len(f) for f in frames], np.int64),
+        "timestamps": np.asarray(timestamps, np.float64),
+    }
     arrays.update(override)
     np.savez(path, **arrays)
     return path
@@ -123,7 +130,9 @@ def write_seq_npz(path: Path, frames, timestamps, **override) -> Path:
 
 def ascii_ply(rows: list[str], count: int | None = None) -> str:
     n = len(rows) if count is None else count
-    head = f"ply\nformat ascii 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    head = (
+        f"ply\nformat ascii 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     return head + "".join(r + "\n" for r in rows)
 
 
@@ -138,8 +147,6 @@ def write_bvh(path: Path, declared: int, data: list[str]) -> Path:
     head, _ = bvh_lines()
     path.write_text("\n".join([*head, f"Frames: {declared}", "Frame Time: .0083333", *data]) + "\n")
     return path
-
-
 
 
 @pytest.fixture(scope="module")
@@ -181,10 +188,15 @@ def checkpoints(tmp_path_factory, anny_decimated) -> SimpleNamespace:
     save_file({"w": torch.zeros(3)}, str(c.no_meta))
     torch.manual_seed(0)
     model = MotionPrior(preset("tiny", num_joints=21, shape_dim=6))
-    smpl = SimpleNamespace(body_id="smpl-neutral", joint_names=anny_decimated.joint_names,
-                           modelled_indices=anny_decimated.modelled_indices)  # fmt: skip
-    c.other_body = save_checkpoint(d / "smpl_prior.safetensors", model, prior_meta(model.cfg, Normalisation(), smpl, "test", 0))
-    good = save_checkpoint(d / "anny_prior.safetensors", model, prior_meta(model.cfg, Normalisation(), anny_decimated, "test", 0))
+    smpl = SimpleNamespace(
+        body_id="smpl-neutral", joint_names=anny_decimated.joint_names, modelled_indices=anny_decimated.modelled_indices
+    )
+    c.other_body = save_checkpoint(
+        d / "smpl_prior.safetensors", model, prior_meta(model.cfg, Normalisation(), smpl, "test", 0)
+    )
+    good = save_checkpoint(
+        d / "anny_prior.safetensors", model, prior_meta(model.cfg, Normalisation(), anny_decimated, "test", 0)
+    )
     c.truncated = d / "truncated.safetensors"
     raw = good.read_bytes()
     c.truncated.write_bytes(raw[: len(raw) // 2])
@@ -307,22 +319,38 @@ def _case_truncated_npz(d):
 
 
 def _case_fps_zero(d):
-    return write_seq_npz(d / "ok1.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10), ["--fps", "0"], ["--fps", "positive"]
+    return (
+        write_seq_npz(d / "ok1.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10),
+        ["--fps", "0"],
+        ["--fps", "positive"],
+    )
 
 
 def _case_iters_negative(d):
-    return write_seq_npz(d / "ok2.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10), ["--iters", "-1"], ["--iters", ">= 0", "-1"]
+    return (
+        write_seq_npz(d / "ok2.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10),
+        ["--iters", "-1"],
+        ["--iters", ">= 0", "-1"],
+    )
 
 
 def _case_points_weight_one(d):
-    return write_seq_npz(d / "ok4.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10), ["--points-weight", "1"], ["points_weight", "(0, 1)"]
+    return (
+        write_seq_npz(d / "ok4.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10),
+        ["--points-weight", "1"],
+        ["points_weight", "(0, 1)"],
+    )
 
 
 def _case_units_unknown(d):
-    return write_seq_npz(d / "ok3.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10), ["--units", "km"], ["'km'", "units"]
+    return (
+        write_seq_npz(d / "ok3.npz", [person_cloud() for _ in range(5)], np.arange(5) / 10),
+        ["--units", "km"],
+        ["'km'", "units"],
+    )
 
 
-CAPTURE_CASES = {name[len("_case_"):]: fn for name, fn in dict(globals()).items() if name.startswith("_case_")}
+CAPTURE_CASES = {name[len("_case_") :]: fn for name, fn in dict(globals()).items() if name.startswith("_case_")}
 
 
 @pytest.mark.parametrize("case", sorted(CAPTURE_CASES))
@@ -486,9 +514,14 @@ def test_benchmark_merge_bad_records(records, tmp_path, capsys):
 
 
 def _motion_npz(path: Path, body_model="anny-cmu_mb", joints=2, **override) -> Path:
-    arrays = {"timestamps": np.arange(3.0) / 10, "rotations": np.tile(np.eye(3, dtype=np.float32), (3, joints, 1, 1)),
-              "trans": np.zeros((3, 3), np.float32), "shape": np.zeros(6, np.float32), "body_model": np.array(body_model),
-              "joint_names": np.array([f"j{i}" for i in range(joints)])}  # fmt: skip
+    arrays = {
+        "timestamps": np.arange(3.0) / 10,
+        "rotations": np.tile(np.eye(3, dtype=np.float32), (3, joints, 1, 1)),
+        "trans": np.zeros((3, 3), np.float32),
+        "shape": np.zeros(6, np.float32),
+        "body_model": np.array(body_model),
+        "joint_names": np.array([f"j{i}" for i in range(joints)]),
+    }
     arrays.update(override)
     np.savez(path, **arrays)
     return path
@@ -510,8 +543,12 @@ def test_result_commands_refuse_bad_files(tmp_path, capsys):
     np.savez(foreign, a=np.zeros(3))
     cases = {tmp_path / "missing.npz": "not found", half: "not a readable .npz", foreign: "missing"}
     for src, frag in cases.items():
-        for cmd, flag, out in (("evaluate", "--gt", src), ("export", "--out", tmp_path / "e.glb"),
-                               ("view", "--html", tmp_path / "v.html"), ("render", "--out", tmp_path / "r.gif")):  # fmt: skip
+        for cmd, flag, out in (
+            ("evaluate", "--gt", src),
+            ("export", "--out", tmp_path / "e.glb"),
+            ("view", "--html", tmp_path / "v.html"),
+            ("render", "--out", tmp_path / "r.gif"),
+        ):
             rc, err = run_main(capsys, cmd, src, flag, out)
             assert_refused(rc, err, cmd, [src, frag], None if cmd == "evaluate" else out)
 
@@ -564,8 +601,13 @@ def test_write_sequence_folder_failure_leaves_nothing(tmp_path, monkeypatch):
 
 # ============================================================================ fuzzing
 FUZZ_EXAMPLES = int(os.environ.get("PRIMOCAP_FUZZ_EXAMPLES", "100"))
-FUZZ = settings(max_examples=FUZZ_EXAMPLES, deadline=None, derandomize="PRIMOCAP_FUZZ_EXAMPLES" not in os.environ,
-                database=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])  # fmt: skip
+FUZZ = settings(
+    max_examples=FUZZ_EXAMPLES,
+    deadline=None,
+    derandomize="PRIMOCAP_FUZZ_EXAMPLES" not in os.environ,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 def _npz_bytes(compressed: bool, **arrays) -> bytes:
@@ -575,14 +617,24 @@ def _npz_bytes(compressed: bool, **arrays) -> bytes:
 
 
 def _seq_arrays():
-    fr = [np.random.default_rng(k).uniform([-0.3, 0, -0.15], [0.3, 1.7, 0.15], (8, 3)).astype(np.float32) for k in range(3)]
+    fr = [
+        np.random.default_rng(k).uniform([-0.3, 0, -0.15], [0.3, 1.7, 0.15], (8, 3)).astype(np.float32)
+        for k in range(3)
+    ]
     return {"points": np.concatenate(fr), "lengths": np.array([8, 8, 8]), "timestamps": np.array([0.0, 0.1, 0.2])}
 
 
 def _motion_arrays():
-    return {"timestamps": np.arange(3.0) / 10, "rotations": np.tile(np.eye(3, dtype=np.float32), (3, 2, 1, 1)),
-            "trans": np.zeros((3, 3), np.float32), "shape": np.zeros(6, np.float32), "body_model": np.array("anny-cmu_mb"),
-            "joint_names": np.array(["a", "b"]), "source": np.array("fuzz"), "licence": np.array("CC0")}  # fmt: skip
+    return {
+        "timestamps": np.arange(3.0) / 10,
+        "rotations": np.tile(np.eye(3, dtype=np.float32), (3, 2, 1, 1)),
+        "trans": np.zeros((3, 3), np.float32),
+        "shape": np.zeros(6, np.float32),
+        "body_model": np.array("anny-cmu_mb"),
+        "joint_names": np.array(["a", "b"]),
+        "source": np.array("fuzz"),
+        "licence": np.array("CC0"),
+    }
 
 
 SEQ_BASES = [_npz_bytes(c, **_seq_arrays()) for c in (False, True)]
@@ -613,14 +665,18 @@ def mutated(draw, bases):
 
 _DTYPES = ["f4", "f8", "f2", "i4", "i8", "u1", "u8", "b1", "c8", "U3", "S2", "M8[s]", "m8[s]"]
 _any_array = st.sampled_from(_DTYPES).flatmap(
-    lambda dt: hnp.arrays(np.dtype(dt), st.one_of(st.just(()), hnp.array_shapes(min_dims=1, max_dims=4, min_side=0, max_side=4)))
+    lambda dt: hnp.arrays(
+        np.dtype(dt), st.one_of(st.just(()), hnp.array_shapes(min_dims=1, max_dims=4, min_side=0, max_side=4))
+    )
 )
 
 
 def _arrays_for(keys):
     """All of ``keys`` (mostly) or any subset, each an array of any dtype and shape."""
-    return st.one_of(st.fixed_dictionaries({k: _any_array for k in keys}),
-                     st.fixed_dictionaries({}, optional={k: _any_array for k in keys}))  # fmt: skip
+    return st.one_of(
+        st.fixed_dictionaries({k: _any_array for k in keys}),
+        st.fixed_dictionaries({}, optional={k: _any_array for k in keys}),
+    )
 
 
 @st.composite
@@ -649,8 +705,11 @@ def _only_primocap_errors(fn, path: Path) -> None:
 _read_streamed = functools.partial(read_sequence, stream=True)
 
 
-@pytest.mark.parametrize("bases,reader", [(SEQ_BASES, read_sequence), (SEQ_BASES, _read_streamed), (MOTION_BASES, Motion.load)],
-                         ids=["read_sequence", "read_sequence_stream", "motion_load"])  # fmt: skip
+@pytest.mark.parametrize(
+    "bases,reader",
+    [(SEQ_BASES, read_sequence), (SEQ_BASES, _read_streamed), (MOTION_BASES, Motion.load)],
+    ids=["read_sequence", "read_sequence_stream", "motion_load"],
+)
 def test_fuzz_npz_mutated_bytes(bases, reader, tmp_path_factory):
     path = tmp_path_factory.mktemp("fuzz_npz_bytes") / "data.npz"
 
@@ -677,9 +736,11 @@ def test_fuzz_read_sequence_arrays(reader, tmp_path_factory):
     check()
 
 
-MOTION_ARRAYS_BUG = ("bug: data/motion.py Motion.from_npz / Motion.__post_init__ do not check dtypes and shapes: "
-                     "a 0-d joint_names or timestamps raises TypeError, a string rotations/trans/shape/timestamps "
-                     "array raises ValueError (not PrimocapError)")  # fmt: skip
+MOTION_ARRAYS_BUG = (
+    "bug: data/motion.py Motion.from_npz / Motion.__post_init__ do not check dtypes and shapes: "
+    "a 0-d joint_names or timestamps raises TypeError, a string rotations/trans/shape/timestamps "
+    "array raises ValueError (not PrimocapError)"
+)
 
 
 def test_fuzz_motion_load_arrays(tmp_path_factory):
@@ -707,23 +768,29 @@ def _patch_central_directory(data: bytes, offset: int, value: int) -> bytes:
     return bytes(b)
 
 
-_ZIP_BUG = ("bug: data/motion.py load_npz.__enter__ and _SafeNpz.__getitem__ catch (BadZipFile, zlib.error, "
-            "OSError, ValueError, EOFError) only; zipfile also raises RuntimeError (encrypted member) and "
-            "NotImplementedError (unknown compression method)")  # fmt: skip
+_ZIP_BUG = (
+    "bug: data/motion.py load_npz.__enter__ and _SafeNpz.__getitem__ catch (BadZipFile, zlib.error, "
+    "OSError, ValueError, EOFError) only; zipfile also raises RuntimeError (encrypted member) and "
+    "NotImplementedError (unknown compression method)"
+)
 #: (zip field offset in a central-directory entry, value): flags = encrypted, method = 99
 ZIP_DAMAGE = {"encrypted-member": (8, 1), "unknown-compression": (10, 99)}
 MOTION_REGRESSIONS = {
-    "encrypted-member": (_ZIP_BUG, lambda p: p.write_bytes(_patch_central_directory(MOTION_BASES[0], *ZIP_DAMAGE["encrypted-member"]))),
-    "unknown-compression": (_ZIP_BUG, lambda p: p.write_bytes(_patch_central_directory(MOTION_BASES[0], *ZIP_DAMAGE["unknown-compression"]))),
+    "encrypted-member": (
+        _ZIP_BUG,
+        lambda p: p.write_bytes(_patch_central_directory(MOTION_BASES[0], *ZIP_DAMAGE["encrypted-member"])),
+    ),
+    "unknown-compression": (
+        _ZIP_BUG,
+        lambda p: p.write_bytes(_patch_central_directory(MOTION_BASES[0], *ZIP_DAMAGE["unknown-compression"])),
+    ),
     "0-d-joint_names": (MOTION_ARRAYS_BUG, lambda p: _motion_npz(p, joint_names=np.array("a"))),
     "0-d-timestamps": (MOTION_ARRAYS_BUG, lambda p: _motion_npz(p, timestamps=np.array(0.0))),
     "text-rotations": (MOTION_ARRAYS_BUG, lambda p: _motion_npz(p, rotations=np.full((3, 2, 3, 3), "x"))),
-}  # fmt: skip
+}
 
 
-@pytest.mark.parametrize(
-    "case", list(MOTION_REGRESSIONS)
-)
+@pytest.mark.parametrize("case", list(MOTION_REGRESSIONS))
 def test_motion_load_regressions(case, tmp_path):
     path = tmp_path / "motion.npz"
     MOTION_REGRESSIONS[case][1](path)

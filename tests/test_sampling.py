@@ -34,9 +34,7 @@ def unit_cube() -> tuple[torch.Tensor, torch.Tensor]:
 
 def two_triangles() -> tuple[torch.Tensor, torch.Tensor]:
     """Two disjoint triangles in z = 0 with areas 1.5 and 0.5 (ratio 3:1)."""
-    v = torch.tensor(
-        [[0, 0, 0], [3, 0, 0], [0, 1, 0], [10, 0, 0], [11, 0, 0], [10, 1, 0]], dtype=torch.float64
-    )
+    v = torch.tensor([[0, 0, 0], [3, 0, 0], [0, 1, 0], [10, 0, 0], [11, 0, 0], [10, 1, 0]], dtype=torch.float64)
     f = torch.tensor([[0, 1, 2], [3, 4, 5]])
     return v, f
 

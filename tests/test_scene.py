@@ -87,12 +87,28 @@ def test_cli_capture_crops_the_scene(tmp_path):
     from primocap.model.shipped import ASSETS
 
     def cli(*a):
-        r = subprocess.run([sys.executable, "-m", "primocap.cli", *map(str, a)], capture_output=True, text=True, timeout=900)
+        r = subprocess.run(
+            [sys.executable, "-m", "primocap.cli", *map(str, a)], capture_output=True, text=True, timeout=900
+        )
         assert r.returncode == 0, r.stderr[-2000:]
         return r
 
     out = tmp_path / "s"
-    cli("synth", ASSETS / "samples" / "01_03.bvh", "--out", out, "--points", 300, "--fps", 5, "--duration", 1.0, "--floor", "--clutter", 2)
+    cli(
+        "synth",
+        ASSETS / "samples" / "01_03.bvh",
+        "--out",
+        out,
+        "--points",
+        300,
+        "--fps",
+        5,
+        "--duration",
+        1.0,
+        "--floor",
+        "--clutter",
+        2,
+    )
     r = cli("capture", out, "--out", tmp_path / "r.npz", "--iters", 3, "--refine-iters", 3, "--json")
     assert "scene clean-up: floor found" in r.stderr
     summary = json.loads(r.stdout.strip().splitlines()[-1])
@@ -137,7 +153,11 @@ def test_result_in_input_frame_turns_every_vertex(anny_decimated):
     back = in_input_frame(res, body, Q)
     with torch.no_grad():
         v = body(torch.as_tensor(shape)[None], torch.as_tensor(R), torch.as_tensor(T)).vertices.double().numpy()
-        w = body(torch.as_tensor(shape)[None], torch.as_tensor(back.rotations), torch.as_tensor(back.trans)).vertices.double().numpy()
+        w = (
+            body(torch.as_tensor(shape)[None], torch.as_tensor(back.rotations), torch.as_tensor(back.trans))
+            .vertices.double()
+            .numpy()
+        )
     np.testing.assert_allclose(w, v @ Q, atol=1e-5)  # rows: Q^T v
 
 
@@ -153,20 +173,34 @@ def test_cli_capture_y_up_and_tilted_clouds_match_z_up(tmp_path):
     from primocap.model.shipped import ASSETS
 
     def cli(*a):
-        r = subprocess.run([sys.executable, "-m", "primocap.cli", *map(str, a)], capture_output=True, text=True, timeout=900)
+        r = subprocess.run(
+            [sys.executable, "-m", "primocap.cli", *map(str, a)], capture_output=True, text=True, timeout=900
+        )
         assert r.returncode == 0, r.stderr[-2000:]
         return r
 
     src = tmp_path / "s"
-    cli("synth", ASSETS / "samples" / "01_03.bvh", "--out", src, "--points", 300, "--fps", 5, "--duration", 1.0, "--floor")
+    cli(
+        "synth",
+        ASSETS / "samples" / "01_03.bvh",
+        "--out",
+        src,
+        "--points",
+        300,
+        "--fps",
+        5,
+        "--duration",
+        1.0,
+        "--floor",
+    )
     seq = read_sequence(src)
     a = np.radians(20)
     tilt = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
     y_up = rotation_onto_z(np.array([0.0, 1.0, 0.0])).T  # z -> y
     cases = {"z": (np.eye(3), "z"), "y": (y_up, "y"), "tilt": (tilt, "auto")}
     verts = {}
-    from primocap.evaluate.evaluate import load_result_motion
     from primocap.body.anny import AnnyBody
+    from primocap.evaluate.evaluate import load_result_motion
 
     body = AnnyBody("decimated")
     import torch
@@ -178,10 +212,15 @@ def test_cli_capture_y_up_and_tilted_clouds_match_z_up(tmp_path):
         cli("capture", d, "--out", out, "--iters", 10, "--refine-iters", 10, "--up", up)
         m = load_result_motion(out)
         with torch.no_grad():
-            v = body(torch.as_tensor(m.shape)[None], *[torch.as_tensor(x) for x in (m.rotations, m.trans)]).vertices.numpy()
+            v = body(
+                torch.as_tensor(m.shape)[None], *[torch.as_tensor(x) for x in (m.rotations, m.trans)]
+            ).vertices.numpy()
         verts[name] = v @ M  # back into the Z-up frame (rows: M^T v)
     from scipy.spatial import cKDTree
 
     for name, bound in (("y", 1e-3), ("tilt", 25e-3)):
-        cd = [0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) for a, b in zip(verts[name], verts["z"])]
+        cd = [
+            0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
+            for a, b in zip(verts[name], verts["z"])
+        ]
         assert np.mean(cd) < bound, (name, np.mean(cd))

@@ -3,7 +3,7 @@
 import numpy as np
 
 from primocap.model.checkpoint import load_prior
-from primocap.model.shipped import ASSETS, shipped_encoder_path, shipped_capture_prior_path
+from primocap.model.shipped import ASSETS, shipped_capture_prior_path, shipped_encoder_path
 from primocap.train.mapping import load_encoder
 from primocap.train.pose_vae import load_pose_vae
 
@@ -21,7 +21,16 @@ def test_shipped_models_load_and_capture(anny_decimated, anny_full):
     assert (ASSETS / "LICENCE-weights.md").exists() and (ASSETS / "samples" / "LICENCE.md").exists()
     motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
     seq, _ = synthesize(motion, anny_full, SynthSettings(points=200, fps=10, duration=1.5, seed=0))
-    res = capture(seq, prior, enc, Normalisation(**meta["normalisation"]), anny_decimated, anny_full,
-                  CaptureSettings(iters=5, refine_iters=5), output_timestamps(seq, 30.0, None), progress=False)  # fmt: skip
+    res = capture(
+        seq,
+        prior,
+        enc,
+        Normalisation(**meta["normalisation"]),
+        anny_decimated,
+        anny_full,
+        CaptureSettings(iters=5, refine_iters=5),
+        output_timestamps(seq, 30.0, None),
+        progress=False,
+    )
     assert np.isfinite(res.chamfer_mm) and res.chamfer_mm <= res.chamfer_mm_init + 1.0
     assert res.rotations.shape == (len(res.timestamps), anny_full.num_joints, 3, 3)

@@ -35,8 +35,11 @@ def run_cli(*args, timeout=120):
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
     return subprocess.run(
         [sys.executable, "-m", "primocap.cli", *map(str, args)],
-        capture_output=True, text=True, timeout=timeout, env=env,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
 
 
 def stderr_lines(text: str) -> list[str]:
@@ -345,8 +348,24 @@ def test_progress_bars_quiet_when_not_a_terminal(tmp_path):
     from primocap.model.shipped import ASSETS
 
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
-    r = subprocess.run([sys.executable, "-m", "primocap.cli", "data", "prepare", str(ASSETS / "samples" / "01_03.bvh"),
-                        "--out", str(tmp_path / "c"), "--workers", "1"], capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "primocap.cli",
+            "data",
+            "prepare",
+            str(ASSETS / "samples" / "01_03.bvh"),
+            "--out",
+            str(tmp_path / "c"),
+            "--workers",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert "retargeting" not in r.stderr and "it/s" not in r.stderr and "clip/s" not in r.stderr, r.stderr
 
@@ -363,7 +382,9 @@ def test_synth_shape_phenotypes_and_random(clip, synth_dir, tmp_path, capsys):
         assert ph[PHENOTYPE_LABELS.index(name)] == pytest.approx(v, abs=1e-3)
     assert abs(np.percentile(gt["vertices"][..., 2].min(1), 2)) < 0.01  # on the ground
     capsys.readouterr()
-    assert main(["evaluate", str(synth_dir / "ground_truth.npz"), "--gt", str(heavy / "ground_truth.npz"), "--json"]) == 0
+    assert (
+        main(["evaluate", str(synth_dir / "ground_truth.npz"), "--gt", str(heavy / "ground_truth.npz"), "--json"]) == 0
+    )
     out = last_json(capsys.readouterr().out)
     assert out["height_error_mm"] > 100
     a = np.load(synth(clip, tmp_path / "r1", "--seed", "3", "--shape", "random") / "ground_truth.npz")["shape"]

@@ -8,13 +8,13 @@ marks 01_03 as "val" so that validation and best-checkpoint selection run too.
 from __future__ import annotations
 
 import json
-import warnings
 import os
 import shutil
 import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +34,22 @@ REPO = Path(__file__).resolve().parents[1]
 def _tiny_prior_cfg(cache, out, **kw):
     from primocap.train.prior import TrainPriorConfig
 
-    base = dict(data=Path(cache), out=Path(out), preset="tiny", steps=2, batch_size=2, frames=16, vertex_frames=8,
-                log_every=1, ckpt_every=1, val_every=1000, val_batches=1, warmup_steps=2, bf16=False, threads=1)  # fmt: skip
+    base = dict(
+        data=Path(cache),
+        out=Path(out),
+        preset="tiny",
+        steps=2,
+        batch_size=2,
+        frames=16,
+        vertex_frames=8,
+        log_every=1,
+        ckpt_every=1,
+        val_every=1000,
+        val_batches=1,
+        warmup_steps=2,
+        bf16=False,
+        threads=1,
+    )
     base.update(kw)
     return TrainPriorConfig(**base)
 
@@ -43,8 +57,21 @@ def _tiny_prior_cfg(cache, out, **kw):
 def _tiny_mapping_cfg(prior, cache, out, **kw):
     from primocap.train.mapping import TrainMappingConfig
 
-    base = dict(prior=Path(prior), data=Path(cache), out=Path(out), steps=2, batch_size=2, max_frames=8,
-                points_range=(16, 32), log_every=1, ckpt_every=1, val_every=1000, warmup_steps=2, bf16=False, threads=1)  # fmt: skip
+    base = dict(
+        prior=Path(prior),
+        data=Path(cache),
+        out=Path(out),
+        steps=2,
+        batch_size=2,
+        max_frames=8,
+        points_range=(16, 32),
+        log_every=1,
+        ckpt_every=1,
+        val_every=1000,
+        warmup_steps=2,
+        bf16=False,
+        threads=1,
+    )
     base.update(kw)
     return TrainMappingConfig(**base)
 
@@ -115,7 +142,17 @@ def test_cache_layout(cache):
 
 
 def test_train_prior_smoke(prior_run):
-    for f in ("last.safetensors", "best.safetensors", "metrics.jsonl", "state.json", "loss.png", "ckpt/optim.pt", "ckpt/last.safetensors", "ckpt/state.json", "config.json"):
+    for f in (
+        "last.safetensors",
+        "best.safetensors",
+        "metrics.jsonl",
+        "state.json",
+        "loss.png",
+        "ckpt/optim.pt",
+        "ckpt/last.safetensors",
+        "ckpt/state.json",
+        "config.json",
+    ):
         assert (prior_run / f).is_file(), f
     rows = [json.loads(l) for l in (prior_run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2]
@@ -184,8 +221,15 @@ def test_checkpoint_without_metadata_refused(tmp_path):
         read_checkpoint(p)
 
 
-@pytest.mark.parametrize("raw", ["{not json", json.dumps({"kind": "motion-prior", "config": {"foo": 1}}),
-                                 json.dumps({"kind": "motion-prior", "config": {}})], ids=["json", "config", "keys"])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        "{not json",
+        json.dumps({"kind": "motion-prior", "config": {"foo": 1}}),
+        json.dumps({"kind": "motion-prior", "config": {}}),
+    ],
+    ids=["json", "config", "keys"],
+)
 def test_malformed_metadata_refused(tmp_path, raw, body):
     from safetensors.torch import save_file
 
@@ -330,9 +374,34 @@ def test_force_starts_afresh(cache, tmp_path):
 def test_sigkill_and_resume_cli(cache, tmp_path):
     out = tmp_path / "run"
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    base = [sys.executable, "-m", "primocap.cli", "train", "prior", "--data", str(cache), "--out", str(out),
-            "--preset", "tiny", "--batch-size", "2", "--frames", "16", "--vertex-frames", "0",
-            "--ckpt-every", "5", "--log-every", "5", "--val-every", "1000000", "--no-bf16", "--threads", "1"]  # fmt: skip
+    base = [
+        sys.executable,
+        "-m",
+        "primocap.cli",
+        "train",
+        "prior",
+        "--data",
+        str(cache),
+        "--out",
+        str(out),
+        "--preset",
+        "tiny",
+        "--batch-size",
+        "2",
+        "--frames",
+        "16",
+        "--vertex-frames",
+        "0",
+        "--ckpt-every",
+        "5",
+        "--log-every",
+        "5",
+        "--val-every",
+        "1000000",
+        "--no-bf16",
+        "--threads",
+        "1",
+    ]
     log = open(tmp_path / "first.log", "wb")
     proc = subprocess.Popen(base + ["--steps", "400"], env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     state = out / "state.json"
@@ -358,7 +427,9 @@ def test_sigkill_and_resume_cli(cache, tmp_path):
     assert proc.returncode == -signal.SIGKILL
     target = max(30, (killed_at // 5 + 3) * 5)  # normally 30; later if the poll was slow
     print(f"killed at step {killed_at}, resuming to {target}")
-    res = subprocess.run(base + ["--resume", "--steps", str(target)], env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        base + ["--resume", "--steps", str(target)], env=env, cwd=REPO, capture_output=True, text=True, timeout=300
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     assert "resuming" in res.stdout
     steps = _steps(out)
@@ -525,7 +596,9 @@ def test_init_fine_tunes_from_a_checkpoint(prior_run, cache_val, tmp_path, body)
     # the encoder: init from an encoder of the same prior; a prior checkpoint is not an encoder
     enc_run = tmp_path / "map"
     train_mapping(_tiny_mapping_cfg(src, cache_val, enc_run))
-    train_mapping(_tiny_mapping_cfg(src, cache_val, tmp_path / "map2", lr=0.0, steps=1, init=enc_run / "last.safetensors"))
+    train_mapping(
+        _tiny_mapping_cfg(src, cache_val, tmp_path / "map2", lr=0.0, steps=1, init=enc_run / "last.safetensors")
+    )
     _, e0 = read_checkpoint(enc_run / "last.safetensors")
     _, e1 = read_checkpoint(tmp_path / "map2" / "last.safetensors")
     for k in e0:

@@ -43,10 +43,17 @@ def test_transfer_onto_the_same_rig_is_faithful(anny_motion, anny_decimated, ann
 
 
 def test_transfer_refuses_a_motion_of_another_body(anny_motion, anny_decimated):
-    from primocap.data.transfer import motion_as_bvh
     from primocap.data.motion import Motion
+    from primocap.data.transfer import motion_as_bvh
 
-    other = Motion(anny_motion.timestamps, anny_motion.rotations, anny_motion.trans, anny_motion.shape, "smplh", anny_motion.joint_names)
+    other = Motion(
+        anny_motion.timestamps,
+        anny_motion.rotations,
+        anny_motion.trans,
+        anny_motion.shape,
+        "smplh",
+        anny_motion.joint_names,
+    )
     with pytest.raises(PrimocapError, match="not on the source body"):
         motion_as_bvh(other, anny_decimated)
 
@@ -77,10 +84,14 @@ def human_smpl(tmp_path_factory, anny_decimated):
     weights = np.zeros((V, J))
     weights[np.arange(V), np.concatenate([np.arange(J), rng.integers(0, J, V - J)])] = 1.0
     arrays = {
-        "v_template": v, "f": rng.integers(0, V, (200, 3)).astype(np.uint32), "J_regressor": reg, "weights": weights,
+        "v_template": v,
+        "f": rng.integers(0, V, (200, 3)).astype(np.uint32),
+        "J_regressor": reg,
+        "weights": weights,
         "kintree_table": np.stack([np.array(SMPL_PARENTS) % 2**32, np.arange(J)]).astype(np.int64),
-        "shapedirs": np.zeros((V, 3, 10)), "posedirs": np.zeros((V, 3, 9 * (J - 1))),
-    }  # fmt: skip
+        "shapedirs": np.zeros((V, 3, 10)),
+        "posedirs": np.zeros((V, 3, 9 * (J - 1))),
+    }
     path = tmp_path_factory.mktemp("smpl") / "SMPL_FAKE_HUMAN.npz"
     np.savez(path, **arrays)
     return path
@@ -93,7 +104,9 @@ def _amass_clip(path, T=40):
     poses[:, 3:66] = rng.normal(0, 0.25, (1, 63)) * np.sin(2 * np.pi * t)  # a smooth swing of every body joint
     poses[:, 0] = -np.pi / 2 + 0.1 * t[:, 0]  # AMASS clips are Z-up in a Y-up body: the root turns them
     trans = np.concatenate([np.linspace(0, 1, T)[:, None], np.zeros((T, 1)), np.full((T, 1), 0.9)], 1)
-    np.savez(path, poses=poses, trans=trans, betas=np.zeros(10), mocap_framerate=np.array(60.0), gender=np.array("neutral"))
+    np.savez(
+        path, poses=poses, trans=trans, betas=np.zeros(10), mocap_framerate=np.array(60.0), gender=np.array("neutral")
+    )
     return path
 
 
@@ -126,9 +139,15 @@ def test_data_prepare_amass_cli(human_smpl, cmu_dev, tmp_path):
     _amass_clip(src / "a_poses.npz")
     _amass_clip(src / "b_poses.npz", T=30)
     (src / "01_03.bvh").write_bytes((cmu_dev / "01_03.bvh").read_bytes())
-    run = lambda *a: subprocess.run([sys.executable, "-m", "primocap.cli", "data", "prepare", *map(str, a)],  # noqa: E731
-                                    capture_output=True, text=True, timeout=600)  # fmt: skip
-    r = run(src, "--out", tmp_path / "cache", "--source-body", "smpl", "--source-body-path", human_smpl, "--workers", "1")
+    run = lambda *a: subprocess.run(
+        [sys.executable, "-m", "primocap.cli", "data", "prepare", *map(str, a)],  # noqa: E731
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    r = run(
+        src, "--out", tmp_path / "cache", "--source-body", "smpl", "--source-body-path", human_smpl, "--workers", "1"
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     from primocap.data.prepare import MotionCache
 

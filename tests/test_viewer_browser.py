@@ -12,10 +12,22 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
 def _shot(page, png, frame, tmp_path):
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           f"--user-data-dir={tmp_path / 'profile'}", "--window-size=900,700", "--virtual-time-budget=3000",
-           f"--screenshot={png}", f"file://{page}?frame={frame}"]  # fmt: skip
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--window-size=900,700",
+        "--virtual-time-budget=3000",
+        f"--screenshot={png}",
+        f"file://{page}?frame={frame}",
+    ]
     subprocess.run(cmd, capture_output=True, timeout=120)
     from PIL import Image
 
@@ -32,7 +44,9 @@ def test_viewer_draws_the_body(anny_decimated, tmp_path):
     import roma
 
     ang = torch.linspace(0, 1.4, T)
-    R[:, anny_decimated.joint_names.index("LeftArm")] = roma.rotvec_to_rotmat(torch.stack([torch.zeros(T), -ang, torch.zeros(T)], -1))
+    R[:, anny_decimated.joint_names.index("LeftArm")] = roma.rotvec_to_rotmat(
+        torch.stack([torch.zeros(T), -ang, torch.zeros(T)], -1)
+    )
     tr = torch.zeros(T, 3)
     tr[:, 0] = torch.linspace(-0.4, 0.4, T)
     with torch.no_grad():

@@ -38,20 +38,44 @@ def test_render_and_viewer(anny_decimated, sliding_body, tmp_path):
     assert np.abs(a - b).mean() > 0.1  # and it moves
     gif = write_gif(frames, tmp_path / "x.gif", fps=10)
     assert gif.read_bytes()[:3] == b"GIF"
-    html = write_viewer(tmp_path / "v.html", np.arange(T) / 30, V, anny_decimated.faces().numpy(), pts, np.arange(T) / 30)
+    html = write_viewer(
+        tmp_path / "v.html", np.arange(T) / 30, V, anny_decimated.faces().numpy(), pts, np.arange(T) / 30
+    )
     text = html.read_text()
-    assert "<canvas" in text and '"V": 1229' in text and "fetch(" not in text and "http" not in text.split("<script>")[1]
+    assert (
+        "<canvas" in text and '"V": 1229' in text and "fetch(" not in text and "http" not in text.split("<script>")[1]
+    )
 
 
 def test_benchmark_plumbing(anny_decimated, anny_full, motion):
     torch.manual_seed(0)
     cfg = preset("tiny", num_joints=21, shape_dim=6)
     single = MotionPrior(preset("tiny", num_joints=21, shape_dim=6, num_primitives=1)).eval()
-    models = Models(MotionPrior(cfg).eval(), PointCloudEncoder(cfg).eval(), Normalisation(), PoseVAE(PoseVAEConfig(num_joints=20)).eval(),
-                    anny_decimated, anny_full, single)  # fmt: skip
+    models = Models(
+        MotionPrior(cfg).eval(),
+        PointCloudEncoder(cfg).eval(),
+        Normalisation(),
+        PoseVAE(PoseVAEConfig(num_joints=20)).eval(),
+        anny_decimated,
+        anny_full,
+        single,
+    )
     methods = ["primocap", "primocap-paper", "encoder-only", "perframe-slerp", "single-code"]
-    recs = benchmark([motion], models, points=[50], fps=[5.0], duration=1.0, methods=methods,
-                     iters=1, noise_mm=0, views=0, seed=0, max_windows=1, shard=(0, 1), refine_iters=1)  # fmt: skip
+    recs = benchmark(
+        [motion],
+        models,
+        points=[50],
+        fps=[5.0],
+        duration=1.0,
+        methods=methods,
+        iters=1,
+        noise_mm=0,
+        views=0,
+        seed=0,
+        max_windows=1,
+        shard=(0, 1),
+        refine_iters=1,
+    )
     assert [r["method"] for r in recs] == methods
     for r in recs:
         assert np.isfinite(r["chamfer_mm"]) and r["chamfer_mm"] > 0 and r["vertex_error_mm"] > 0
@@ -72,10 +96,26 @@ def test_benchmark_realistic_inputs(anny_decimated, anny_full, motion):
 
     torch.manual_seed(0)
     cfg = preset("tiny", num_joints=21, shape_dim=6)
-    models = Models(MotionPrior(cfg).eval(), PointCloudEncoder(cfg).eval(), Normalisation(), None, anny_decimated, anny_full)
+    models = Models(
+        MotionPrior(cfg).eval(), PointCloudEncoder(cfg).eval(), Normalisation(), None, anny_decimated, anny_full
+    )
     sc = dict(REALISTIC)
-    recs = benchmark([motion], models, [200], [5.0], 1.0, ["encoder-only"], 0, sc.pop("noise_mm"), sc.pop("views"), 0, 1, (0, 1),
-                     refine_iters=0, **sc)  # fmt: skip
+    recs = benchmark(
+        [motion],
+        models,
+        [200],
+        [5.0],
+        1.0,
+        ["encoder-only"],
+        0,
+        sc.pop("noise_mm"),
+        sc.pop("views"),
+        0,
+        1,
+        (0, 1),
+        refine_iters=0,
+        **sc,
+    )
     (r,) = recs
     assert r["dropped_floor"] > 0.3 * r["input_points"] / 1.8 and r["dropped_far"] > 0
     assert np.isfinite(r["height_error_mm"]) and r["height_error_mm"] > 0

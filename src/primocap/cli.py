@@ -48,13 +48,17 @@ def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto"):
         from primocap.data.prepare import licence_for
         from primocap.data.retarget import retarget_bvh
 
-        return retarget_bvh(read_bvh(path), body, joint_map=joint_map, units=units, up=up, licence=licence_for(path.name))
+        return retarget_bvh(
+            read_bvh(path), body, joint_map=joint_map, units=units, up=up, licence=licence_for(path.name)
+        )
     if path.suffix.lower() == ".npz":
         with load_npz(path) as d:
             if "rotations" in d and "body_model" in d:
                 m = Motion.from_npz(d, str(path))
                 if m.body_id != body.body_id or m.joint_names != body.joint_names:
-                    raise PrimocapError(f"motion is on body model {m.body_id} ({len(m.joint_names)} joints), not {body.body_id}", path)
+                    raise PrimocapError(
+                        f"motion is on body model {m.body_id} ({len(m.joint_names)} joints), not {body.body_id}", path
+                    )
                 return m
             if "poses" in d and "trans" in d:
                 from primocap.data.amass import amass_motion
@@ -98,7 +102,9 @@ class SynthCmd:
         seq, gt = synthesize(motion, body, self.settings)
         depth = synthesize_depth(motion, body, self.settings) if self.settings.depth_cameras else None
         write_synth(self.out, seq, gt, force=self.force, depth=depth)
-        print(f"wrote {seq.num_frames} frames ({int(seq.lengths.mean())} points/frame on average) and ground truth to {self.out}")
+        print(
+            f"wrote {seq.num_frames} frames ({int(seq.lengths.mean())} points/frame on average) and ground truth to {self.out}"
+        )
         if depth is not None:
             print(f"wrote depth images from {len(depth[1])} camera(s) to {self.out / 'depth'} (capture input)")
 
@@ -166,7 +172,9 @@ class EvaluatePriorCmd:
             print(json.dumps(res))
         else:
             print("duration_s  mpjpe_mm  local_mm  root_mm  root_deg  windows")
-            for d, e, lo, r, rd, n in zip(*(res[k] for k in ("durations", "mpjpe_mm", "local_mm", "root_mm", "root_deg", "windows"))):
+            for d, e, lo, r, rd, n in zip(
+                *(res[k] for k in ("durations", "mpjpe_mm", "local_mm", "root_mm", "root_deg", "windows"))
+            ):
                 print(f"{d:>10.1f}  {e:>8.1f}  {lo:>8.1f}  {r:>7.1f}  {rd:>8.1f}  {n:>7d}")
 
 
@@ -269,28 +277,43 @@ class CaptureCmd:
         enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
         norm = Normalisation(**meta["normalisation"])
         body_full = load_body("anny", "full")
-        s = CaptureSettings(iters=self.iters, refine_iters=self.refine_iters, robust=None if self.robust == "none" else self.robust,
-                            points_weight=self.points_weight, seed=self.seed, unfold=CaptureSettings.unfold if self.unfold else ())  # fmt: skip
+        s = CaptureSettings(
+            iters=self.iters,
+            refine_iters=self.refine_iters,
+            robust=None if self.robust == "none" else self.robust,
+            points_weight=self.points_weight,
+            seed=self.seed,
+            unfold=CaptureSettings.unfold if self.unfold else (),
+        )
         from primocap.capture.capture import in_input_frame
 
         res = in_input_frame(capture(seq, prior, enc, norm, body, body_full, s, t_out), body_full, Q)
-        arrays = result_arrays(res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None)
+        arrays = result_arrays(
+            res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None
+        )
         arrays["up_rotation"] = Q.astype(np.float32)
         save_npz_atomic(self.out, force=self.force, **arrays)
         if self.meshes is not None or self.glb is not None:
-            from primocap.evaluate.evaluate import load_result_motion
             from primocap.data.export import export_motion
+            from primocap.evaluate.evaluate import load_result_motion
 
             motion = load_result_motion(self.out)
             if self.meshes is not None:
                 export_motion(motion, body_full, "ply", self.meshes, force=self.force)
             if self.glb is not None:
                 export_motion(motion, body_full, "glb", self.glb, force=self.force)
-        summary = {"chamfer_mm_init": res.chamfer_mm_init, "chamfer_mm": res.chamfer_mm, "seconds": res.seconds,
-                   "frames_in": res.frames_in, "frames_out": len(res.timestamps)}  # fmt: skip
+        summary = {
+            "chamfer_mm_init": res.chamfer_mm_init,
+            "chamfer_mm": res.chamfer_mm,
+            "seconds": res.seconds,
+            "frames_in": res.frames_in,
+            "frames_out": len(res.timestamps),
+        }
         if cleaner is not None:
             r = cleaner.report
-            summary.update(floor_found=r.floor is not None, dropped_floor_points=r.dropped_floor, dropped_far_points=r.dropped_far)
+            summary.update(
+                floor_found=r.floor is not None, dropped_floor_points=r.dropped_floor, dropped_far_points=r.dropped_far
+            )
             print(r.summary(), file=sys.stderr)
         summary["up_rotation"] = np.round(Q, 6).tolist()
         m = res.orientation_margin
@@ -298,8 +321,10 @@ class CaptureCmd:
         if self.json:
             print(json.dumps(summary))
         else:
-            print(f"captured {res.frames_in} input frames -> {len(res.timestamps)} output frames in {res.seconds:.1f} s; "
-                  f"Chamfer {res.chamfer_mm_init:.1f} mm (encoder) -> {res.chamfer_mm:.1f} mm (optimised); wrote {self.out}")  # fmt: skip
+            print(
+                f"captured {res.frames_in} input frames -> {len(res.timestamps)} output frames in {res.seconds:.1f} s; "
+                f"Chamfer {res.chamfer_mm_init:.1f} mm (encoder) -> {res.chamfer_mm:.1f} mm (optimised); wrote {self.out}"
+            )
 
 
 @dataclass
@@ -388,7 +413,9 @@ class BenchmarkCmd:
         if "single-code" in methods:
             single, smeta = load_prior(self.single_code or asset_path("prior_single_code_anny.safetensors"), body)
             if smeta["normalisation"] != meta["normalisation"]:
-                raise PrimocapError("the single-code prior was trained with another normalisation than the prior", self.single_code)
+                raise PrimocapError(
+                    "the single-code prior was trained with another normalisation than the prior", self.single_code
+                )
         models = Models(prior, enc, Normalisation(**meta["normalisation"]), pv, body, body_full, single)
         motions = _motions(self.motions, self.data, body_full)
         if self.max_motions is not None and len(motions) > self.max_motions:
@@ -397,12 +424,33 @@ class BenchmarkCmd:
             motions = [motions[int(k)] for k in np.linspace(0, len(motions) - 1, self.max_motions).round()]
         from primocap.evaluate.benchmark import REALISTIC
 
-        scene = dict(noise_mm=self.noise_mm, outliers=self.outliers, views=self.views, floor=self.floor, clutter=self.clutter,
-                     shapes=self.shapes, crop=self.crop)  # fmt: skip
+        scene = dict(
+            noise_mm=self.noise_mm,
+            outliers=self.outliers,
+            views=self.views,
+            floor=self.floor,
+            clutter=self.clutter,
+            shapes=self.shapes,
+            crop=self.crop,
+        )
         if self.protocol == "realistic":
             scene = dict(REALISTIC)
-        recs = benchmark(motions, models, points, fps, self.duration, methods, self.iters, scene.pop("noise_mm"), scene.pop("views"),
-                         self.seed, self.max_windows, (i, n), refine_iters=self.refine_iters, **scene)  # fmt: skip
+        recs = benchmark(
+            motions,
+            models,
+            points,
+            fps,
+            self.duration,
+            methods,
+            self.iters,
+            scene.pop("noise_mm"),
+            scene.pop("views"),
+            self.seed,
+            self.max_windows,
+            (i, n),
+            refine_iters=self.refine_iters,
+            **scene,
+        )
         print(write_results(self.out, recs, force=self.force))
 
 
@@ -486,7 +534,11 @@ class DemoCmd:
         norm = Normalisation(**meta["normalisation"])
         print(f"1/4 synthesizing {self.points} points/frame at {self.fps:g} fps from {clip.name} ({self.views} views)")
         motion = load_motion_any(clip, body_full)
-        seq, gt = synthesize(motion, body_full, SynthSettings(self.points, self.fps, 0.0, self.duration, views=self.views, seed=self.seed))
+        seq, gt = synthesize(
+            motion,
+            body_full,
+            SynthSettings(self.points, self.fps, 0.0, self.duration, views=self.views, seed=self.seed),
+        )
         with atomic_path(self.out, force=self.force) as root:
             root.mkdir()
             write_synth(root / "input", seq, gt)
@@ -499,8 +551,8 @@ class DemoCmd:
             from primocap.io.atomic import save_npz_atomic
 
             save_npz_atomic(root / "result.npz", **result_arrays(res, body_full, s, str(clip), meta["licence"], 30.0))
-            from primocap.evaluate.evaluate import load_result_motion
             from primocap.data.export import export_motion
+            from primocap.evaluate.evaluate import load_result_motion
 
             captured = load_result_motion(root / "result.npz")
             export_motion(captured, body_full, "glb", root / "result.glb")
@@ -522,9 +574,13 @@ class DemoCmd:
             plot_per_frame(seq.timestamps, before, after, root / "chamfer.png")
             print("4/4 rendering")
             with torch.no_grad():
-                Vd = body(torch.as_tensor(res.shape)[None], torch.as_tensor(res.rotations), torch.as_tensor(res.trans)).vertices.numpy()
+                Vd = body(
+                    torch.as_tensor(res.shape)[None], torch.as_tensor(res.rotations), torch.as_tensor(res.trans)
+                ).vertices.numpy()
             near = [int(np.argmin(np.abs(seq.timestamps - t))) for t in res.timestamps]
-            pts = [seq.points[k] if abs(seq.timestamps[k] - t) < 0.5 / 30 else None for k, t in zip(near, res.timestamps)]
+            pts = [
+                seq.points[k] if abs(seq.timestamps[k] - t) < 0.5 / 30 else None for k, t in zip(near, res.timestamps)
+            ]
             frames = render_frames(Vd, body.faces().numpy(), pts, root / "render")
             write_gif(frames, root / "render.gif", fps=30)
             try:
@@ -532,7 +588,15 @@ class DemoCmd:
                 video = "render.mp4 / render.gif"
             except PrimocapError:  # imageio-ffmpeg not installed: the GIF is enough
                 video = "render.gif (pip install 'primocap[video]' for an MP4)"
-            write_viewer(root / "viewer.html", res.timestamps, Vd, body.faces().numpy(), seq.points, seq.timestamps, title="primocap demo")
+            write_viewer(
+                root / "viewer.html",
+                res.timestamps,
+                Vd,
+                body.faces().numpy(),
+                seq.points,
+                seq.timestamps,
+                title="primocap demo",
+            )
         print(f"""
 wrote {self.out}/
   input/            the synthesized input (per-frame PLY + timestamps.txt) and ground_truth.npz
@@ -543,7 +607,7 @@ wrote {self.out}/
   render/ {video}  input points (left) and the captured body with the points over it (right)
   viewer.html       offline viewer: timeline, play/pause, drag to orbit
 numbers (mm): Chamfer to the input clouds {res.chamfer_mm_init:.1f} (encoder) -> {res.chamfer_mm:.1f} (optimised);
-  against the ground-truth body at 30 fps: Chamfer {metrics['chamfer_mm']:.1f}, per-vertex {metrics['vertex_error_mm']:.1f} (area-weighted {metrics['vertex_error_area_mm']:.1f}), MPJPE {metrics['mpjpe_mm']:.1f}
+  against the ground-truth body at 30 fps: Chamfer {metrics["chamfer_mm"]:.1f}, per-vertex {metrics["vertex_error_mm"]:.1f} (area-weighted {metrics["vertex_error_area_mm"]:.1f}), MPJPE {metrics["mpjpe_mm"]:.1f}
   (Chamfer: mean of the two mean nearest-neighbour distances, not squared; see README)""")
 
 
@@ -596,15 +660,35 @@ class ViewCmd:
         if self.html is not None:
             from primocap.viz.html import write_viewer
 
-            write_viewer(self.html, m.timestamps, V, body.faces().numpy(), seq.points if seq else None, seq.timestamps if seq else None,
-                         title=str(self.result.name), force=self.force)  # fmt: skip
+            write_viewer(
+                self.html,
+                m.timestamps,
+                V,
+                body.faces().numpy(),
+                seq.points if seq else None,
+                seq.timestamps if seq else None,
+                title=str(self.result.name),
+                force=self.force,
+            )
             print(f"wrote {self.html}")
             return
         from primocap.viz.live import LiveViewer
 
-        viewer = LiveViewer(m.timestamps, V, body.faces().numpy(), seq.points if seq else None, seq.timestamps if seq else None,
-                            host=self.host, port=self.port, fps=self.fps, title=str(self.result.name))  # fmt: skip
-        print(f"viewer at http://{'localhost' if self.host in ('127.0.0.1', '0.0.0.0') else self.host}:{viewer.port} (Ctrl-C to stop)", flush=True)
+        viewer = LiveViewer(
+            m.timestamps,
+            V,
+            body.faces().numpy(),
+            seq.points if seq else None,
+            seq.timestamps if seq else None,
+            host=self.host,
+            port=self.port,
+            fps=self.fps,
+            title=str(self.result.name),
+        )
+        print(
+            f"viewer at http://{'localhost' if self.host in ('127.0.0.1', '0.0.0.0') else self.host}:{viewer.port} (Ctrl-C to stop)",
+            flush=True,
+        )
         viewer.serve(self.max_seconds)
 
 
@@ -654,8 +738,8 @@ class ExportCmd:
     force: bool = False
 
     def run(self):
-        from primocap.evaluate.evaluate import body_for_id, load_result_motion
         from primocap.data.export import export_motion
+        from primocap.evaluate.evaluate import body_for_id, load_result_motion
 
         m = load_result_motion(self.result)
         export_motion(m, body_for_id(m.body_id), self.format, self.out, force=self.force)
@@ -686,14 +770,18 @@ class DataPrepareCmd:
 
         t = time.time()
         if (self.source_body is None) != (self.source_body_path is None):
-            raise PrimocapError("--source-body and --source-body-path go together (the SMPL-family model of the AMASS files)")
+            raise PrimocapError(
+                "--source-body and --source-body-path go together (the SMPL-family model of the AMASS files)"
+            )
         src = None if self.source_body is None else (self.source_body, self.source_body_path)
         prepare_cache(self.sources, self.out, workers=self.workers, force=self.force, limit=self.limit, source_body=src)
         c = MotionCache.load(self.out)
         splits = {}
         for clip in c.clips:
             splits[clip["split"]] = splits.get(clip["split"], 0) + 1
-        print(f"cache {self.out}: {len(c.clips)} clips, {len(c.trans)} frames, splits {splits}, {time.time() - t:.0f} s")
+        print(
+            f"cache {self.out}: {len(c.clips)} clips, {len(c.trans)} frames, splits {splits}, {time.time() - t:.0f} s"
+        )
 
 
 @dataclass
@@ -718,7 +806,9 @@ class DataImportCmd:
         body, m = _load_source(self.motion, self.body, "decimated", self.joint_map, self.units, self.up)
         rep = m.meta.get("retarget")
         if rep is not None:
-            print(f"joint map: {rep.map_name}; units: {rep.units}; up: {rep.up_axis}; estimated height {rep.height_m:.2f} m")
+            print(
+                f"joint map: {rep.map_name}; units: {rep.units}; up: {rep.up_axis}; estimated height {rep.height_m:.2f} m"
+            )
             for line in rep.log:
                 print("  matched", line)
         m.save(self.out, force=self.force)

@@ -29,13 +29,12 @@ seconds.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 from pathlib import Path
 
 import torch
-
-import contextlib
-import io
 
 
 @contextlib.contextmanager
@@ -82,26 +81,65 @@ SHAPE_SLOPE = 4.0
 #: joints driven by the motion prior: everything but the zero-length hip joints, toes, thumbs
 #: and fingers (the paper drops SMPL's feet and keeps 20 joints; we keep the feet as ankles).
 MODELLED_JOINTS = [
-    "Hips", "LeftUpLeg", "LeftLeg", "LeftFoot", "LowerBack", "Spine", "Spine1",
-    "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "Neck", "Neck1", "Head",
-    "RightShoulder", "RightArm", "RightForeArm", "RightHand", "RightUpLeg", "RightLeg", "RightFoot",
-]  # fmt: skip
+    "Hips",
+    "LeftUpLeg",
+    "LeftLeg",
+    "LeftFoot",
+    "LowerBack",
+    "Spine",
+    "Spine1",
+    "LeftShoulder",
+    "LeftArm",
+    "LeftForeArm",
+    "LeftHand",
+    "Neck",
+    "Neck1",
+    "Head",
+    "RightShoulder",
+    "RightArm",
+    "RightForeArm",
+    "RightHand",
+    "RightUpLeg",
+    "RightLeg",
+    "RightFoot",
+]
 
 #: joints only some source skeletons have (CMU's ASF: yes; Bandai Namco: no): never driven
 PASSIVE_LABELS = frozenset({"l_hipjoint", "r_hipjoint", "spine_mid", "neck_upper"})
 
 SEMANTIC = {
-    "Hips": "pelvis", "LowerBack": "spine_low", "Spine": "spine_mid", "Spine1": "chest",
-    "Neck": "neck", "Neck1": "neck_upper", "Head": "head",
-    "LHipJoint": "l_hipjoint", "LeftUpLeg": "l_thigh", "LeftLeg": "l_shin", "LeftFoot": "l_foot",
-    "LeftToeBase": "l_toe", "LeftShoulder": "l_collar", "LeftArm": "l_upperarm",
-    "LeftForeArm": "l_forearm", "LeftHand": "l_hand", "LThumb": "l_thumb",
-    "LeftFingerBase": "l_fingerbase", "LeftHandFinger1": "l_finger",
-    "RHipJoint": "r_hipjoint", "RightUpLeg": "r_thigh", "RightLeg": "r_shin", "RightFoot": "r_foot",
-    "RightToeBase": "r_toe", "RightShoulder": "r_collar", "RightArm": "r_upperarm",
-    "RightForeArm": "r_forearm", "RightHand": "r_hand", "RThumb": "r_thumb",
-    "RightFingerBase": "r_fingerbase", "RightHandFinger1": "r_finger",
-}  # fmt: skip
+    "Hips": "pelvis",
+    "LowerBack": "spine_low",
+    "Spine": "spine_mid",
+    "Spine1": "chest",
+    "Neck": "neck",
+    "Neck1": "neck_upper",
+    "Head": "head",
+    "LHipJoint": "l_hipjoint",
+    "LeftUpLeg": "l_thigh",
+    "LeftLeg": "l_shin",
+    "LeftFoot": "l_foot",
+    "LeftToeBase": "l_toe",
+    "LeftShoulder": "l_collar",
+    "LeftArm": "l_upperarm",
+    "LeftForeArm": "l_forearm",
+    "LeftHand": "l_hand",
+    "LThumb": "l_thumb",
+    "LeftFingerBase": "l_fingerbase",
+    "LeftHandFinger1": "l_finger",
+    "RHipJoint": "r_hipjoint",
+    "RightUpLeg": "r_thigh",
+    "RightLeg": "r_shin",
+    "RightFoot": "r_foot",
+    "RightToeBase": "r_toe",
+    "RightShoulder": "r_collar",
+    "RightArm": "r_upperarm",
+    "RightForeArm": "r_forearm",
+    "RightHand": "r_hand",
+    "RThumb": "r_thumb",
+    "RightFingerBase": "r_fingerbase",
+    "RightHandFinger1": "r_finger",
+}
 
 
 def anny_cache_dir() -> Path:

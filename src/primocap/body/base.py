@@ -101,9 +101,7 @@ class BodyModel(nn.Module):
         if shape.ndim == 1:
             shape = shape[None]
         if shape.shape[-1] != self.shape_dim or shape.shape[0] not in (1, B):
-            raise PrimocapError(
-                f"{self.body_id}: shape must be ({B} or 1, {self.shape_dim}), got {tuple(shape.shape)}"
-            )
+            raise PrimocapError(f"{self.body_id}: shape must be ({B} or 1, {self.shape_dim}), got {tuple(shape.shape)}")
         return shape.expand(B, -1), rotations, trans
 
     def leg_length(self, shape: torch.Tensor) -> torch.Tensor:

@@ -59,11 +59,29 @@ REQUIRED_KEYS = ("v_template", "f", "J_regressor", "weights", "kintree_table", "
 # -- joint names ---------------------------------------------------------------------------
 
 SMPL_BODY_JOINTS = [
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
-    "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar",
-    "right_collar", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
-    "left_wrist", "right_wrist",
-]  # fmt: skip
+    "pelvis",
+    "left_hip",
+    "right_hip",
+    "spine1",
+    "left_knee",
+    "right_knee",
+    "spine2",
+    "left_ankle",
+    "right_ankle",
+    "spine3",
+    "left_foot",
+    "right_foot",
+    "neck",
+    "left_collar",
+    "right_collar",
+    "head",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+]
 _FINGERS = [f"{f}{i}" for f in ("index", "middle", "pinky", "ring", "thumb") for i in (1, 2, 3)]
 _HANDS = [f"left_{f}" for f in _FINGERS] + [f"right_{f}" for f in _FINGERS]
 
@@ -75,15 +93,29 @@ JOINT_NAMES = {
 KIND_BY_NUM_JOINTS = {len(v): k for k, v in JOINT_NAMES.items()}  # 24, 52, 55
 
 SEMANTIC = {
-    "pelvis": "pelvis", "spine1": "spine_low", "spine2": "spine_mid", "spine3": "chest",
-    "neck": "neck", "head": "head",
-    "left_collar": "l_collar", "left_shoulder": "l_upperarm", "left_elbow": "l_forearm",
-    "left_wrist": "l_hand", "left_hip": "l_thigh", "left_knee": "l_shin",
-    "left_ankle": "l_foot", "left_foot": "l_toe",
-    "right_collar": "r_collar", "right_shoulder": "r_upperarm", "right_elbow": "r_forearm",
-    "right_wrist": "r_hand", "right_hip": "r_thigh", "right_knee": "r_shin",
-    "right_ankle": "r_foot", "right_foot": "r_toe",
-}  # fmt: skip
+    "pelvis": "pelvis",
+    "spine1": "spine_low",
+    "spine2": "spine_mid",
+    "spine3": "chest",
+    "neck": "neck",
+    "head": "head",
+    "left_collar": "l_collar",
+    "left_shoulder": "l_upperarm",
+    "left_elbow": "l_forearm",
+    "left_wrist": "l_hand",
+    "left_hip": "l_thigh",
+    "left_knee": "l_shin",
+    "left_ankle": "l_foot",
+    "left_foot": "l_toe",
+    "right_collar": "r_collar",
+    "right_shoulder": "r_upperarm",
+    "right_elbow": "r_forearm",
+    "right_wrist": "r_hand",
+    "right_hip": "r_thigh",
+    "right_knee": "r_shin",
+    "right_ankle": "r_foot",
+    "right_foot": "r_toe",
+}
 
 # The paper's 20 joints (pelvis included): the 22 body joints minus the toe joints.
 MODELLED_JOINTS = [n for n in SMPL_BODY_JOINTS if n not in ("left_foot", "right_foot")]
@@ -225,8 +257,7 @@ def _to_array(value, key: str, path) -> np.ndarray:
         if isinstance(st, dict) and "x" in st:
             return _to_array(st["x"], key, path)
         raise PrimocapError(
-            f"key {key!r} is a chumpy expression ({value._chumpy_class}) that cannot be evaluated "
-            "without chumpy",
+            f"key {key!r} is a chumpy expression ({value._chumpy_class}) that cannot be evaluated without chumpy",
             path=path,
             hint="convert the model to .npz with chumpy installed, e.g. with smplx's tools",
         )
@@ -386,9 +417,7 @@ class SMPLBody(BodyModel):
         if kind not in JOINT_NAMES:
             raise PrimocapError(f"unknown SMPL kind {kind!r}, expected smpl, smplh, smplx or auto")
         if len(JOINT_NAMES[kind]) != J:
-            raise PrimocapError(
-                f"a {kind} model has {len(JOINT_NAMES[kind])} joints, this file has {J}", path=path
-            )
+            raise PrimocapError(f"a {kind} model has {len(JOINT_NAMES[kind])} joints, this file has {J}", path=path)
 
         faces = a["f"].astype(np.int64)
         if faces.ndim != 2 or faces.shape[1] != 3 or (faces.size and (faces.min() < 0 or faces.max() >= V)):
@@ -418,8 +447,13 @@ class SMPLBody(BodyModel):
         P = 9 * (J - 1)
         if posedirs.shape != (V, 3, P):
             raise PrimocapError(f"posedirs must be ({V}, 3, {P}), got {posedirs.shape}", path=path)
-        checked = {"v_template": v_template, "weights": weights, "shapedirs": shapedirs,
-                   "posedirs": posedirs, "J_regressor": reg}  # fmt: skip
+        checked = {
+            "v_template": v_template,
+            "weights": weights,
+            "shapedirs": shapedirs,
+            "posedirs": posedirs,
+            "J_regressor": reg,
+        }
         for k, arr in checked.items():
             if not np.isfinite(arr).all():
                 raise PrimocapError(f"{k} contains NaN or infinite values", path=path)

@@ -119,9 +119,7 @@ class SyntheticBody(BodyModel):
                 raise PrimocapError(f"{body_id}: rest_joints must be ({J}, 3), got {tuple(joints0.shape)}")
             jdirs = torch.zeros(J, 3, S) if joint_shapedirs is None else _as_tensor(joint_shapedirs)
             if jdirs.shape != (J, 3, S):
-                raise PrimocapError(
-                    f"{body_id}: joint_shapedirs must be ({J}, 3, {S}), got {tuple(jdirs.shape)}"
-                )
+                raise PrimocapError(f"{body_id}: joint_shapedirs must be ({J}, 3, {S}), got {tuple(jdirs.shape)}")
 
         self.joint_names = joint_names
         self.parents = parents

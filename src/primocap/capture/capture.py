@@ -27,13 +27,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from primocap.body.metrics import full_rotations
 from primocap.errors import PrimocapError
 from primocap.geometry.chamfer import chamfer_distance
-from primocap.geometry.rotations import axis_angle_to_rotmat, rotation_z, rotmat_to_6d, rotmat_to_axis_angle, sixd_to_rotmat
+from primocap.geometry.rotations import (
+    axis_angle_to_rotmat,
+    rotation_z,
+    rotmat_to_6d,
+    rotmat_to_axis_angle,
+    sixd_to_rotmat,
+)
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
-from primocap.body.metrics import full_rotations
 
 
 @dataclass
@@ -186,7 +192,9 @@ def _subsample(points: list[np.ndarray], k: int, rng) -> list[np.ndarray]:
 class WindowFit:
     """Latent fit of one window (holds its variables; the models stay stateless)."""
 
-    def __init__(self, prior, encoder, body, norm: Normalisation, seq: PointCloudSequence, idx, t_a, t_b, s: CaptureSettings):
+    def __init__(
+        self, prior, encoder, body, norm: Normalisation, seq: PointCloudSequence, idx, t_a, t_b, s: CaptureSettings
+    ):
         self.prior, self.body, self.norm, self.s = prior, body, norm, s
         rng = np.random.default_rng([s.seed, int(t_a * 1000)])
         self.t_a, self.dur = t_a, max(t_b - t_a, 1e-3)
@@ -254,7 +262,9 @@ class WindowFit:
             p6 = rotmat_to_6d(sixd_to_rotmat(p6) @ axis_angle_to_rotmat(knot_interp(self.dpose, t_norm)))
         R = full_rotations(p6, self.body.modelled_indices, self.body.num_joints)
         Ry = rotation_z(self.yaw[0])
-        R = torch.cat([(rotation_z(self.yaw[0] + self.flip) @ R[:, 0])[:, None], R[:, 1:]], dim=1)  # the flip turns the body only
+        R = torch.cat(
+            [(rotation_z(self.yaw[0] + self.flip) @ R[:, 0])[:, None], R[:, 1:]], dim=1
+        )  # the flip turns the body only
         T = (dec.trans[0] * self.norm.trans_scale) @ Ry.T + self.center + self.offset
         if self.use_residual:
             T = T + 0.1 * knot_interp(self.dtrans, t_norm)
@@ -269,9 +279,19 @@ class WindowFit:
     def chamfer_per_frame(self, gen, reduction: str = "none") -> torch.Tensor:
         """The fitted (weighted, optionally robust) Chamfer of each input frame (n,), metres."""
         S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
-        robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust) if self.s.robust else None
-        return chamfer_distance(self.fit_pts, S, robust=robust, workers=torch.get_num_threads(), points_weight=self.s.points_weight,
-                                reduction=reduction)  # fmt: skip
+        robust = (
+            {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust)
+            if self.s.robust
+            else None
+        )
+        return chamfer_distance(
+            self.fit_pts,
+            S,
+            robust=robust,
+            workers=torch.get_num_threads(),
+            points_weight=self.s.points_weight,
+            reduction=reduction,
+        )
 
     def loss(self, gen):
         cd = self.chamfer_per_frame(gen, reduction="mean")
@@ -310,7 +330,7 @@ class WindowFit:
             {"params": [self.beta], "lr": self.s.lr_shape},
             {"params": [self.offset], "lr": self.s.lr_offset},
             {"params": [self.yaw], "lr": self.s.lr_yaw},
-        ]  # fmt: skip
+        ]
         gen = torch.Generator().manual_seed(self.s.seed)
         probe = min(self.s.flip_probe_iters, iters)
         if probe > 0:
@@ -399,7 +419,7 @@ class WindowFit:
 
     def _run(self, opt, iters: int, gen, bar) -> list[float]:
         hist = []
-        for i in range(iters):
+        for _ in range(iters):
             cd, total = self.loss(gen)
             opt.zero_grad(set_to_none=True)
             total.backward()
@@ -442,8 +462,17 @@ def blend_weights(t: np.ndarray, windows: list[tuple[float, float]], overlap_s: 
     return W / W.sum(0, keepdims=True).clip(1e-12)
 
 
-def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, body_full, s: CaptureSettings,
-            out_timestamps: np.ndarray, progress: bool = True) -> CaptureResult:  # fmt: skip
+def capture(
+    seq: PointCloudSequence,
+    prior,
+    encoder,
+    norm: Normalisation,
+    body,
+    body_full,
+    s: CaptureSettings,
+    out_timestamps: np.ndarray,
+    progress: bool = True,
+) -> CaptureResult:
     """Capture ``seq`` and decode at ``out_timestamps`` (seconds, inside the input span).
 
     ``encoder=None`` starts every window from z = 0 (the prior's mean) instead of the
@@ -475,11 +504,20 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
     frames = [np.nonzero((seq.timestamps >= a - 1e-9) & (seq.timestamps <= b + 1e-9))[0] for a, b in windows]
     for (a, b), idx in zip(windows, frames):  # check every window before spending time on any
         if len(idx) < 2:
-            raise PrimocapError(f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time")
+            raise PrimocapError(
+                f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time"
+            )
     total_iters = s.iters + s.refine_iters
     unfold_extra = (2 ** len(unfold_joints(body, s.unfold)) - 1) * min(s.unfold_probe_iters, s.refine_iters)
-    bar_iters = total_iters + min(s.flip_probe_iters, s.iters) + unfold_extra  # the probes run their steps more than once
-    bar = tqdm(total=len(windows) * bar_iters, desc="capture", unit="it", disable=True if not progress or total_iters == 0 else None)
+    bar_iters = (
+        total_iters + min(s.flip_probe_iters, s.iters) + unfold_extra
+    )  # the probes run their steps more than once
+    bar = tqdm(
+        total=len(windows) * bar_iters,
+        desc="capture",
+        unit="it",
+        disable=True if not progress or total_iters == 0 else None,
+    )
     gen = torch.Generator().manual_seed(s.seed)
     fits, init, final, hist = [], [], [], []
     # one window at a time: its points are dropped once it is fitted, so what capture adds to
@@ -495,7 +533,11 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
         return_freed_memory()
     bar.close()
     nfr = np.array([len(f.idx) for f in fits], dtype=np.float64)
-    shape = torch.stack([f.beta.detach() for f in fits]).mul(torch.as_tensor(nfr / nfr.sum(), dtype=torch.float32)[:, None]).sum(0)
+    shape = (
+        torch.stack([f.beta.detach() for f in fits])
+        .mul(torch.as_tensor(nfr / nfr.sum(), dtype=torch.float32)[:, None])
+        .sum(0)
+    )
     # decode every window at the output times it covers, cross-fade in 6D
     t_out = np.clip(np.asarray(out_timestamps, dtype=np.float64), seq.timestamps[0], seq.timestamps[-1])
     Wt = blend_weights(t_out, windows, s.overlap_s)
@@ -515,16 +557,26 @@ def capture(seq: PointCloudSequence, prior, encoder, norm: Normalisation, body, 
     rot = sixd_to_rotmat(acc6)
     for f, (a, b) in zip(fits, windows):
         if f.orientation_margin < s.margin_warn:
-            warnings.warn(f"window [{a:.2f}, {b:.2f}] s: the front/back orientation kept beat the other by only "
-                          f"{100 * f.orientation_margin:.1f} % in Chamfer; the body may be fitted back to front", stacklevel=2)  # fmt: skip
+            warnings.warn(
+                f"window [{a:.2f}, {b:.2f}] s: the front/back orientation kept beat the other by only "
+                f"{100 * f.orientation_margin:.1f} % in Chamfer; the body may be fitted back to front",
+                stacklevel=2,
+            )
     return CaptureResult(
-        timestamps=t_out, rotations=rot.numpy(), trans=acct.numpy(), shape=shape.numpy(),
+        timestamps=t_out,
+        rotations=rot.numpy(),
+        trans=acct.numpy(),
+        shape=shape.numpy(),
         latents=torch.stack([f.z.detach() for f in fits]).numpy(),
-        window_starts=np.array([a for a, _ in windows]), window_ends=np.array([b for _, b in windows]),
-        chamfer_mm_init=float(np.average(init, weights=nfr)), chamfer_mm=float(np.average(final, weights=nfr)),
-        seconds=time.time() - t_start, frames_in=seq.num_frames, history=hist,
+        window_starts=np.array([a for a, _ in windows]),
+        window_ends=np.array([b for _, b in windows]),
+        chamfer_mm_init=float(np.average(init, weights=nfr)),
+        chamfer_mm=float(np.average(final, weights=nfr)),
+        seconds=time.time() - t_start,
+        frames_in=seq.num_frames,
+        history=hist,
         orientation_margin=np.array([f.orientation_margin for f in fits]),
-    )  # fmt: skip
+    )
 
 
 def output_timestamps(seq: PointCloudSequence, fps: float | None, timestamps: np.ndarray | None) -> np.ndarray:
@@ -539,17 +591,30 @@ def output_timestamps(seq: PointCloudSequence, fps: float | None, timestamps: np
     return seq.timestamps[0] + np.arange(n) / fps
 
 
-def result_arrays(res: CaptureResult, body, settings: CaptureSettings, source: str, licence: str, fps: float | None) -> dict:
+def result_arrays(
+    res: CaptureResult, body, settings: CaptureSettings, source: str, licence: str, fps: float | None
+) -> dict:
     from primocap.geometry.rotations import rotmat_to_axis_angle
 
     poses = rotmat_to_axis_angle(torch.as_tensor(res.rotations, dtype=torch.float64)).reshape(len(res.timestamps), -1)
     return dict(
-        timestamps=res.timestamps, mocap_framerate=np.array(float(fps) if fps else float("nan")),
-        body_model=np.array(body.body_id), joint_names=np.array(body.joint_names), shape=res.shape,
-        rotations=res.rotations.astype(np.float32), poses=poses.numpy().astype(np.float32), trans=res.trans.astype(np.float32),
-        latents=res.latents, window_starts=res.window_starts, window_ends=res.window_ends,
-        chamfer_mm_init=np.array(res.chamfer_mm_init), chamfer_mm=np.array(res.chamfer_mm),
-        settings=np.array(json.dumps(asdict(settings))), source=np.array(source), licence=np.array(licence),
-        frames_in=np.array(res.frames_in), seconds=np.array(res.seconds),
+        timestamps=res.timestamps,
+        mocap_framerate=np.array(float(fps) if fps else float("nan")),
+        body_model=np.array(body.body_id),
+        joint_names=np.array(body.joint_names),
+        shape=res.shape,
+        rotations=res.rotations.astype(np.float32),
+        poses=poses.numpy().astype(np.float32),
+        trans=res.trans.astype(np.float32),
+        latents=res.latents,
+        window_starts=res.window_starts,
+        window_ends=res.window_ends,
+        chamfer_mm_init=np.array(res.chamfer_mm_init),
+        chamfer_mm=np.array(res.chamfer_mm),
+        settings=np.array(json.dumps(asdict(settings))),
+        source=np.array(source),
+        licence=np.array(licence),
+        frames_in=np.array(res.frames_in),
+        seconds=np.array(res.seconds),
         orientation_margin=np.asarray(res.orientation_margin if res.orientation_margin is not None else [], np.float32),
-    )  # fmt: skip
+    )

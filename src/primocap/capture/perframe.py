@@ -29,12 +29,27 @@ def _yaw(a: float) -> torch.Tensor:
     return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def fit_perframe(seq: PointCloudSequence, pose_vae, body, body_full, out_timestamps, iters: int = 150, lr: float = 0.03,
-                 fit_points: int = 1000, surface_samples: int = 2000, seed: int = 0, headings: int = 4, pick_iters: int = 15) -> dict:  # fmt: skip
+def fit_perframe(
+    seq: PointCloudSequence,
+    pose_vae,
+    body,
+    body_full,
+    out_timestamps,
+    iters: int = 150,
+    lr: float = 0.03,
+    fit_points: int = 1000,
+    surface_samples: int = 2000,
+    seed: int = 0,
+    headings: int = 4,
+    pick_iters: int = 15,
+) -> dict:
     t0 = time.time()
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
-    pts = [torch.as_tensor(p if len(p) <= fit_points else p[rng.choice(len(p), fit_points, replace=False)]) for p in seq.points]
+    pts = [
+        torch.as_tensor(p if len(p) <= fit_points else p[rng.choice(len(p), fit_points, replace=False)])
+        for p in seq.points
+    ]
     n = len(pts)
     joints = body.modelled_indices
     L = pose_vae.cfg.latent_dim
@@ -58,7 +73,9 @@ def fit_perframe(seq: PointCloudSequence, pose_vae, body, body_full, out_timesta
 
     def fit(z, root6, trans, beta, steps):
         z, root6, trans, beta = (x.detach().clone().requires_grad_(True) for x in (z, root6, trans, beta))
-        opt = torch.optim.Adam([{"params": [z, root6], "lr": lr}, {"params": [trans], "lr": lr * 0.2}, {"params": [beta], "lr": lr * 0.5}])
+        opt = torch.optim.Adam(
+            [{"params": [z, root6], "lr": lr}, {"params": [trans], "lr": lr * 0.2}, {"params": [beta], "lr": lr * 0.5}]
+        )
         for _ in range(steps):
             S = surface(body, rotations(z, root6), trans, beta, surface_samples)
             loss = chamfer_distance(pts, S) + 1e-3 * z.pow(2).mean()
@@ -66,7 +83,9 @@ def fit_perframe(seq: PointCloudSequence, pose_vae, body, body_full, out_timesta
             loss.backward()
             opt.step()
         with torch.no_grad():
-            cd = chamfer_distance(pts, surface(body, rotations(z, root6), trans, beta, surface_samples), reduction="none")
+            cd = chamfer_distance(
+                pts, surface(body, rotations(z, root6), trans, beta, surface_samples), reduction="none"
+            )
         return cd, z.detach(), root6.detach(), trans.detach(), beta.detach()
 
     # one heading for the sequence: the best of `headings` yaw hypotheses by total Chamfer after
@@ -83,5 +102,11 @@ def fit_perframe(seq: PointCloudSequence, pose_vae, body, body_full, out_timesta
         allp = [torch.as_tensor(p) for p in seq.points]
         cd_in = float(chamfer_distance(allp, surface(body_full, R, trans, beta, 10000))) * 1000
         Ro, To = interpolate_pose(seq.timestamps, R.numpy(), trans.numpy(), out_timestamps)
-    return {"timestamps": np.asarray(out_timestamps), "rotations": Ro, "trans": To, "shape": beta.detach().numpy(),
-            "chamfer_mm": cd_in, "seconds": time.time() - t0}  # fmt: skip
+    return {
+        "timestamps": np.asarray(out_timestamps),
+        "rotations": Ro,
+        "trans": To,
+        "shape": beta.detach().numpy(),
+        "chamfer_mm": cd_in,
+        "seconds": time.time() - t0,
+    }

@@ -184,4 +184,13 @@ def amass_motion(path: Path, body):
     shape = clip.betas[: body.shape_dim]
     if len(shape) < body.shape_dim:
         shape = np.pad(shape, (0, body.shape_dim - len(shape)))
-    return Motion(clip.timestamps, clip.rotations, clip.trans, shape, body.body_id, body.joint_names, str(path), "AMASS (see its licence)")
+    return Motion(
+        clip.timestamps,
+        clip.rotations,
+        clip.trans,
+        shape,
+        body.body_id,
+        body.joint_names,
+        str(path),
+        "AMASS (see its licence)",
+    )

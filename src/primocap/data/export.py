@@ -33,26 +33,52 @@ def export_motion(motion: Motion, body, fmt: str, out: str | Path, force: bool =
     if out.exists() and not force:
         raise PrimocapError("output exists; pass --force to overwrite it", out)
     if motion.body_id != body.body_id or motion.joint_names != body.joint_names:
-        raise PrimocapError(f"motion ({motion.body_id}, {len(motion.joint_names)} joints) does not match body {body.body_id} "
-                            f"({body.num_joints} joints)", motion.source or None)  # fmt: skip
+        raise PrimocapError(
+            f"motion ({motion.body_id}, {len(motion.joint_names)} joints) does not match body {body.body_id} "
+            f"({body.num_joints} joints)",
+            motion.source or None,
+        )
     if fmt == "npz-amass":
-        return save_npz_atomic(out, force=True, poses=motion.axis_angle(), trans=motion.trans, betas=motion.shape,
-                               mocap_framerate=np.array(_fps(motion)), gender=np.array("neutral"),
-                               body_model=np.array(motion.body_id), joint_names=np.array(motion.joint_names),
-                               timestamps=motion.timestamps, licence=np.array(motion.licence))  # fmt: skip
+        return save_npz_atomic(
+            out,
+            force=True,
+            poses=motion.axis_angle(),
+            trans=motion.trans,
+            betas=motion.shape,
+            mocap_framerate=np.array(_fps(motion)),
+            gender=np.array("neutral"),
+            body_model=np.array(motion.body_id),
+            joint_names=np.array(motion.joint_names),
+            timestamps=motion.timestamps,
+            licence=np.array(motion.licence),
+        )
     rest_v, rest_j, root = _rig(body, motion)
     if fmt == "bvh":
         from primocap.io.gltf import write_bvh
 
-        return write_bvh(out, body.joint_names, body.parents, rest_j, motion.timestamps, motion.rotations, root, force=True)
+        return write_bvh(
+            out, body.joint_names, body.parents, rest_j, motion.timestamps, motion.rotations, root, force=True
+        )
     if fmt == "glb":
         from primocap.io.gltf import write_glb
 
         if not hasattr(body, "skinning"):
             raise PrimocapError(f"glb export needs skinning weights, which {body.body_id} does not expose")
         si, sw = body.skinning()
-        return write_glb(out, rest_v, body.faces().numpy(), body.joint_names, body.parents, rest_j, si.numpy(), sw.numpy(),
-                         motion.timestamps, motion.rotations, root, force=True)  # fmt: skip
+        return write_glb(
+            out,
+            rest_v,
+            body.faces().numpy(),
+            body.joint_names,
+            body.parents,
+            rest_j,
+            si.numpy(),
+            sw.numpy(),
+            motion.timestamps,
+            motion.rotations,
+            root,
+            force=True,
+        )
     from primocap.io.ply import write_ply
 
     R, T, sh = motion.torch()

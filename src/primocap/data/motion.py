@@ -52,7 +52,9 @@ class Motion:
         T = len(self.timestamps)
         J = len(self.joint_names)
         if self.rotations.shape != (T, J, 3, 3):
-            raise PrimocapError(f"motion rotations must be ({T}, {J}, 3, 3), got {self.rotations.shape}", self.source or None)
+            raise PrimocapError(
+                f"motion rotations must be ({T}, {J}, 3, 3), got {self.rotations.shape}", self.source or None
+            )
         if self.trans.shape != (T, 3):
             raise PrimocapError(f"motion trans must be ({T}, 3), got {self.trans.shape}", self.source or None)
         if T > 1 and not np.all(np.diff(self.timestamps) > 0):
@@ -76,20 +78,21 @@ class Motion:
         aa = rotmat_to_axis_angle(torch.as_tensor(self.rotations, dtype=torch.float64))
         return aa.reshape(self.num_frames, -1).numpy().astype(np.float32)
 
-    def slice_time(self, start: float, duration: float) -> "Motion":
+    def slice_time(self, start: float, duration: float) -> Motion:
         """Frames with ``start <= t - t0 < start + duration`` (t0 = first timestamp), times kept."""
         t = self.timestamps - self.timestamps[0]
         keep = (t >= start - 1e-9) & (t < start + duration - 1e-9)
         if not keep.any():
             raise PrimocapError(
-                f"no frames in [{start}, {start + duration}) s; the motion lasts {self.duration:.3f} s", self.source or None
+                f"no frames in [{start}, {start + duration}) s; the motion lasts {self.duration:.3f} s",
+                self.source or None,
             )
         return self.subset(np.nonzero(keep)[0])
 
-    def subset(self, idx) -> "Motion":
+    def subset(self, idx) -> Motion:
         return replace(self, timestamps=self.timestamps[idx], rotations=self.rotations[idx], trans=self.trans[idx])
 
-    def interpolate(self, timestamps: np.ndarray) -> "Motion":
+    def interpolate(self, timestamps: np.ndarray) -> Motion:
         """Resample at new timestamps (seconds, inside the motion's span; clamped at the ends):
         SLERP for rotations, linear for translation."""
         rot, trans = interpolate_pose(self.timestamps, self.rotations, self.trans, timestamps)
@@ -110,8 +113,10 @@ class Motion:
         )
 
     @staticmethod
-    def from_npz(data, path: str = "<npz>") -> "Motion":
-        missing = [k for k in ("timestamps", "rotations", "trans", "shape", "body_model", "joint_names") if k not in data]
+    def from_npz(data, path: str = "<npz>") -> Motion:
+        missing = [
+            k for k in ("timestamps", "rotations", "trans", "shape", "body_model", "joint_names") if k not in data
+        ]
         if missing:
             raise PrimocapError(f"not a primocap motion file: missing {', '.join(missing)}", path)
         arrays = {k: data[k] for k in ("timestamps", "rotations", "trans", "shape", "body_model", "joint_names")}
@@ -133,7 +138,7 @@ class Motion:
         )
 
     @staticmethod
-    def load(path: str | Path) -> "Motion":
+    def load(path: str | Path) -> Motion:
         path = Path(path)
         with load_npz(path) as data:
             return Motion.from_npz(data, str(path))
@@ -195,7 +200,10 @@ def interpolate_pose(t_src, rotations, trans, t_new):
     t_src = np.asarray(t_src, np.float64)
     t_new = np.clip(np.asarray(t_new, np.float64), t_src[0], t_src[-1])
     if len(t_src) == 1:
-        return (np.repeat(rotations[:1], len(t_new), 0).astype(np.float32), np.repeat(trans[:1], len(t_new), 0).astype(np.float32))
+        return (
+            np.repeat(rotations[:1], len(t_new), 0).astype(np.float32),
+            np.repeat(trans[:1], len(t_new), 0).astype(np.float32),
+        )
     i1 = np.clip(np.searchsorted(t_src, t_new, side="right"), 1, len(t_src) - 1)
     i0 = i1 - 1
     w = (t_new - t_src[i0]) / (t_src[i1] - t_src[i0])

@@ -89,8 +89,11 @@ def iter_sources(sources: list[str | Path], npz: bool = False) -> Iterator[tuple
             yield str(src), src.read_bytes()
         elif src.suffix.lower() == ".npz":
             if not npz:
-                raise PrimocapError("AMASS .npz sources need the body they were fitted with: pass --source-body smplh "
-                                    "--source-body-path MODEL", src)  # fmt: skip
+                raise PrimocapError(
+                    "AMASS .npz sources need the body they were fitted with: pass --source-body smplh "
+                    "--source-body-path MODEL",
+                    src,
+                )
             yield str(src), b""
         else:
             raise PrimocapError("unsupported source (expected .bvh, .npz, a folder or a .tar.xz of BVH files)", src)
@@ -109,13 +112,16 @@ class MotionCache:
     offsets: np.ndarray
 
     @staticmethod
-    def load(root: str | Path) -> "MotionCache":
+    def load(root: str | Path) -> MotionCache:
         root = Path(root)
         if not (root / "meta.json").exists():
             raise PrimocapError("not a primocap motion cache (no meta.json); run `primocap data prepare`", root)
         try:
             meta = json.loads((root / "meta.json").read_text())
-            arrays = {k: np.load(root / f"{k}.npy", mmap_mode="r", allow_pickle=False) for k in ("rot6d", "trans", "times", "shapes", "offsets")}
+            arrays = {
+                k: np.load(root / f"{k}.npy", mmap_mode="r", allow_pickle=False)
+                for k in ("rot6d", "trans", "times", "shapes", "offsets")
+            }
         except (OSError, ValueError, json.JSONDecodeError) as e:
             raise PrimocapError(f"corrupt motion cache ({e})", root) from None
         return MotionCache(root=root, meta=meta, **arrays)
@@ -131,14 +137,28 @@ class MotionCache:
         """(rotations (T,J,3,3) float32 torch, trans (T,3), times (T,), shape (S,)) of clip ``c``."""
         a, b = int(self.offsets[c]), int(self.offsets[c + 1])
         rot = sixd_to_rotmat(torch.from_numpy(np.asarray(self.rot6d[a:b], dtype=np.float32)))
-        return rot, torch.from_numpy(np.array(self.trans[a:b])), torch.from_numpy(np.array(self.times[a:b])), torch.from_numpy(np.array(self.shapes[c]))
+        return (
+            rot,
+            torch.from_numpy(np.array(self.trans[a:b])),
+            torch.from_numpy(np.array(self.times[a:b])),
+            torch.from_numpy(np.array(self.shapes[c])),
+        )
 
     def motion(self, c: int):
         from primocap.data.motion import Motion
 
         rot, tr, t, sh = self.clip(c)
         info = self.clips[c]
-        return Motion(t.double().numpy(), rot.numpy(), tr.numpy(), sh.numpy(), self.meta["body_model"], self.meta["joint_names"], info["source"], info["licence"])
+        return Motion(
+            t.double().numpy(),
+            rot.numpy(),
+            tr.numpy(),
+            sh.numpy(),
+            self.meta["body_model"],
+            self.meta["joint_names"],
+            info["source"],
+            info["licence"],
+        )
 
 
 def _retarget_one(args):
@@ -176,8 +196,15 @@ def _worker_body(kind, path=None):
     return _BODY[key]
 
 
-def prepare_cache(sources: list[str | Path], out: str | Path, body: str = "anny", workers: int = 2, force: bool = False, limit: int | None = None,
-                  source_body: tuple[str, str | Path] | None = None) -> Path:  # fmt: skip
+def prepare_cache(
+    sources: list[str | Path],
+    out: str | Path,
+    body: str = "anny",
+    workers: int = 2,
+    force: bool = False,
+    limit: int | None = None,
+    source_body: tuple[str, str | Path] | None = None,
+) -> Path:
     """Retarget every BVH in ``sources`` (and, given ``source_body`` = (kind, model file) of an
     SMPL-family body, every AMASS npz) onto ``body`` and write a :class:`MotionCache` at ``out``."""
     out = Path(out)
@@ -197,7 +224,7 @@ def prepare_cache(sources: list[str | Path], out: str | Path, body: str = "anny"
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
             futs = [ex.submit(_retarget_one, j) for j in jobs]
-            for f, j in zip(futs, jobs):
+            for f in futs:
                 try:
                     results.append(f.result())
                 except PrimocapError as e:
@@ -218,11 +245,25 @@ def prepare_cache(sources: list[str | Path], out: str | Path, body: str = "anny"
     b = _worker_body(body)
     offsets = np.cumsum([0] + [len(r[1]) for r in results]).astype(np.int64)
     clips = [
-        {"name": Path(n).name, "source": n, "split": bandai_split(n), "fps": float(fps), "frames": len(r6), "licence": licence_for(n)}
+        {
+            "name": Path(n).name,
+            "source": n,
+            "split": bandai_split(n),
+            "fps": float(fps),
+            "frames": len(r6),
+            "licence": licence_for(n),
+        }
         for n, r6, _, _, _, fps in results
     ]
     licences = sorted({c["licence"] for c in clips})
-    meta = {"format": "primocap-motion-cache-1", "body_model": b.body_id, "joint_names": b.joint_names, "licence": licences, "clips": clips, "skipped": errors}
+    meta = {
+        "format": "primocap-motion-cache-1",
+        "body_model": b.body_id,
+        "joint_names": b.joint_names,
+        "licence": licences,
+        "clips": clips,
+        "skipped": errors,
+    }
     with atomic_path(out, force=force) as tmp:
         tmp.mkdir()
         np.save(tmp / "rot6d.npy", np.concatenate([r[1] for r in results]))

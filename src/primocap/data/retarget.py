@@ -69,7 +69,9 @@ def resolve_map(names, parents, offsets, joint_map=None, target_semantic=None):
         bad = sorted(v for v in m.values() if v not in jointmaps.SEMANTIC_LABELS)
         miss = jointmaps.missing_required(m)
         if bad or miss:
-            raise PrimocapError(f"joint map: unknown labels {bad}" if bad else f"joint map lacks required labels {', '.join(miss)}")
+            raise PrimocapError(
+                f"joint map: unknown labels {bad}" if bad else f"joint map lacks required labels {', '.join(miss)}"
+            )
         return m, "given", []
     if joint_map is not None and str(joint_map) in jointmaps.BUILTIN_MAPS:
         m = jointmaps.apply_builtin_map(names, str(joint_map))
@@ -317,9 +319,16 @@ def _retarget_bvh(
         motion.trans[:, 2] -= ground_offset(body, motion)
     height = leg_t * LEG_TO_HEIGHT
     motion.meta["retarget"] = RetargetReport(
-        map_name=map_name, mapping=mapping, units=units, scale_to_m=scale, up_axis=up_name,
-        source_leg_m=leg_units * scale, target_leg_m=leg_t, height_m=height, log=log,
-    )  # fmt: skip
+        map_name=map_name,
+        mapping=mapping,
+        units=units,
+        scale_to_m=scale,
+        up_axis=up_name,
+        source_leg_m=leg_units * scale,
+        target_leg_m=leg_t,
+        height_m=height,
+        log=log,
+    )
     return motion
 
 

@@ -74,7 +74,9 @@ def window_timestamps(motion: Motion, fps: float, start: float, duration: float 
     if duration is not None and duration <= 0:
         raise PrimocapError(f"--duration must be positive, got {duration}")
     if end <= t0:
-        raise PrimocapError(f"the window starts at {start} s but the motion lasts {motion.duration:.3f} s", motion.source)
+        raise PrimocapError(
+            f"the window starts at {start} s but the motion lasts {motion.duration:.3f} s", motion.source
+        )
     n = int(math.floor((end - t0) * fps + 1e-6)) + 1
     return t0 + np.arange(n) / fps
 
@@ -97,7 +99,9 @@ def camera_positions(views: int, center: np.ndarray, radius: float = 3.0, height
     return np.stack([center[0] + radius * np.cos(ang), center[1] + radius * np.sin(ang), np.full(views, height)], -1)
 
 
-def visible_mask(points: np.ndarray, surface: np.ndarray, cams: np.ndarray, res: int = 160, tol: float = 0.03) -> np.ndarray:
+def visible_mask(
+    points: np.ndarray, surface: np.ndarray, cams: np.ndarray, res: int = 160, tol: float = 0.03
+) -> np.ndarray:
     """(N,) bool: which points are seen by at least one camera (z-buffer of ``surface`` samples).
 
     Each camera looks at the points' centroid with a pinhole projection at ``res`` x ``res``;
@@ -114,7 +118,7 @@ def visible_mask(points: np.ndarray, surface: np.ndarray, cams: np.ndarray, res:
         up = np.cross(right, fwd)
         M = np.stack([right, up, fwd])
 
-        def project(x):
+        def project(x, c=c, M=M):
             q = (x - c) @ M.T
             z = np.maximum(q[:, 2], 1e-6)
             u = q[:, 0] / z
@@ -238,7 +242,9 @@ def reshaped(motion: Motion, body: BodyModel, spec: str, seed: int = 0) -> Motio
             name, _, val = part.partition("=")
             name = name.strip().lower()
             if name not in PHENOTYPE_LABELS:
-                raise PrimocapError(f"--shape: unknown phenotype {name!r}; choose from {', '.join(PHENOTYPE_LABELS)} (or 'random')")
+                raise PrimocapError(
+                    f"--shape: unknown phenotype {name!r}; choose from {', '.join(PHENOTYPE_LABELS)} (or 'random')"
+                )
             try:
                 v = float(val)
             except ValueError:

@@ -46,8 +46,16 @@ def motion_as_bvh(motion: Motion, body) -> Bvh:
     cols = [root] + [eul[:, j] for j in range(J)]
     channels = [ROOT_CHANNELS] + [JOINT_CHANNELS] * (J - 1)
     dt = float(np.median(np.diff(motion.timestamps))) if T > 1 else 1.0 / 30
-    return Bvh(path=motion.source or "<motion>", names=list(body.joint_names), parents=parents, offsets=offsets,
-               channels=[list(c) for c in channels], end_sites={}, frame_time=dt, motion=np.concatenate(cols, axis=1))  # fmt: skip
+    return Bvh(
+        path=motion.source or "<motion>",
+        names=list(body.joint_names),
+        parents=parents,
+        offsets=offsets,
+        channels=[list(c) for c in channels],
+        end_sites={},
+        frame_time=dt,
+        motion=np.concatenate(cols, axis=1),
+    )
 
 
 def transfer_motion(motion: Motion, source_body, target_body, licence: str | None = None) -> Motion:
@@ -59,6 +67,7 @@ def transfer_motion(motion: Motion, source_body, target_body, licence: str | Non
 
     bvh = motion_as_bvh(motion, source_body)
     labels = {k: v for k, v in source_body.semantic.items() if v in SEMANTIC_LABELS}  # fingers etc. are not transferred
-    out = retarget_bvh(bvh, target_body, joint_map=labels, units="m",
-                       licence=licence if licence is not None else motion.licence)  # fmt: skip
+    out = retarget_bvh(
+        bvh, target_body, joint_map=labels, units="m", licence=licence if licence is not None else motion.licence
+    )
     return replace(out, timestamps=motion.timestamps.copy(), source=f"{motion.source} (from {source_body.body_id})")

@@ -10,9 +10,7 @@ and per-vertex error (mm). Work can be split with ``--shard i/n`` and joined wit
 from __future__ import annotations
 
 import json
-
 from dataclasses import dataclass
-
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +57,15 @@ class Models:
     """The m = 1 prior of the single-code baseline (None: that method is unavailable)."""
 
 
-def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, seed: int, refine_iters: int = CaptureSettings.refine_iters) -> dict:
+def run_method(
+    method: str,
+    seq,
+    models: Models,
+    t_out: np.ndarray,
+    iters: int,
+    seed: int,
+    refine_iters: int = CaptureSettings.refine_iters,
+) -> dict:
     """Run one method; ``iters`` latent steps then ``refine_iters`` refinement steps for
     primocap, the same total budget for the other optimising methods."""
     from primocap.capture.capture import capture
@@ -79,7 +85,9 @@ def run_method(method: str, seq, models: Models, t_out: np.ndarray, iters: int, 
             if models.single_code is None:
                 raise PrimocapError("single-code needs an m = 1 prior (--single-code CKPT)")
             prior, encoder = models.single_code, None
-        r = capture(seq, prior, encoder, models.norm, models.body, models.body_full, settings[method], t_out, progress=False)
+        r = capture(
+            seq, prior, encoder, models.norm, models.body, models.body_full, settings[method], t_out, progress=False
+        )
         return {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
     if method == "perframe-slerp":
         if models.pose_vae is None:
@@ -103,14 +111,34 @@ def score(result: dict, gt: dict, body_full) -> dict:
         V = torch.cat([body_full(sh, R[a : a + 64], T[a : a + 64]).vertices for a in range(0, len(R), 64)])
         h = body_full.height(torch.stack([sh[0].float(), torch.as_tensor(gt["shape"], dtype=torch.float32)]))
     gt_v = torch.as_tensor(gt["vertices"])
-    return {"chamfer_mm": surface_chamfer_mm(V, gt_v, body_full.faces(), gt["faces"]), "vertex_error_mm": vertex_error_mm(V, gt_v),
-            "vertex_error_area_mm": area_vertex_error_mm(V, gt_v, body_full.faces()), "height_error_mm": float((h[0] - h[1]).abs() * 1000)}
+    return {
+        "chamfer_mm": surface_chamfer_mm(V, gt_v, body_full.faces(), gt["faces"]),
+        "vertex_error_mm": vertex_error_mm(V, gt_v),
+        "vertex_error_area_mm": area_vertex_error_mm(V, gt_v, body_full.faces()),
+        "height_error_mm": float((h[0] - h[1]).abs() * 1000),
+    }
 
 
-def benchmark(motions: list, models: Models, points: list[int], fps: list[float], duration: float, methods: list[str],
-              iters: int, noise_mm: float, views: int, seed: int, max_windows: int, shard: tuple[int, int],
-              refine_iters: int = CaptureSettings.refine_iters, outliers: float = 0.0, floor: bool = False, clutter: int = 0,
-              shapes: str = "motion", crop: bool = False) -> list[dict]:  # fmt: skip
+def benchmark(
+    motions: list,
+    models: Models,
+    points: list[int],
+    fps: list[float],
+    duration: float,
+    methods: list[str],
+    iters: int,
+    noise_mm: float,
+    views: int,
+    seed: int,
+    max_windows: int,
+    shard: tuple[int, int],
+    refine_iters: int = CaptureSettings.refine_iters,
+    outliers: float = 0.0,
+    floor: bool = False,
+    clutter: int = 0,
+    shapes: str = "motion",
+    crop: bool = False,
+) -> list[dict]:
     """-> one record per (motion window, cell, method).
 
     ``shapes``: ``motion`` (the shape estimated from each motion) or ``random`` (a draw per
@@ -137,8 +165,19 @@ def benchmark(motions: list, models: Models, points: list[int], fps: list[float]
         shape = None if shapes == "motion" else "random"
         # a random shape per motion window (the same for every cell and method)
         shape_seed = seed if shape is None else seed + 1000 * mi + int(round(s0 * 10))
-        st = SynthSettings(points=p, fps=f, start=s0, duration=duration, noise_mm=noise_mm, outliers=outliers, views=views,
-                           floor=floor, clutter=clutter, shape=shape, seed=shape_seed)  # fmt: skip
+        st = SynthSettings(
+            points=p,
+            fps=f,
+            start=s0,
+            duration=duration,
+            noise_mm=noise_mm,
+            outliers=outliers,
+            views=views,
+            floor=floor,
+            clutter=clutter,
+            shape=shape,
+            seed=shape_seed,
+        )
         seq, gt = synthesize(m, models.body_full, st)
         extra = {}
         if crop:
@@ -150,7 +189,18 @@ def benchmark(motions: list, models: Models, points: list[int], fps: list[float]
         for meth in methods:
             res = run_method(meth, seq, models, gt["timestamps"], iters, seed, refine_iters)
             sc = score(res, gt, models.body_full)
-            recs.append({"motion": m.source, "start": s0, "points": p, "fps": f, "method": meth, "seconds": res["seconds"], **sc, **extra})
+            recs.append(
+                {
+                    "motion": m.source,
+                    "start": s0,
+                    "points": p,
+                    "fps": f,
+                    "method": meth,
+                    "seconds": res["seconds"],
+                    **sc,
+                    **extra,
+                }
+            )
             bar.update()
             bar.set_postfix(method=meth, chamfer=f"{sc['chamfer_mm']:.1f}")
     bar.close()
@@ -202,14 +252,23 @@ def summarise(recs: list[dict]) -> dict:
     out = {}
     for key, rs in sorted(cells.items()):
         meth, p, f = key.split("|")
-        out[key] = {"method": meth, "points": int(p), "fps": float(f), "sequences": len(rs),
-                    "chamfer_mm": float(np.mean([r["chamfer_mm"] for r in rs])),
-                    "vertex_error_mm": float(np.mean([r["vertex_error_mm"] for r in rs])),
-                    "vertex_error_area_mm": (float(np.mean([r["vertex_error_area_mm"] for r in rs]))
-                                             if all("vertex_error_area_mm" in r for r in rs) else None),
-                    "height_error_mm": (float(np.mean([r["height_error_mm"] for r in rs]))
-                                        if all("height_error_mm" in r for r in rs) else None),
-                    "seconds": float(np.mean([r["seconds"] for r in rs]))}  # fmt: skip
+        out[key] = {
+            "method": meth,
+            "points": int(p),
+            "fps": float(f),
+            "sequences": len(rs),
+            "chamfer_mm": float(np.mean([r["chamfer_mm"] for r in rs])),
+            "vertex_error_mm": float(np.mean([r["vertex_error_mm"] for r in rs])),
+            "vertex_error_area_mm": (
+                float(np.mean([r["vertex_error_area_mm"] for r in rs]))
+                if all("vertex_error_area_mm" in r for r in rs)
+                else None
+            ),
+            "height_error_mm": (
+                float(np.mean([r["height_error_mm"] for r in rs])) if all("height_error_mm" in r for r in rs) else None
+            ),
+            "seconds": float(np.mean([r["seconds"] for r in rs])),
+        }
     return out
 
 
@@ -218,7 +277,12 @@ def table_md(summary: dict, title: str = "") -> str:
     fps = sorted({v["fps"] for v in summary.values()})
     cols = [(p, f) for p in pts for f in fps]
     head = "| method | " + " | ".join(f"{p} pts / {f:g} fps" for p, f in cols) + " |"
-    lines = [f"Chamfer distance (mm, lower is better){': ' + title if title else ''}", "", head, "|---|" + "---:|" * len(cols)]
+    lines = [
+        f"Chamfer distance (mm, lower is better){': ' + title if title else ''}",
+        "",
+        head,
+        "|---|" + "---:|" * len(cols),
+    ]
     methods = sorted({v["method"] for v in summary.values()}, key=lambda m: METHODS.index(m) if m in METHODS else 99)
     for meth in methods:
         row = []
@@ -232,10 +296,16 @@ def table_md(summary: dict, title: str = "") -> str:
                 row.append(f"{v['chamfer_mm']:.1f} ({v['vertex_error_mm']:.0f})")
         lines.append(f"| {meth} | " + " | ".join(row) + " |")
     for meth, vals in PAPER_TABLE1.items():
-        lines.append(f"| *{meth}* (paper, other data) | " + " | ".join(str(vals.get((p, int(f)), "–")) for p, f in cols) + " |")
-    lines += ["", "Ours: Chamfer mm (in brackets: per-vertex error / area-weighted per-vertex error, mm), same inputs and the same number of fitting",
-              "iterations for every optimising method (perframe-slerp also gets 4 x 15 to pick its heading). Paper",
-              "rows: Table 1 of Marsot et al. 2022 on their multi-view test set, printed for reference only",
-              "(different data).", ""]
-    lines += [f"- `{m}`: {METHOD_NOTES[m]}" for m in methods if m in METHOD_NOTES]  # fmt: skip
+        lines.append(
+            f"| *{meth}* (paper, other data) | " + " | ".join(str(vals.get((p, int(f)), "–")) for p, f in cols) + " |"
+        )
+    lines += [
+        "",
+        "Ours: Chamfer mm (in brackets: per-vertex error / area-weighted per-vertex error, mm), same inputs and the same number of fitting",
+        "iterations for every optimising method (perframe-slerp also gets 4 x 15 to pick its heading). Paper",
+        "rows: Table 1 of Marsot et al. 2022 on their multi-view test set, printed for reference only",
+        "(different data).",
+        "",
+    ]
+    lines += [f"- `{m}`: {METHOD_NOTES[m]}" for m in methods if m in METHOD_NOTES]
     return "\n".join(lines) + "\n"

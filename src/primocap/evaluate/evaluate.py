@@ -47,7 +47,15 @@ def load_result_motion(path: str | Path) -> Motion:
         return Motion.from_npz(d, str(path))
 
 
-def surface_chamfer_mm(pred_v: torch.Tensor, gt_v: torch.Tensor, pred_faces, gt_faces, samples: int = SURFACE_SAMPLES, seed: int = 0, per_frame=False):
+def surface_chamfer_mm(
+    pred_v: torch.Tensor,
+    gt_v: torch.Tensor,
+    pred_faces,
+    gt_faces,
+    samples: int = SURFACE_SAMPLES,
+    seed: int = 0,
+    per_frame=False,
+):
     """Chamfer (mm) between two mesh sequences (T, V, 3) through area-uniform surface samples."""
     g = torch.Generator().manual_seed(seed)
     gt_faces = torch.as_tensor(gt_faces, dtype=torch.long)
@@ -85,7 +93,11 @@ def evaluate(result_path: str | Path, gt_path: str | Path, body=None) -> dict:
     }
     if same_body and "shape" in gt:
         with torch.no_grad():
-            h = body.height(torch.stack([torch.as_tensor(res.shape, dtype=torch.float32), torch.as_tensor(gt["shape"], dtype=torch.float32)]))
+            h = body.height(
+                torch.stack(
+                    [torch.as_tensor(res.shape, dtype=torch.float32), torch.as_tensor(gt["shape"], dtype=torch.float32)]
+                )
+            )
         out["height_error_mm"] = float((h[0] - h[1]).abs() * 1000)
     gt_names = [str(n) for n in gt["joint_names"]]
     common = [n for n in body.joint_names if n in gt_names]
@@ -106,4 +118,7 @@ def body_for_id(body_id: str, resolution: str = "full"):
         return load_body("anny", resolution=resolution)
     if body_id.startswith("synthetic"):
         return load_body("synthetic")
-    raise PrimocapError(f"results on body model {body_id!r} need its model file, which this command cannot load yet", hint="use the Python API: primocap.body.registry.load_body(name, path=...)")
+    raise PrimocapError(
+        f"results on body model {body_id!r} need its model file, which this command cannot load yet",
+        hint="use the Python API: primocap.body.registry.load_body(name, path=...)",
+    )

@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from primocap.body.metrics import motion_errors
 from primocap.data.motion import Motion
 from primocap.geometry.rotations import rotmat_to_6d
 from primocap.model.config import Normalisation
-from primocap.body.metrics import motion_errors
 
 DEFAULT_DURATIONS = (0.2, 0.5, 1, 2, 3, 4, 5, 6, 8)
 
@@ -46,7 +46,9 @@ def window_starts(motion: Motion, duration: float, max_windows: int) -> tuple[np
 
 
 @torch.no_grad()
-def evaluate_prior(model, meta: dict, motions: list[Motion], body, durations=DEFAULT_DURATIONS, max_windows: int = 8) -> dict:
+def evaluate_prior(
+    model, meta: dict, motions: list[Motion], body, durations=DEFAULT_DURATIONS, max_windows: int = 8
+) -> dict:
     """-> {"durations", "mpjpe_mm", "local_mm", "root_mm", "root_deg", "windows"}: one entry per
     duration, each error the mean over windows (NaN where no motion is long enough); see
     :func:`primocap.body.metrics.motion_errors`."""

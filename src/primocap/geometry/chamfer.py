@@ -125,9 +125,7 @@ def nearest_neighbors_kdtree(
 # input normalisation
 
 
-def _as_padded(
-    x: Any, lengths: Any, name: str
-) -> tuple[torch.Tensor, list[int]]:
+def _as_padded(x: Any, lengths: Any, name: str) -> tuple[torch.Tensor, list[int]]:
     """-> padded ``(T, Nmax, 3)`` (padding zeroed) and the list of ``T`` lengths."""
     if isinstance(x, (list, tuple)):
         if lengths is not None:
@@ -151,8 +149,7 @@ def _as_padded(
         padded = to_tensor(x, name)
         if padded.ndim != 3 or padded.shape[-1] != 3:
             raise PrimocapError(
-                f"{name} must be a list of (N_t, 3) frames or a padded (T, N, 3) tensor, "
-                f"got {_shape(x)}"
+                f"{name} must be a list of (N_t, 3) frames or a padded (T, N, 3) tensor, got {_shape(x)}"
             )
         T, N = padded.shape[0], padded.shape[1]
         if T == 0:
@@ -161,9 +158,11 @@ def _as_padded(
             lens = [N] * T
         else:
             if isinstance(lengths, (torch.Tensor, np.ndarray)):
-                lens_list = np.asarray(
-                    lengths.detach().cpu() if isinstance(lengths, torch.Tensor) else lengths
-                ).reshape(-1).tolist()
+                lens_list = (
+                    np.asarray(lengths.detach().cpu() if isinstance(lengths, torch.Tensor) else lengths)
+                    .reshape(-1)
+                    .tolist()
+                )
             else:
                 lens_list = list(lengths)
             if len(lens_list) != T:
@@ -174,9 +173,7 @@ def _as_padded(
             lens = []
             for t, n in enumerate(lens_list):
                 if float(n) != int(n) or not 0 <= int(n) <= N:
-                    raise PrimocapError(
-                        f"lengths for {name}: frame {t} has length {n}, outside [0, {N}]"
-                    )
+                    raise PrimocapError(f"lengths for {name}: frame {t} has length {n}, outside [0, {N}]")
                 lens.append(int(n))
             if any(n < N for n in lens):
                 ar = torch.arange(N, device=padded.device)
@@ -227,9 +224,7 @@ def _trim_count(keep: float, n: int) -> int:
     return max(1, min(n, math.ceil(keep * n - 1e-9)))
 
 
-def _reduce_direction(
-    d: torch.Tensor, lens: list[int], kind: str | None, param: float
-) -> torch.Tensor:
+def _reduce_direction(d: torch.Tensor, lens: list[int], kind: str | None, param: float) -> torch.Tensor:
     """``d`` ``(T, N)`` nearest-neighbour distances (padding arbitrary) -> ``(T,)``."""
     T, N = d.shape
     ar = torch.arange(N, device=d.device)
@@ -253,8 +248,13 @@ def _gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 def _nn_kdtree(
-    P: torch.Tensor, lp: list[int], Q: torch.Tensor, lq: list[int],
-    need_pq: bool, need_qp: bool, workers: int,
+    P: torch.Tensor,
+    lp: list[int],
+    Q: torch.Tensor,
+    lq: list[int],
+    need_pq: bool,
+    need_qp: bool,
+    workers: int,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     P_np = P.detach().cpu().numpy()
     Q_np = Q.detach().cpu().numpy()
@@ -284,8 +284,13 @@ def _nn_kdtree(
 
 
 def _nn_dense(
-    P: torch.Tensor, lp: list[int], Q: torch.Tensor, lq: list[int],
-    need_pq: bool, need_qp: bool, chunk_frames: int | None,
+    P: torch.Tensor,
+    lp: list[int],
+    Q: torch.Tensor,
+    lq: list[int],
+    need_pq: bool,
+    need_qp: bool,
+    chunk_frames: int | None,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     T, N, _ = P.shape
     M = Q.shape[1]
@@ -377,8 +382,7 @@ def chamfer_distance(
         raise PrimocapError(f"reduction must be 'mean' or 'none', got {reduction!r}")
     if directions not in ("both", "points_to_surface", "surface_to_points"):
         raise PrimocapError(
-            "directions must be 'both', 'points_to_surface' or 'surface_to_points', "
-            f"got {directions!r}"
+            f"directions must be 'both', 'points_to_surface' or 'surface_to_points', got {directions!r}"
         )
     if method not in ("auto", "kdtree", "dense"):
         raise PrimocapError(f"method must be 'auto', 'kdtree' or 'dense', got {method!r}")
@@ -443,8 +447,7 @@ def chamfer_mm(
         raise PrimocapError("chamfer_mm: use per_frame=True instead of reduction")
     robust = kwargs.get("robust")
     if isinstance(robust, dict) and robust.get("kind") == "huber":
-        raise PrimocapError("chamfer_mm: the huber variant is not a distance (square metres); "
-                            "use chamfer_distance")
+        raise PrimocapError("chamfer_mm: the huber variant is not a distance (square metres); use chamfer_distance")
     with torch.no_grad():
         cd = chamfer_distance(points, surface, reduction="none", **kwargs)
     mm = cd.detach().cpu().double().numpy() * 1000.0

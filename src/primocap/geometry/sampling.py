@@ -45,9 +45,7 @@ def _check_faces(faces: torch.Tensor, num_vertices: int) -> None:
         raise PrimocapError("faces is empty (F = 0): there is no surface to sample")
     lo, hi = int(faces.min()), int(faces.max())
     if lo < 0 or hi >= num_vertices:
-        raise PrimocapError(
-            f"faces index vertices in [{lo}, {hi}] but there are {num_vertices} vertices"
-        )
+        raise PrimocapError(f"faces index vertices in [{lo}, {hi}] but there are {num_vertices} vertices")
 
 
 def _check_vertices(vertices: torch.Tensor, name: str = "vertices", min_ndim: int = 2) -> None:
@@ -143,9 +141,7 @@ def sample_surface_barycentric(
         totals = areas.sum(dim=1)
         for t, total in enumerate(totals.tolist()):
             if not (total > 0.0 and total < float("inf")):
-                raise PrimocapError(
-                    f"frame {t}: the mesh has total area {total!r}; cannot sample its surface"
-                )
+                raise PrimocapError(f"frame {t}: the mesh has total area {total!r}; cannot sample its surface")
         draw_device = generator.device if generator is not None else device
         n_max = max(counts)
         if n_max > 0:
@@ -229,10 +225,7 @@ def sample_surface(
         ``vertices`` (face choice and barycentric weights fixed).
     """
     face_idx, bary = sample_surface_barycentric(vertices, faces, num_points, generator)
-    return [
-        interpolate_barycentric(vertices[t], faces, face_idx[t], bary[t])
-        for t in range(vertices.shape[0])
-    ]
+    return [interpolate_barycentric(vertices[t], faces, face_idx[t], bary[t]) for t in range(vertices.shape[0])]
 
 
 def sample_surface_padded(
@@ -253,8 +246,6 @@ def sample_surface_padded(
         ``(T, N, 3)`` points in metres, differentiable with respect to ``vertices``.
     """
     if isinstance(num_points, bool) or not isinstance(num_points, int):
-        raise PrimocapError(
-            f"sample_surface_padded needs one int num_points, got {type(num_points).__name__}"
-        )
+        raise PrimocapError(f"sample_surface_padded needs one int num_points, got {type(num_points).__name__}")
     face_idx, bary = sample_surface_barycentric(vertices, faces, num_points, generator)
     return interpolate_barycentric(vertices, faces, torch.stack(face_idx), torch.stack(bary))

@@ -58,13 +58,25 @@ class CleanReport:
         return sum(v[2] for v in self.frames.values())
 
     def summary(self) -> str:
-        f = "no floor found" if self.floor is None else f"floor found (normal {np.round(self.floor.normal, 3).tolist()})"
-        return (f"scene clean-up: {f}; dropped {self.dropped_floor} floor and {self.dropped_far} far points "
-                f"of {self.total} ({100 * (self.dropped_floor + self.dropped_far) / max(self.total, 1):.1f} %)")  # fmt: skip
+        f = (
+            "no floor found"
+            if self.floor is None
+            else f"floor found (normal {np.round(self.floor.normal, 3).tolist()})"
+        )
+        return (
+            f"scene clean-up: {f}; dropped {self.dropped_floor} floor and {self.dropped_far} far points "
+            f"of {self.total} ({100 * (self.dropped_floor + self.dropped_far) / max(self.total, 1):.1f} %)"
+        )
 
 
-def fit_ground_plane(points: np.ndarray, rng: np.random.Generator, iters: int = 300, tol_m: float = 0.02,
-                     min_fraction: float = 0.2, min_extent_m: float = 1.2) -> Plane | None:  # fmt: skip
+def fit_ground_plane(
+    points: np.ndarray,
+    rng: np.random.Generator,
+    iters: int = 300,
+    tol_m: float = 0.02,
+    min_fraction: float = 0.2,
+    min_extent_m: float = 1.2,
+) -> Plane | None:
     """RANSAC plane on (N, 3) points; None unless it holds ``min_fraction`` of them and its inliers
     span ``min_extent_m`` along both in-plane axes (a floor, not a flat part of a body). The
     normal points to the side holding most of the other points."""
@@ -102,8 +114,9 @@ def fit_ground_plane(points: np.ndarray, rng: np.random.Generator, iters: int = 
     return Plane(nv, off)
 
 
-def person_cluster(points: np.ndarray, link_m: float, rng: np.random.Generator, max_points: int = 2000,
-                   max_extent_m: float = 2.5) -> np.ndarray:  # fmt: skip
+def person_cluster(
+    points: np.ndarray, link_m: float, rng: np.random.Generator, max_points: int = 2000, max_extent_m: float = 2.5
+) -> np.ndarray:
     """(N,) bool: the points of the largest single-linkage cluster (linkage ``link_m``, or three
     times the median spacing of the points where that is larger) whose horizontal extent stays
     under ``max_extent_m`` (walls and room furniture are wider; a tall person with raised arms
@@ -168,7 +181,9 @@ class SceneCleaner:
         return p[keep][near]
 
 
-def clean_scene(points: list[np.ndarray], seed: int = 0, pool_frames: int = 30, **kw) -> tuple[list[np.ndarray], CleanReport]:
+def clean_scene(
+    points: list[np.ndarray], seed: int = 0, pool_frames: int = 30, **kw
+) -> tuple[list[np.ndarray], CleanReport]:
     """Drop the ground plane and the points far from the person in every frame.
 
     Args:

@@ -67,7 +67,9 @@ class DepthCamera:
             raise PrimocapError("camera file must hold a JSON object", path)
         missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
         if missing:
-            raise PrimocapError(f"camera file lacks {', '.join(missing)}", path, hint="fx, fy, cx, cy, width, height in pixels")
+            raise PrimocapError(
+                f"camera file lacks {', '.join(missing)}", path, hint="fx, fy, cx, cy, width, height in pixels"
+            )
         vals = {}
         for k in ("fx", "fy", "cx", "cy", "depth_scale"):
             if k in d:
@@ -92,8 +94,15 @@ class DepthCamera:
             if M.shape != (4, 4) or not np.isfinite(M).all():
                 raise PrimocapError("camera file: camera_to_world must be a 4x4 matrix of numbers (row-major)", path)
             R = M[:3, :3]
-            if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0 or not np.allclose(M[3], [0, 0, 0, 1]):
-                raise PrimocapError("camera file: camera_to_world must be a rigid transform (rotation, translation, last row 0 0 0 1)", path)
+            if (
+                not np.allclose(R @ R.T, np.eye(3), atol=1e-4)
+                or np.linalg.det(R) < 0
+                or not np.allclose(M[3], [0, 0, 0, 1])
+            ):
+                raise PrimocapError(
+                    "camera file: camera_to_world must be a rigid transform (rotation, translation, last row 0 0 0 1)",
+                    path,
+                )
         return cls(camera_to_world=M, **vals)
 
     def to_json(self) -> str:
@@ -160,7 +169,9 @@ def is_depth_folder(folder: Path) -> bool:
 def _depth_files(folder: Path) -> list[Path]:
     from primocap.io.pointclouds import natural_sort_key
 
-    files = [p for p in folder.iterdir() if p.suffix.lower() in DEPTH_SUFFIXES and p.is_file() and not p.name.startswith(".")]
+    files = [
+        p for p in folder.iterdir() if p.suffix.lower() in DEPTH_SUFFIXES and p.is_file() and not p.name.startswith(".")
+    ]
     if not files:
         raise PrimocapError(f"no depth frames ({', '.join(DEPTH_SUFFIXES)}) in the camera folder", folder)
     return sorted(files, key=lambda p: natural_sort_key(p.name))
@@ -185,7 +196,9 @@ def read_depth_frame(path: Path, camera: DepthCamera) -> np.ndarray:
     except (OSError, ValueError) as e:
         raise PrimocapError(f"cannot read depth frame ({e})", path) from None
     if d.shape != (camera.height, camera.width):
-        raise PrimocapError(f"depth frame is {d.shape[1]}x{d.shape[0]} pixels, camera.json says {camera.width}x{camera.height}", path)
+        raise PrimocapError(
+            f"depth frame is {d.shape[1]}x{d.shape[0]} pixels, camera.json says {camera.width}x{camera.height}", path
+        )
     return d
 
 
@@ -194,13 +207,18 @@ def _camera_folders(folder: Path) -> list[Path]:
         return [folder]
     from primocap.io.pointclouds import natural_sort_key
 
-    subs = sorted((p for p in folder.iterdir() if p.is_dir() and (p / CAMERA_FILE).is_file()), key=lambda p: natural_sort_key(p.name))
+    subs = sorted(
+        (p for p in folder.iterdir() if p.is_dir() and (p / CAMERA_FILE).is_file()),
+        key=lambda p: natural_sort_key(p.name),
+    )
     if not subs:
         raise PrimocapError(f"no {CAMERA_FILE} in the folder or its subfolders", folder)
     return subs
 
 
-def read_depth_sequence(folder: str | Path, input_fps: float | None = None, stream: bool = False, max_points: int | None = None):
+def read_depth_sequence(
+    folder: str | Path, input_fps: float | None = None, stream: bool = False, max_points: int | None = None
+):
     """A :class:`primocap.io.pointclouds.PointCloudSequence` from one or several depth camera
     folders (see the module doc). ``max_points``: keep at most this many points per frame (a
     reproducible random subset), as full-resolution depth frames hold far more than capture uses."""
@@ -234,7 +252,9 @@ def read_depth_sequence(folder: str | Path, input_fps: float | None = None, stre
     return PointCloudSequence(points, t, str(folder), names)
 
 
-def write_depth_folder(folder: Path, camera: DepthCamera, depths: list[np.ndarray], timestamps, force: bool = False) -> Path:
+def write_depth_folder(
+    folder: Path, camera: DepthCamera, depths: list[np.ndarray], timestamps, force: bool = False
+) -> Path:
     """Write a depth camera folder: ``camera.json``, 16-bit PNG frames (``depth_scale`` raw units
     per metre) and ``timestamps.txt``; refuses an existing folder without ``force``."""
     from PIL import Image
@@ -247,7 +267,10 @@ def write_depth_folder(folder: Path, camera: DepthCamera, depths: list[np.ndarra
         for i, d in enumerate(depths):
             raw = np.rint(np.asarray(d) * camera.depth_scale)
             if raw.max(initial=0) > 65535:
-                raise PrimocapError(f"depth beyond {65535 / camera.depth_scale:.1f} m does not fit a 16-bit PNG at depth_scale {camera.depth_scale}", folder)
+                raise PrimocapError(
+                    f"depth beyond {65535 / camera.depth_scale:.1f} m does not fit a 16-bit PNG at depth_scale {camera.depth_scale}",
+                    folder,
+                )
             Image.fromarray(raw.astype(np.uint16)).save(tmp / f"depth_{i:05d}.png")
         (tmp / "timestamps.txt").write_text("".join(f"{float(t):.6f}\n" for t in timestamps))
     return folder

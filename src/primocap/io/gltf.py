@@ -50,9 +50,20 @@ class _Builder:
         return len(self.accessors) - 1
 
 
-def write_glb(path: str | Path, rest_vertices: np.ndarray, faces: np.ndarray, joint_names: list[str], parents: list[int],
-              rest_joints: np.ndarray, skin_indices: np.ndarray, skin_weights: np.ndarray, timestamps: np.ndarray,
-              rotations: np.ndarray, root_positions: np.ndarray, force: bool = True) -> Path:  # fmt: skip
+def write_glb(
+    path: str | Path,
+    rest_vertices: np.ndarray,
+    faces: np.ndarray,
+    joint_names: list[str],
+    parents: list[int],
+    rest_joints: np.ndarray,
+    skin_indices: np.ndarray,
+    skin_weights: np.ndarray,
+    timestamps: np.ndarray,
+    rotations: np.ndarray,
+    root_positions: np.ndarray,
+    force: bool = True,
+) -> Path:
     """Write a skinned, animated GLB.
 
     Args:
@@ -79,8 +90,10 @@ def write_glb(path: str | Path, rest_vertices: np.ndarray, faces: np.ndarray, jo
     ibm[:, :3, 3] = -rest_joints
     ibm_acc = b.add(ibm.transpose(0, 2, 1).reshape(J, 16), _FLOAT, "MAT4")  # column-major
     # nodes: 0 = Z-up -> Y-up, 1 = mesh, 2.. = joints
-    nodes = [{"name": "primocap", "rotation": [-0.70710678, 0.0, 0.0, 0.70710678], "children": [1, 2]},
-             {"name": "body", "mesh": 0, "skin": 0}]  # fmt: skip
+    nodes = [
+        {"name": "primocap", "rotation": [-0.70710678, 0.0, 0.0, 0.70710678], "children": [1, 2]},
+        {"name": "body", "mesh": 0, "skin": 0},
+    ]
     for j, (name, p) in enumerate(zip(joint_names, parents)):
         off = rest_joints[j] - (rest_joints[p] if p >= 0 else 0.0)
         nodes.append({"name": name, "translation": [float(x) for x in off]})
@@ -114,14 +127,28 @@ def write_glb(path: str | Path, rest_vertices: np.ndarray, faces: np.ndarray, jo
     js += b" " * ((-len(js)) % 4)
     binb = bytes(b.bin) + b"\x00" * ((-len(b.bin)) % 4)
     total = 12 + 8 + len(js) + 8 + len(binb)
-    blob = struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(binb), 0x004E4942) + binb
+    blob = (
+        struct.pack("<III", 0x46546C67, 2, total)
+        + struct.pack("<II", len(js), 0x4E4F534A)
+        + js
+        + struct.pack("<II", len(binb), 0x004E4942)
+        + binb
+    )
     with atomic_path(path, force=force) as tmp:
         tmp.write_bytes(blob)
     return Path(path)
 
 
-def write_bvh(path: str | Path, joint_names: list[str], parents: list[int], rest_joints: np.ndarray, timestamps: np.ndarray,
-              rotations: np.ndarray, root_positions: np.ndarray, force: bool = True) -> Path:  # fmt: skip
+def write_bvh(
+    path: str | Path,
+    joint_names: list[str],
+    parents: list[int],
+    rest_joints: np.ndarray,
+    timestamps: np.ndarray,
+    rotations: np.ndarray,
+    root_positions: np.ndarray,
+    force: bool = True,
+) -> Path:
     """BVH on the body rig, Y up, centimetres, ZXY Euler channels (opens in Blender; re-imports into primocap).
 
     primocap's local rotations (world-aligned rest axes) are BVH's rotations with an identity
@@ -154,7 +181,9 @@ def write_bvh(path: str | Path, joint_names: list[str], parents: list[int], rest
             for c in children[j]:
                 emit(c, depth + 1)
         else:
-            lines.extend([f"{ind}  End Site", f"{ind}  {{", f"{ind}    OFFSET 0.000000 5.000000 0.000000", f"{ind}  }}"])
+            lines.extend(
+                [f"{ind}  End Site", f"{ind}  {{", f"{ind}    OFFSET 0.000000 5.000000 0.000000", f"{ind}  }}"]
+            )
         lines.append(f"{ind}}}")
 
     emit(0, 0)

@@ -36,14 +36,22 @@ __all__ = [
 POINT_FILE_SUFFIXES = (".ply", ".xyz", ".npy", ".obj")
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1",
-    "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4",
-    "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4",
-    "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 _PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
 
@@ -204,9 +212,7 @@ def _read_ply_binary(data, start, order, elements, vi, vel, path) -> np.ndarray:
     avail = max(0, len(data) - offset)
     if need > avail:
         found = avail // dtype.itemsize if dtype.itemsize and offset <= len(data) else 0
-        raise PrimocapError(
-            f"PLY file is truncated: header says {vel.count} vertices, the data holds {found}", path
-        )
+        raise PrimocapError(f"PLY file is truncated: header says {vel.count} vertices, the data holds {found}", path)
     if vel.count == 0:
         return np.zeros((0, 3), np.float64)
     rec = np.frombuffer(data, dtype=dtype, count=vel.count, offset=offset)
@@ -220,9 +226,7 @@ def _read_ply_ascii(data, start, header_lines, elements, vi, vel, path) -> np.nd
     rows = [(header_lines + 1 + i, ln) for i, ln in enumerate(lines) if ln.strip()]
     skip = sum(el.count for el in elements[:vi])
     if skip > len(rows):
-        raise PrimocapError(
-            f"PLY file is truncated: header says {vel.count} vertices, the data holds 0", path
-        )
+        raise PrimocapError(f"PLY file is truncated: header says {vel.count} vertices, the data holds 0", path)
     names = [p[0] for p in vel.props]
     first_list = next((i for i, p in enumerate(vel.props) if len(p) == 3), len(vel.props))
     idx = [names.index(c) for c in ("x", "y", "z")]
@@ -238,9 +242,7 @@ def _read_ply_ascii(data, start, header_lines, elements, vi, vel, path) -> np.nd
     for k, (lineno, ln) in enumerate(vrows):
         tok = ln.split()
         if len(tok) < first_list:
-            raise PrimocapError(
-                f"line {lineno}: vertex {k} has {len(tok)} values, expected {first_list}", path
-            )
+            raise PrimocapError(f"line {lineno}: vertex {k} has {len(tok)} values, expected {first_list}", path)
         try:
             out[k, 0] = float(tok[ix])
             out[k, 1] = float(tok[iy])
@@ -338,16 +340,20 @@ def read_vertices(path: str | Path) -> np.ndarray:
         return read_xyz(path)
     if suffix == ".npy":
         return read_npy_points(path)
-    raise PrimocapError(
-        f"unsupported point file type {suffix!r} (supported: {', '.join(POINT_FILE_SUFFIXES)})", path
-    )
+    raise PrimocapError(f"unsupported point file type {suffix!r} (supported: {', '.join(POINT_FILE_SUFFIXES)})", path)
 
 
 def ply_bytes(vertices: np.ndarray, faces: np.ndarray | None, binary: bool) -> bytes:
     n = len(vertices)
-    header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
-              "comment written by primocap", f"element vertex {n}",
-              "property float x", "property float y", "property float z"]
+    header = [
+        "ply",
+        f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
+        "comment written by primocap",
+        f"element vertex {n}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ]
     if faces is not None:
         header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
     header.append("end_header")
@@ -383,8 +389,7 @@ def _check_mesh_arrays(vertices, faces, path):
     return v, f
 
 
-def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray | None = None,
-              binary: bool = True) -> Path:
+def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray | None = None, binary: bool = True) -> Path:
     """Write vertices (float32) and optional triangles to a PLY file, atomically.
 
     An existing file at ``path`` is replaced (check with ``check_output_path`` first

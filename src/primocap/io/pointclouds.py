@@ -139,8 +139,9 @@ class LazyFrames(Sequence):
 
     def scaled(self, factor: float) -> LazyFrames:
         """The frames multiplied by ``factor`` on reading (unit conversion)."""
-        return LazyFrames(self._count, lambda k: (self._load(k).astype(np.float64) * factor).astype(np.float32),
-                          self.known_lengths)
+        return LazyFrames(
+            self._count, lambda k: (self._load(k).astype(np.float64) * factor).astype(np.float32), self.known_lengths
+        )
 
 
 @dataclasses.dataclass
@@ -222,8 +223,9 @@ class PointCloudSequence:
         """Largest per-frame bounding-box diagonal, in metres (0 for no points)."""
         return max((_diagonal(p) for p in self.points), default=0.0)
 
-    def validate(self, min_points: int = 1, allow_single_frame: bool = False,
-                 check_units: bool = True, units: str = "m") -> PointCloudSequence:
+    def validate(
+        self, min_points: int = 1, allow_single_frame: bool = False, check_units: bool = True, units: str = "m"
+    ) -> PointCloudSequence:
         """Raise :class:`PrimocapError` on a sequence primocap cannot use; return self."""
         src = self.source
         lazy = isinstance(self.points, LazyFrames)
@@ -241,7 +243,8 @@ class PointCloudSequence:
                 raise PrimocapError(f"{self.frame_label(i)} has no points", src)
             if len(p) < min_points:
                 raise PrimocapError(
-                    f"{self.frame_label(i)} has {len(p)} point{'s' if len(p) != 1 else ''}, fewer than the minimum {min_points}", src,
+                    f"{self.frame_label(i)} has {len(p)} point{'s' if len(p) != 1 else ''}, fewer than the minimum {min_points}",
+                    src,
                     hint="lower --min-points",
                 )
             if not np.isfinite(p).all():
@@ -314,8 +317,9 @@ def _check_units(seq: PointCloudSequence, units: str, ext: float) -> None:
         )
 
 
-def sequence_from_arrays(points_list: Sequence, timestamps, source: str = "<memory>",
-                         frame_names: list[str] | None = None) -> PointCloudSequence:
+def sequence_from_arrays(
+    points_list: Sequence, timestamps, source: str = "<memory>", frame_names: list[str] | None = None
+) -> PointCloudSequence:
     """Build a sequence from (N_i, 3) arrays (metres) and T timestamps (seconds).
 
     Shapes are checked; call :meth:`PointCloudSequence.validate` for the content checks.
@@ -327,8 +331,9 @@ def sequence_from_arrays(points_list: Sequence, timestamps, source: str = "<memo
             if a.size == 0 and a.dtype.kind in "iuf":
                 a = a.reshape(0, 3)
             else:
-                raise PrimocapError(f"frame {i}: points must be a numeric (N, 3) array, got shape {a.shape} "
-                                    f"dtype {a.dtype}", source)
+                raise PrimocapError(
+                    f"frame {i}: points must be a numeric (N, 3) array, got shape {a.shape} dtype {a.dtype}", source
+                )
         pts.append(np.ascontiguousarray(a, dtype=np.float32))
     t = np.asarray(timestamps)
     if t.dtype.kind not in "iuf":
@@ -348,9 +353,15 @@ def _units_scale(units: str) -> float:
         raise PrimocapError(f"unknown units {units!r}; use one of {', '.join(UNIT_SCALES)}") from None
 
 
-def read_sequence(path: str | Path, input_fps: float | None = None, units: str = "m",
-                  min_points: int = 1, allow_single_frame: bool = False,
-                  check_units: bool = True, stream: bool = False) -> PointCloudSequence:
+def read_sequence(
+    path: str | Path,
+    input_fps: float | None = None,
+    units: str = "m",
+    min_points: int = 1,
+    allow_single_frame: bool = False,
+    check_units: bool = True,
+    stream: bool = False,
+) -> PointCloudSequence:
     """Read and validate a point-cloud sequence (a folder of frame files or one ``.npz``).
 
     ``stream=True`` keeps no points in memory (``points`` is a :class:`LazyFrames`); the input
@@ -365,20 +376,20 @@ def read_sequence(path: str | Path, input_fps: float | None = None, units: str =
         if not ok:
             raise PrimocapError(f"--input-fps must be a positive number, got {input_fps!r}")
     if not path.exists():
-        raise PrimocapError("input does not exist", path,
-                            hint="expected a folder of frame files or a .npz sequence")
+        raise PrimocapError("input does not exist", path, hint="expected a folder of frame files or a .npz sequence")
     if path.is_dir():
         from primocap.io.depth import is_depth_folder, read_depth_sequence
 
         if is_depth_folder(path):
             if scale != 1.0:
-                raise PrimocapError("depth frames carry their own scale (depth_scale in camera.json); do not pass --units", path)
+                raise PrimocapError(
+                    "depth frames carry their own scale (depth_scale in camera.json); do not pass --units", path
+                )
             seq = read_depth_sequence(path, input_fps, stream=stream, max_points=DEPTH_MAX_POINTS)
         else:
             seq = _read_folder(path, input_fps, stream)
     elif path.suffix.lower() in POINT_FILE_SUFFIXES:
-        raise PrimocapError("this is a single frame file; pass the folder that holds all the frame files",
-                            path)
+        raise PrimocapError("this is a single frame file; pass the folder that holds all the frame files", path)
     else:
         if input_fps is not None:
             raise PrimocapError("a .npz sequence has its own timestamps; do not pass --input-fps", path)
@@ -388,13 +399,17 @@ def read_sequence(path: str | Path, input_fps: float | None = None, units: str =
             seq.points = seq.points.scaled(scale)
         else:
             seq.points = [(p.astype(np.float64) * scale).astype(np.float32) for p in seq.points]
-    return seq.validate(min_points=min_points, allow_single_frame=allow_single_frame,
-                        check_units=check_units, units=units)
+    return seq.validate(
+        min_points=min_points, allow_single_frame=allow_single_frame, check_units=check_units, units=units
+    )
 
 
 def _frame_files(folder: Path) -> list[Path]:
-    files = [p for p in folder.iterdir()
-             if p.suffix.lower() in POINT_FILE_SUFFIXES and not p.name.startswith(".") and p.is_file()]
+    files = [
+        p
+        for p in folder.iterdir()
+        if p.suffix.lower() in POINT_FILE_SUFFIXES and not p.name.startswith(".") and p.is_file()
+    ]
     if not files:
         raise PrimocapError(
             f"no frame files found in the folder (supported: {', '.join(POINT_FILE_SUFFIXES)} files, "
@@ -424,8 +439,7 @@ def folder_timestamps(folder: Path, names: list[str], input_fps: float | None) -
         raise PrimocapError(f"both {TIMESTAMPS_FILE} and {FRAMES_CSV} are present; keep only one", folder)
     if (has_ts or has_csv) and input_fps is not None:
         index = ts_file if has_ts else csv_file
-        raise PrimocapError(f"--input-fps was given but the folder has {index.name}; use one or the other",
-                            folder)
+        raise PrimocapError(f"--input-fps was given but the folder has {index.name}; use one or the other", folder)
     if has_ts:
         t = _read_timestamps_txt(ts_file, len(names))
     elif has_csv:
@@ -520,14 +534,17 @@ def _missing_keys(path: Path, files: list[str]) -> None:
 def _check_npz_arrays(path: Path, pts_shape: tuple, pts_dtype: np.dtype, lengths: np.ndarray, t: np.ndarray) -> None:
     """The structural checks of a .npz sequence (``points`` known by its shape and dtype only)."""
     if pts_dtype.kind not in "iuf" or len(pts_shape) != 2 or pts_shape[1] != 3:
-        raise PrimocapError(f"'points' must be a float array of shape (N, 3), got shape {pts_shape} "
-                            f"dtype {pts_dtype}", path)
+        raise PrimocapError(
+            f"'points' must be a float array of shape (N, 3), got shape {pts_shape} dtype {pts_dtype}", path
+        )
     if lengths.dtype.kind not in "iu" or lengths.ndim != 1:
-        raise PrimocapError(f"'lengths' must be a 1-D integer array, got shape {lengths.shape} "
-                            f"dtype {lengths.dtype}", path)
+        raise PrimocapError(
+            f"'lengths' must be a 1-D integer array, got shape {lengths.shape} dtype {lengths.dtype}", path
+        )
     if t.dtype.kind not in "iuf" or t.ndim != 1:
-        raise PrimocapError(f"'timestamps' must be a 1-D float array (seconds), got shape {t.shape} "
-                            f"dtype {t.dtype}", path)
+        raise PrimocapError(
+            f"'timestamps' must be a 1-D float array (seconds), got shape {t.shape} dtype {t.dtype}", path
+        )
     if (lengths < 0).any():
         i = int(np.flatnonzero(lengths < 0)[0])
         raise PrimocapError(f"'lengths' has a negative value {lengths[i]} for frame {i}", path)
@@ -590,7 +607,9 @@ class _NpyRows:
         self.shape, self.fortran, self.dtype, self.data = tuple(shape), fortran, dtype, f.tell()
         self.row_bytes = dtype.itemsize * (int(np.prod(shape[1:])) if len(shape) > 1 else 1)
         if dtype.hasobject:
-            raise PrimocapError("cannot read the .npz: 'points' holds Python objects (only numeric arrays are loaded)", path)
+            raise PrimocapError(
+                "cannot read the .npz: 'points' holds Python objects (only numeric arrays are loaded)", path
+            )
         need = self.data - start + self.row_bytes * (shape[0] if shape else 0)
         if need > size:
             raise PrimocapError(f"corrupt .npz: 'points' needs {need} bytes but the member has {size}", path)
@@ -633,8 +652,7 @@ def _read_npz_lazy(path: Path) -> PointCloudSequence:
 # ----------------------------------------------------------------------------- writing
 
 
-def write_sequence(path: str | Path, seq: PointCloudSequence, format: str = "npz",
-                   force: bool = False) -> Path:
+def write_sequence(path: str | Path, seq: PointCloudSequence, format: str = "npz", force: bool = False) -> Path:
     """Write ``seq`` as one ``.npz`` (``format="npz"``) or a folder of PLY frames
     with ``timestamps.txt`` (``format="ply"``), atomically.
 
@@ -645,8 +663,13 @@ def write_sequence(path: str | Path, seq: PointCloudSequence, format: str = "npz
     if format == "npz":
         check_output_path(path, force)
         pts, lengths = seq.packed()
-        save_npz_atomic(path, force=force, points=pts.astype(np.float32), lengths=lengths.astype(np.int64),
-                        timestamps=np.asarray(seq.timestamps, np.float64))
+        save_npz_atomic(
+            path,
+            force=force,
+            points=pts.astype(np.float32),
+            lengths=lengths.astype(np.int64),
+            timestamps=np.asarray(seq.timestamps, np.float64),
+        )
         return path
     if format != "ply":
         raise PrimocapError(f"unknown sequence format {format!r}; use 'npz' or 'ply'")

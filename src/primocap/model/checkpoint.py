@@ -88,7 +88,9 @@ def config_from_meta(meta: dict, path) -> PriorConfig:
     try:
         return PriorConfig(**meta["config"])
     except (KeyError, TypeError) as e:
-        raise PrimocapError(f"checkpoint config is missing or does not match this primocap version ({e})", path) from None
+        raise PrimocapError(
+            f"checkpoint config is missing or does not match this primocap version ({e})", path
+        ) from None
 
 
 def check_body(meta: dict, body, path) -> None:

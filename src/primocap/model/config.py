@@ -58,9 +58,22 @@ class PriorConfig:
 
 
 # primitives anchored in time (the recipe of the trained presets; all off reproduces the first prior)
-ANCHORED = dict(query_time_bias=True, encoder_norm=True, encoder_time_frequencies=6, segment_time=True, time_frequencies=6)
-_CPU = dict(latent_dim=64, d_model=128, num_heads=4, encoder_layers=2, decoder_layers=2, ff_dim=256,
-            primitive_hidden=256, primitive_layers=3, segment_hidden=128, dropout=0.1, **ANCHORED)
+ANCHORED = dict(
+    query_time_bias=True, encoder_norm=True, encoder_time_frequencies=6, segment_time=True, time_frequencies=6
+)
+_CPU = dict(
+    latent_dim=64,
+    d_model=128,
+    num_heads=4,
+    encoder_layers=2,
+    decoder_layers=2,
+    ff_dim=256,
+    primitive_hidden=256,
+    primitive_layers=3,
+    segment_hidden=128,
+    dropout=0.1,
+    **ANCHORED,
+)
 
 
 PRESETS: dict[str, PriorConfig] = {
@@ -68,12 +81,26 @@ PRESETS: dict[str, PriorConfig] = {
     "paper": PriorConfig(dropout=0.1, **ANCHORED),
     # trains on two CPU cores (the shipped prior)
     "cpu": PriorConfig(**_CPU),
+    # twice the primitives at half the code size (primitives of 0.25 s on 4 s windows)
+    "cpu-m16": PriorConfig(**_CPU | {"num_primitives": 16, "latent_dim": 32}),
     # the first shipped prior's architecture (no time anchoring, no dropout)
-    "cpu-v1": PriorConfig(**{**_CPU, "dropout": 0.0, **{k: PriorConfig.__dataclass_fields__[k].default for k in ANCHORED}}),
+    "cpu-v1": PriorConfig(
+        **{**_CPU, "dropout": 0.0, **{k: PriorConfig.__dataclass_fields__[k].default for k in ANCHORED}}
+    ),
     # tiny, for tests
-    "tiny": PriorConfig(num_primitives=4, latent_dim=8, d_model=32, num_heads=2, encoder_layers=1, decoder_layers=1,
-                        ff_dim=32, primitive_hidden=32, primitive_layers=2, segment_hidden=16,
-                        **ANCHORED | {"encoder_time_frequencies": 3, "time_frequencies": 4}),
+    "tiny": PriorConfig(
+        num_primitives=4,
+        latent_dim=8,
+        d_model=32,
+        num_heads=2,
+        encoder_layers=1,
+        decoder_layers=1,
+        ff_dim=32,
+        primitive_hidden=32,
+        primitive_layers=2,
+        segment_hidden=16,
+        **ANCHORED | {"encoder_time_frequencies": 3, "time_frequencies": 4},
+    ),
     # Fig. 5 ablations (at CPU scale): one code of 4x the size vs 4 primitives, learned vs fixed segments
     "ablation-m1": PriorConfig(**_CPU | {"num_primitives": 1, "latent_dim": 256}),
     "ablation-m4": PriorConfig(**_CPU | {"num_primitives": 4}),

@@ -37,7 +37,7 @@ def query_time_bias(t: torch.Tensor, m: int) -> torch.Tensor:
     t (B, n) normalised times -> (B, m, n): -((t - (i + 1/2)/m) * m)^2.
     """
     c = (torch.arange(m, device=t.device, dtype=t.dtype) + 0.5) / m
-    return -((t[:, None, :] - c[None, :, None]) * m) ** 2
+    return -(((t[:, None, :] - c[None, :, None]) * m) ** 2)
 
 
 class SequenceToPrimitives(nn.Module):

@@ -88,8 +88,14 @@ class PointCloudEncoder(nn.Module):
             return mu, logvar, y.new_zeros(y.shape[0], FRAME_OUTPUTS)
         return mu, logvar, self.frame_head(y.mean(1))
 
-    def hypotheses(self, pts: torch.Tensor, pmask: torch.Tensor, t: torch.Tensor, fmask: torch.Tensor | None = None,
-                   gen: torch.Generator | None = None):  # fmt: skip
+    def hypotheses(
+        self,
+        pts: torch.Tensor,
+        pmask: torch.Tensor,
+        t: torch.Tensor,
+        fmask: torch.Tensor | None = None,
+        gen: torch.Generator | None = None,
+    ):
         """The two front/back readings of each window (needs ``heading``).
 
         Args: as :meth:`forward`; the clouds centred horizontally.

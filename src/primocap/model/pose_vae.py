@@ -30,7 +30,9 @@ class PoseVAE(nn.Module):
         d = cfg.num_joints * 6
         self.enc = mlp([d, cfg.hidden, cfg.hidden, 2 * cfg.latent_dim])
         self.dec = mlp([cfg.latent_dim, cfg.hidden, cfg.hidden, d], 0.1)
-        self.register_buffer("identity6d", torch.tensor([1.0, 0, 0, 0, 1.0, 0]).repeat(cfg.num_joints), persistent=False)
+        self.register_buffer(
+            "identity6d", torch.tensor([1.0, 0, 0, 0, 1.0, 0]).repeat(cfg.num_joints), persistent=False
+        )
 
     def encode(self, pose6d: torch.Tensor):
         """(..., J, 6) -> mu, logvar (..., L)."""

@@ -70,7 +70,9 @@ class ImplicitDecoder(nn.Module):
         self.cfg = cfg
         tdim = 1 + 2 * cfg.time_frequencies
         out = cfg.num_joints * 6 + 3
-        self.primitive = mlp([cfg.latent_dim + cfg.shape_dim + tdim] + [cfg.primitive_hidden] * (cfg.primitive_layers - 1) + [out], 0.1)
+        self.primitive = mlp(
+            [cfg.latent_dim + cfg.shape_dim + tdim] + [cfg.primitive_hidden] * (cfg.primitive_layers - 1) + [out], 0.1
+        )
         # segment MLP -> duration (1), yaw (cos, sin) (2), translation (3)
         self.segment = mlp([cfg.latent_dim + cfg.shape_dim, cfg.segment_hidden, cfg.segment_hidden, 6], 0.1)
         m = cfg.num_primitives
@@ -106,7 +108,11 @@ class ImplicitDecoder(nn.Module):
         if self.cfg.segment_time:  # in units of a default segment, so the low frequencies vary within one
             local_t = local_t * m
         inp = torch.cat(
-            [z[:, :, None].expand(-1, -1, n, -1), beta[:, None, None].expand(-1, m, n, -1), time_encoding(local_t, self.cfg.time_frequencies)],
+            [
+                z[:, :, None].expand(-1, -1, n, -1),
+                beta[:, None, None].expand(-1, m, n, -1),
+                time_encoding(local_t, self.cfg.time_frequencies),
+            ],
             dim=-1,
         )
         out = self.primitive(inp)  # (B, m, n, 6J + 3)

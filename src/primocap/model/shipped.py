@@ -18,7 +18,11 @@ capture, the benchmark and the demo decode the encoder's codes with it."""
 def asset_path(name: str) -> Path:
     p = ASSETS / name
     if not p.exists():
-        raise PrimocapError(f"the shipped file {name} is missing from the installation", p, hint="reinstall primocap, or pass your own checkpoint (--checkpoint / --encoder / --pose-vae)")
+        raise PrimocapError(
+            f"the shipped file {name} is missing from the installation",
+            p,
+            hint="reinstall primocap, or pass your own checkpoint (--checkpoint / --encoder / --pose-vae)",
+        )
     return p
 
 

@@ -35,9 +35,16 @@ def mirror_permutation(joint_names: list[str]) -> list[int]:
     out = []
     for n in joint_names:
         twin = n
-        for a, b in (("Left", "Right"), ("Right", "Left"), ("LHip", "RHip"), ("RHip", "LHip"), ("LThumb", "RThumb"), ("RThumb", "LThumb")):
+        for a, b in (
+            ("Left", "Right"),
+            ("Right", "Left"),
+            ("LHip", "RHip"),
+            ("RHip", "LHip"),
+            ("LThumb", "RThumb"),
+            ("RThumb", "LThumb"),
+        ):
             if n.startswith(a):
-                twin = b + n[len(a):]
+                twin = b + n[len(a) :]
                 break
         out.append(joint_names.index(twin) if twin in joint_names else joint_names.index(n))
     return out
@@ -46,8 +53,16 @@ def mirror_permutation(joint_names: list[str]) -> list[int]:
 class WindowSampler:
     """Random windows from the clips of one split, reproducible from (seed, step)."""
 
-    def __init__(self, cache, split: str, modelled: list[int], norm: Normalisation, mirror: bool = True, seed: int = 0,
-                 speed: tuple[float, float] = (1.0, 1.0)):  # fmt: skip
+    def __init__(
+        self,
+        cache,
+        split: str,
+        modelled: list[int],
+        norm: Normalisation,
+        mirror: bool = True,
+        seed: int = 0,
+        speed: tuple[float, float] = (1.0, 1.0),
+    ):
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
         if not self.clips:

@@ -28,8 +28,9 @@ class LossWeights:
     """lambda_reg on sum_i (d_i - 1/m)^2."""
 
 
-def prior_losses(dec: Decoded, mu, logvar, pose6d, trans, w: LossWeights, step: int, vertex_term=None,
-                 joint_term=None) -> dict[str, torch.Tensor]:  # fmt: skip
+def prior_losses(
+    dec: Decoded, mu, logvar, pose6d, trans, w: LossWeights, step: int, vertex_term=None, joint_term=None
+) -> dict[str, torch.Tensor]:
     """All terms (each a scalar), their weighted ``total`` and ``weighted``, the weighted terms.
 
     Args:
@@ -39,14 +40,21 @@ def prior_losses(dec: Decoded, mu, logvar, pose6d, trans, w: LossWeights, step: 
     m = dec.seg_pose6d.shape[1]
     rec_pose = (dec.pose6d - pose6d).pow(2).mean()
     rec_trans = (dec.trans - trans).pow(2).mean()
-    seg_err = (dec.seg_pose6d - pose6d[:, None]).pow(2).mean((-1, -2)) + w.trans * (dec.seg_trans - trans[:, None]).pow(2).mean(-1)
+    seg_err = (dec.seg_pose6d - pose6d[:, None]).pow(2).mean((-1, -2)) + w.trans * (dec.seg_trans - trans[:, None]).pow(
+        2
+    ).mean(-1)
     segment = (dec.masks * seg_err).mean()
     kl = kl_standard_normal(mu, logvar)
     reg = (dec.durations - 1.0 / m).pow(2).sum(-1).mean()
     anneal = min(1.0, step / w.kl_anneal_steps) if w.kl_anneal_steps > 0 else 1.0
     out = {"rec_pose": rec_pose, "rec_trans": rec_trans, "segment": segment, "kl": kl, "reg": reg}
-    weighted = {"rec_pose": rec_pose, "rec_trans": w.trans * rec_trans, "segment": w.segment * segment,
-                "kl": anneal * w.kl * kl, "reg": w.reg * reg}  # fmt: skip
+    weighted = {
+        "rec_pose": rec_pose,
+        "rec_trans": w.trans * rec_trans,
+        "segment": w.segment * segment,
+        "kl": anneal * w.kl * kl,
+        "reg": w.reg * reg,
+    }
     if vertex_term is not None:
         out["vertex"] = vertex_term
         weighted["vertex"] = w.vertex * vertex_term

@@ -21,16 +21,24 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from primocap.body.metrics import full_rotations
 from primocap.errors import PrimocapError
-from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.geometry.rotations import rotation_z
+from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.model.checkpoint import load_prior, read_checkpoint, save_checkpoint
 from primocap.model.config import Normalisation
 from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig, heading_targets, subsample_points
 from primocap.model.prior import kl_gaussians
 from primocap.train.data import WindowSampler
-from primocap.train.runstate import clear_run, jsonable, load_run_state, lr_at, plot_metrics, save_run_state, truncate_metrics
-from primocap.body.metrics import full_rotations
+from primocap.train.runstate import (
+    clear_run,
+    jsonable,
+    load_run_state,
+    lr_at,
+    plot_metrics,
+    save_run_state,
+    truncate_metrics,
+)
 
 
 @dataclass
@@ -92,8 +100,19 @@ class TrainMappingConfig:
         train_mapping(self)
 
 
-def sample_clouds(body, faces, batch, norm: Normalisation, modelled, P: int, noise_m: float, partial: bool, gen: torch.Generator,
-                  shape: tuple[torch.Tensor, torch.Tensor] | None = None, outliers: float = 0.0):  # fmt: skip
+def sample_clouds(
+    body,
+    faces,
+    batch,
+    norm: Normalisation,
+    modelled,
+    P: int,
+    noise_m: float,
+    partial: bool,
+    gen: torch.Generator,
+    shape: tuple[torch.Tensor, torch.Tensor] | None = None,
+    outliers: float = 0.0,
+):
     """Clouds (B, n, P, 3) normalised like the prior's translations, their mask (B, n, P), and
     per-window cloud centres (B, 3) (in normalised units, relative to the root-based centre).
 
@@ -106,7 +125,9 @@ def sample_clouds(body, faces, batch, norm: Normalisation, modelled, P: int, noi
     Rh = rotation_z(batch.heading.float())[:, None].expand(B, n, 3, 3).reshape(B * n, 3, 3)
     R[:, 0] = Rh @ R[:, 0]
     beta, scale = (batch.beta, torch.ones(B)) if shape is None else shape
-    T = (Rh @ (batch.trans.reshape(B * n, 3) * norm.trans_scale)[..., None])[..., 0] * scale.repeat_interleave(n)[:, None]
+    T = (Rh @ (batch.trans.reshape(B * n, 3) * norm.trans_scale)[..., None])[..., 0] * scale.repeat_interleave(n)[
+        :, None
+    ]
     beta = beta[:, None].expand(B, n, -1).reshape(B * n, -1)
     with torch.no_grad():
         V = body(beta, R, T).vertices  # (B n, V, 3) metres, centred like the window
@@ -217,7 +238,9 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
     modelled = body.modelled_indices
     faces = body.faces()
     if cfg.heading and not norm.canonical_heading:
-        raise PrimocapError("--heading needs a prior trained in a canonical heading; pass --no-heading for this prior", cfg.prior)
+        raise PrimocapError(
+            "--heading needs a prior trained in a canonical heading; pass --no-heading for this prior", cfg.prior
+        )
     pcfg = PointEncoderConfig(heading=cfg.heading)
     torch.manual_seed(cfg.seed)
     enc = PointCloudEncoder(prior.cfg, pcfg)
@@ -226,7 +249,9 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
     metrics_path = out / "metrics.jsonl"
 
     def meta_for():
-        m = prior_meta(prior.cfg, norm, body, pmeta["licence"], step, {"train": jsonable(asdict(cfg)), "prior": str(cfg.prior)})
+        m = prior_meta(
+            prior.cfg, norm, body, pmeta["licence"], step, {"train": jsonable(asdict(cfg)), "prior": str(cfg.prior)}
+        )
         m["kind"] = "pointcloud-encoder"
         m["pointnet"] = asdict(pcfg)
         return m
@@ -245,7 +270,11 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
             init_from_parametric(enc, prior)
         clear_run(out)
     sampler = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
-    val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None
+    val = (
+        WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
+        if cache.clip_indices("val")
+        else None
+    )
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=step, desc="train mapping", unit="step", disable=None)
     while step < cfg.steps:
@@ -257,7 +286,11 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         gen = torch.Generator().manual_seed(cfg.seed * 104729 + step)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             terms = mapping_losses(enc, cfg, (mu, lv), batch, pts, mask, centre, gen)
-        loss = terms["kl"] + cfg.heading_weight * terms["heading"] + cfg.centre_weight * terms["centre"] if cfg.heading else terms["kl"]
+        loss = (
+            terms["kl"] + cfg.heading_weight * terms["heading"] + cfg.centre_weight * terms["centre"]
+            if cfg.heading
+            else terms["kl"]
+        )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(enc.parameters(), 1.0)
@@ -265,12 +298,19 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         step += 1
         bar.update()
         if step % cfg.log_every == 0 or step % cfg.val_every == 0 or step == cfg.steps:
-            rec = {"step": step, "lr": opt.param_groups[0]["lr"], "time_s": round(time.time() - t0, 1), "total": float(loss.detach())}
+            rec = {
+                "step": step,
+                "lr": opt.param_groups[0]["lr"],
+                "time_s": round(time.time() - t0, 1),
+                "total": float(loss.detach()),
+            }
             rec |= {k: float(v.detach()) for k, v in terms.items()}
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 enc.eval()
-                vals = [validate(enc, prior, make_batch(val, body, faces, norm, modelled, cfg, 10_000_000 + i), norm)
-                        for i in range(4)]  # fmt: skip
+                vals = [
+                    validate(enc, prior, make_batch(val, body, faces, norm, modelled, cfg, 10_000_000 + i), norm)
+                    for i in range(4)
+                ]
                 enc.train()
                 rec |= {f"val_{k}": float(np.mean([v[k] for v in vals])) for k in vals[0]}
                 if rec["val_kl"] < best:
@@ -324,11 +364,17 @@ def validate(enc, prior, batch_pts, norm: Normalisation) -> dict[str, float]:
     h, m2, l2, c = enc.hypotheses(pts, mask, batch.t, gen=torch.Generator().manual_seed(0))
     kl = torch.stack([kl_gaussians(m1, l1, m2[:, k], l2[:, k], reduce=False) for k in range(2)], 1)  # (B, 2)
     best = kl.argmin(1)
-    err = torch.rad2deg((h - batch.heading[:, None]).remainder(2 * math.pi).sub(math.pi).abs().sub(math.pi).abs())  # (B, 2)
+    err = torch.rad2deg(
+        (h - batch.heading[:, None]).remainder(2 * math.pi).sub(math.pi).abs().sub(math.pi).abs()
+    )  # (B, 2)
     b = torch.arange(len(best))
     cerr = (c[b, best, :2] - (-centre)[:, :2]).norm(dim=-1) * norm.trans_scale * 1000
-    return {"kl": float(kl[b, best].mean()), "heading_deg": float(err[:, 0].mean()), "heading_best_deg": float(err[b, best].mean()),
-            "centre_mm": float(cerr.mean())}  # fmt: skip
+    return {
+        "kl": float(kl[b, best].mean()),
+        "heading_deg": float(err[:, 0].mean()),
+        "heading_best_deg": float(err[b, best].mean()),
+        "centre_mm": float(cerr.mean()),
+    }
 
 
 def init_from_parametric(enc: PointCloudEncoder, prior) -> None:
@@ -350,8 +396,12 @@ def load_encoder(path, body=None):
     pc = meta.get("pointnet", {})
     from primocap.model.checkpoint import config_from_meta
 
-    pcfg = PointEncoderConfig(widths=tuple(pc.get("widths", (64, 128, 128))), max_points=pc.get("max_points", 256),
-                              heading=pc.get("heading", False), heading_points=pc.get("heading_points", 96))  # fmt: skip
+    pcfg = PointEncoderConfig(
+        widths=tuple(pc.get("widths", (64, 128, 128))),
+        max_points=pc.get("max_points", 256),
+        heading=pc.get("heading", False),
+        heading_points=pc.get("heading_points", 96),
+    )
     enc = PointCloudEncoder(config_from_meta(meta, path), pcfg)
     try:
         enc.load_state_dict(state, strict=True)

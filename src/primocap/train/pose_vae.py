@@ -74,8 +74,16 @@ def train_pose_vae(cfg: TrainPoseVAEConfig) -> Path:
         opt.zero_grad()
         loss.backward()
         opt.step()
-    meta = {"kind": "pose-vae", "config": asdict(pcfg), "body_model": body.body_id, "joints": [body.joint_names[j] for j in joints],
-            "licence": "; ".join(cache.meta["licence"]), "step": cfg.steps, "final_loss": float(loss), "seconds": time.time() - t0}  # fmt: skip
+    meta = {
+        "kind": "pose-vae",
+        "config": asdict(pcfg),
+        "body_model": body.body_id,
+        "joints": [body.joint_names[j] for j in joints],
+        "licence": "; ".join(cache.meta["licence"]),
+        "step": cfg.steps,
+        "final_loss": float(loss),
+        "seconds": time.time() - t0,
+    }
     save_checkpoint(out, model, meta, force=cfg.force)
     print(json.dumps({"final_loss": float(loss), "seconds": round(time.time() - t0, 1)}))
     return out

@@ -19,15 +19,23 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from primocap.errors import PrimocapError
 from primocap.body.metrics import full_rotations, motion_errors, posed_joints
+from primocap.errors import PrimocapError
 from primocap.io.atomic import write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
 from primocap.model.config import Normalisation, preset
 from primocap.model.prior import MotionPrior
 from primocap.train.data import Batch, WindowSampler
 from primocap.train.losses import LossWeights, prior_losses
-from primocap.train.runstate import clear_run, jsonable, load_run_state, lr_at, plot_metrics, save_run_state, truncate_metrics
+from primocap.train.runstate import (
+    clear_run,
+    jsonable,
+    load_run_state,
+    lr_at,
+    plot_metrics,
+    save_run_state,
+    truncate_metrics,
+)
 
 
 @dataclass
@@ -98,7 +106,7 @@ def vertex_loss(body, dec, batch: Batch, modelled, norm: Normalisation, k: int, 
 
     def verts(p6, tr):
         R = full_rotations(p6.reshape(B * n, *p6.shape[2:])[idx].float(), modelled, body.num_joints)
-        T = (tr.reshape(B * n, 3)[idx].float() * norm.trans_scale + batch.center[bi])
+        T = tr.reshape(B * n, 3)[idx].float() * norm.trans_scale + batch.center[bi]
         return body(batch.beta[bi], R, T).vertices
 
     with torch.no_grad():
@@ -107,7 +115,9 @@ def vertex_loss(body, dec, batch: Batch, modelled, norm: Normalisation, k: int, 
     return (pr - gt).pow(2).sum(-1).mean()
 
 
-def init_weights(model: torch.nn.Module, path: Path, config: dict, body, expect: dict | None = None, what: str = "checkpoint") -> None:
+def init_weights(
+    model: torch.nn.Module, path: Path, config: dict, body, expect: dict | None = None, what: str = "checkpoint"
+) -> None:
     """Load a checkpoint's weights into ``model`` strictly (same architecture and body model).
 
     ``expect``: further metadata entries the checkpoint must hold (else "--init is not a WHAT")."""
@@ -168,7 +178,11 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
     D.barrier(info)
     net = D.wrap(model, info)
     train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed, speed=cfg.speed)
-    val = WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1) if cache.clip_indices("val") else None
+    val = (
+        WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
+        if cache.clip_indices("val")
+        else None
+    )
     t_start = time.time()
     bar = tqdm(total=cfg.steps, initial=step, desc="train prior", unit="step", disable=None if info.main else True)
     model.train()
@@ -187,8 +201,22 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
             g["lr"] = lr_at(step, cfg)
         gen = torch.Generator().manual_seed(cfg.seed * 1000003 + step)
         shares = cfg.grad_share_every > 0 and (step + 1) % cfg.grad_share_every == 0
-        losses = training_step(net, model, opt, batch, body, modelled, norm, cfg.weights, step, cfg.vertex_frames, gen,
-                               bf16=cfg.bf16, grad_clip=cfg.grad_clip, grad_shares=shares)  # fmt: skip
+        losses = training_step(
+            net,
+            model,
+            opt,
+            batch,
+            body,
+            modelled,
+            norm,
+            cfg.weights,
+            step,
+            cfg.vertex_frames,
+            gen,
+            bf16=cfg.bf16,
+            grad_clip=cfg.grad_clip,
+            grad_shares=shares,
+        )
         step += 1
         bar.update()
         if info.main and (step % cfg.log_every == 0 or step % cfg.val_every == 0 or step == cfg.steps):
@@ -221,9 +249,22 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
     return out
 
 
-def training_step(net, model, opt, batch: Batch, body, modelled, norm: Normalisation, weights: LossWeights, step: int,
-                  vertex_frames: int, gen: torch.Generator, bf16: bool = True, grad_clip: float = 1.0,
-                  grad_shares: bool = False) -> dict[str, torch.Tensor]:  # fmt: skip
+def training_step(
+    net,
+    model,
+    opt,
+    batch: Batch,
+    body,
+    modelled,
+    norm: Normalisation,
+    weights: LossWeights,
+    step: int,
+    vertex_frames: int,
+    gen: torch.Generator,
+    bf16: bool = True,
+    grad_clip: float = 1.0,
+    grad_shares: bool = False,
+) -> dict[str, torch.Tensor]:
     """One stage-1 step on ``batch``: forward (``net``, e.g. DDP-wrapped ``model``) under optional
     bf16 autocast, the losses of eqs. (2)-(4) (joint positions on every frame unless
     ``weights.joints`` is 0, per-vertex on ``vertex_frames`` random frames, 0: none), backward,

@@ -87,7 +87,7 @@ def truncate_metrics(path: Path, step: int) -> None:
                 keep.append(line)
         except (ValueError, KeyError, TypeError):
             continue  # a line cut short by a kill
-    write_text_atomic(path, "".join(l + "\n" for l in keep))
+    write_text_atomic(path, "".join(line + "\n" for line in keep))
 
 
 def jsonable(d):
@@ -106,7 +106,7 @@ def plot_metrics(metrics_path: Path, png: Path) -> None:
         return
     if not metrics_path.exists():
         return
-    rows = [json.loads(l) for l in metrics_path.read_text().splitlines() if l.strip()]
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
     if not rows:
         return
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))

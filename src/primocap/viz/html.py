@@ -16,9 +16,16 @@ def _b64(a: np.ndarray, dtype) -> str:
     return base64.b64encode(np.ascontiguousarray(a, dtype=dtype).tobytes()).decode()
 
 
-def write_viewer(path: Path, timestamps: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                 points: list[np.ndarray] | None = None, point_times: np.ndarray | None = None,
-                 title: str = "primocap", force: bool = True) -> Path:  # fmt: skip
+def write_viewer(
+    path: Path,
+    timestamps: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    points: list[np.ndarray] | None = None,
+    point_times: np.ndarray | None = None,
+    title: str = "primocap",
+    force: bool = True,
+) -> Path:
     """Write the viewer page. vertices (T, V, 3) metres at ``timestamps``; points: clouds at ``point_times``."""
     data = {
         "title": title,

@@ -38,16 +38,30 @@ def points_for_frames(times: np.ndarray, point_times: np.ndarray | None, points:
 class LiveViewer:
     """A viser server showing one motion; the GUI drives :meth:`show`."""
 
-    def __init__(self, times, vertices, faces, points=None, point_times=None, host: str = "127.0.0.1", port: int = 8080,
-                 fps: float = 30.0, title: str = "primocap"):  # fmt: skip
+    def __init__(
+        self,
+        times,
+        vertices,
+        faces,
+        points=None,
+        point_times=None,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        fps: float = 30.0,
+        title: str = "primocap",
+    ):
         try:
             import viser
         except ImportError:
-            raise PrimocapError("the live viewer needs viser: pip install 'primocap[viz]' (or use --html FILE)") from None
+            raise PrimocapError(
+                "the live viewer needs viser: pip install 'primocap[viz]' (or use --html FILE)"
+            ) from None
         self.times = np.asarray(times, dtype=np.float64)
         self.vertices = np.asarray(vertices, dtype=np.float32)
         if self.vertices.ndim != 3 or self.vertices.shape[0] != len(self.times) or len(self.times) == 0:
-            raise PrimocapError(f"vertices must be (T, V, 3) with T = {len(self.times)} frames, got {self.vertices.shape}")
+            raise PrimocapError(
+                f"vertices must be (T, V, 3) with T = {len(self.times)} frames, got {self.vertices.shape}"
+            )
         self.points = [np.asarray(p, dtype=np.float32) for p in points] if points is not None else None
         self.which = points_for_frames(self.times, point_times, self.points)
         try:
@@ -55,7 +69,9 @@ class LiveViewer:
         except OSError as e:
             raise PrimocapError(f"cannot serve on {host}:{port} ({e}); pass another --port") from None
         self.server.scene.set_up_direction("+z")
-        self.mesh = self.server.scene.add_mesh_simple("/body", self.vertices[0], np.asarray(faces, dtype=np.int32), color=BODY_COLOUR)
+        self.mesh = self.server.scene.add_mesh_simple(
+            "/body", self.vertices[0], np.asarray(faces, dtype=np.int32), color=BODY_COLOUR
+        )
         self.cloud = None
         if self.points is not None:
             self.cloud = self.server.scene.add_point_cloud("/points", self._points(0), POINT_COLOUR, point_size=0.012)

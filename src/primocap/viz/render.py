@@ -25,8 +25,14 @@ def _shade(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return order, k
 
 
-def render_frames(vertices: np.ndarray, faces: np.ndarray, points: list[np.ndarray | None] | None, out_dir: Path,
-                  size: int = 360, titles: list[str] | None = None) -> list[Path]:  # fmt: skip
+def render_frames(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    points: list[np.ndarray | None] | None,
+    out_dir: Path,
+    size: int = 360,
+    titles: list[str] | None = None,
+) -> list[Path]:
     """Render T frames to ``out_dir/frame_00000.png`` ...; returns the paths.
 
     Args:
@@ -87,13 +93,23 @@ def write_mp4(frames: list[Path], out: Path, fps: float, force: bool = True) -> 
     try:
         import imageio_ffmpeg
     except ImportError:
-        raise PrimocapError("MP4 output needs imageio-ffmpeg: pip install 'primocap[video]' (or write a .gif)", out) from None
+        raise PrimocapError(
+            "MP4 output needs imageio-ffmpeg: pip install 'primocap[video]' (or write a .gif)", out
+        ) from None
     first = Image.open(frames[0]).convert("RGB")
     w, h = first.size
     w2, h2 = w - w % 2, h - h % 2  # yuv420p needs even sizes
     with atomic_path(out, force=force) as tmp:
-        writer = imageio_ffmpeg.write_frames(str(tmp), (w2, h2), fps=float(fps), codec="libx264", pix_fmt_out="yuv420p",
-                                             output_params=["-f", "mp4"], macro_block_size=1, ffmpeg_log_level="error")  # fmt: skip
+        writer = imageio_ffmpeg.write_frames(
+            str(tmp),
+            (w2, h2),
+            fps=float(fps),
+            codec="libx264",
+            pix_fmt_out="yuv420p",
+            output_params=["-f", "mp4"],
+            macro_block_size=1,
+            ffmpeg_log_level="error",
+        )
         writer.send(None)
         for f in frames:
             img = Image.open(f).convert("RGB").crop((0, 0, w2, h2))
