@@ -7,19 +7,13 @@ from dataclasses import replace
 import numpy as np
 
 
-def shipped_models(encoder=None):
+def shipped_models(encoder=None, prior=None):
     """-> (decimated body, full body, prior, point-cloud encoder, normalisation), as shipped
-    (``encoder``: another point-cloud encoder checkpoint for the shipped prior)."""
-    from primocap.body.registry import load_body
-    from primocap.model.checkpoint import load_prior
-    from primocap.model.config import Normalisation
-    from primocap.model.shipped import shipped_capture_prior_path, shipped_encoder_path
-    from primocap.train.mapping import load_encoder
+    (``encoder``, ``prior``: other checkpoints, the encoder trained into that prior)."""
+    from primocap.evaluate.models import load_models
 
-    body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
-    prior, meta = load_prior(shipped_capture_prior_path(), body)
-    enc, _ = load_encoder(encoder or shipped_encoder_path(), body)
-    return body, body_full, prior, enc, Normalisation(**meta["normalisation"])
+    m = load_models(prior, encoder)
+    return m.body, m.body_full, m.prior, m.encoder, m.norm
 
 
 def clips_named(cache, split: str, names: str) -> list[int]:

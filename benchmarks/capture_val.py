@@ -1,6 +1,6 @@
 """Capture settings compared on validation clips (the split used for tuning; never the test split).
 
-    python benchmarks/capture_val.py --data CACHE [--clips 3 | --names a,b] [--split val] [--encoder CKPT] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
+    python benchmarks/capture_val.py --data CACHE [--clips 3 | --names a,b] [--split val] [--encoder CKPT [--prior CKPT]] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
 
 For each named set of :class:`primocap.capture.capture.CaptureSettings` overrides, captures
 4 s of ``--clips`` validation motions (evenly spaced through the split) synthesized at
@@ -33,6 +33,7 @@ def main():
         "--names", default=None, help="comma-separated substrings of clip names (instead of --clips evenly spaced)"
     )
     ap.add_argument("--encoder", default=None, help="point-cloud encoder checkpoint (default: the shipped one)")
+    ap.add_argument("--prior", default=None, help="prior checkpoint the encoder maps into (default: the shipped one)")
     ap.add_argument("--cells", default="1000x10,100x5", help="points x fps cells")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -48,7 +49,7 @@ def main():
     from primocap.train.pose_vae import load_pose_vae
 
     cells = [(int(c.split("x")[0]), float(c.split("x")[1])) for c in a.cells.split(",")]
-    body, body_full, prior, enc, norm = shipped_models(a.encoder)
+    body, body_full, prior, enc, norm = shipped_models(a.encoder, a.prior)
     cache = MotionCache.load(a.data)
     if a.names:
         picked = clips_named(cache, a.split, a.names)

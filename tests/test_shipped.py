@@ -2,9 +2,8 @@
 
 import numpy as np
 
-from primocap.model.checkpoint import load_prior
+from primocap.model.checkpoint import load_encoder, load_prior
 from primocap.model.shipped import ASSETS, shipped_capture_prior_path, shipped_encoder_path
-from primocap.train.mapping import load_encoder
 from primocap.train.pose_vae import load_pose_vae
 
 
@@ -34,3 +33,23 @@ def test_shipped_models_load_and_capture(anny_decimated, anny_full):
     )
     assert np.isfinite(res.chamfer_mm) and res.chamfer_mm <= res.chamfer_mm_init + 1.0
     assert res.rotations.shape == (len(res.timestamps), anny_full.num_joints, 3, 3)
+
+
+def test_load_models_refuses_an_encoder_of_another_prior(tmp_path):
+    """An encoder names the SHA-256 of the prior it was trained into; load_models checks it."""
+    import pytest
+
+    from primocap.errors import PrimocapError
+    from primocap.evaluate.models import load_models
+    from primocap.model.checkpoint import file_sha256, read_checkpoint, save_checkpoint
+
+    meta, _ = read_checkpoint(shipped_encoder_path())
+    enc, _ = load_encoder(shipped_encoder_path())
+    save_checkpoint(tmp_path / "other.safetensors", enc, dict(meta, prior_sha256="0" * 64))
+    with pytest.raises(PrimocapError, match="another prior's latent space"):
+        load_models(encoder=tmp_path / "other.safetensors")
+    save_checkpoint(
+        tmp_path / "same.safetensors", enc, dict(meta, prior_sha256=file_sha256(shipped_capture_prior_path()))
+    )
+    m = load_models(encoder=tmp_path / "same.safetensors")
+    assert m.pose_vae is None and m.single_code is None and "CC-BY-NC-4.0" in m.licence

@@ -230,14 +230,9 @@ class CaptureCmd:
     def run(self):
         import numpy as np
 
-        from primocap.body.registry import load_body
         from primocap.capture.capture import CaptureSettings, capture, output_timestamps, result_arrays
         from primocap.io.atomic import check_output_path, save_npz_atomic
         from primocap.io.pointclouds import read_sequence
-        from primocap.model.checkpoint import load_prior
-        from primocap.model.config import Normalisation
-        from primocap.model.shipped import shipped_capture_prior_path, shipped_encoder_path
-        from primocap.train.mapping import load_encoder
 
         check_output_path(self.out, self.force)
         for extra in (self.meshes, self.glb):
@@ -272,11 +267,10 @@ class CaptureCmd:
             except (OSError, ValueError) as e:
                 raise PrimocapError(f"cannot read timestamps ({e})", self.timestamps) from None
         t_out = output_timestamps(seq, self.fps, t_file)
-        body = load_body("anny", "decimated")
-        prior, meta = load_prior(self.checkpoint or shipped_capture_prior_path(), body)
-        enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
-        norm = Normalisation(**meta["normalisation"])
-        body_full = load_body("anny", "full")
+        from primocap.evaluate.models import load_models
+
+        models = load_models(self.checkpoint, self.encoder)
+        prior, enc, norm, body, body_full = models.prior, models.encoder, models.norm, models.body, models.body_full
         s = CaptureSettings(
             iters=self.iters,
             refine_iters=self.refine_iters,
@@ -288,9 +282,7 @@ class CaptureCmd:
         from primocap.capture.capture import in_input_frame
 
         res = in_input_frame(capture(seq, prior, enc, norm, body, body_full, s, t_out), body_full, Q)
-        arrays = result_arrays(
-            res, body_full, s, str(self.input), meta["licence"], self.fps if t_file is None else None
-        )
+        arrays = result_arrays(res, body_full, s, str(self.input), models.licence, self.fps if t_file is None else None)
         arrays["up_rotation"] = Q.astype(np.float32)
         save_npz_atomic(self.out, force=self.force, **arrays)
         if self.meshes is not None or self.glb is not None:
@@ -379,14 +371,9 @@ class BenchmarkCmd:
     force: bool = False
 
     def run(self):
-        from primocap.body.registry import load_body
-        from primocap.evaluate.benchmark import Models, benchmark, write_results
+        from primocap.evaluate.benchmark import benchmark, write_results
+        from primocap.evaluate.models import load_models
         from primocap.io.atomic import check_output_path
-        from primocap.model.checkpoint import load_prior
-        from primocap.model.config import Normalisation
-        from primocap.model.shipped import asset_path, shipped_capture_prior_path, shipped_encoder_path
-        from primocap.train.mapping import load_encoder
-        from primocap.train.pose_vae import load_pose_vae
 
         check_output_path(self.out, self.force)
         try:
@@ -403,20 +390,13 @@ class BenchmarkCmd:
         check_methods(methods)
         if self.iters < 0 or self.refine_iters < 0:
             raise PrimocapError("--iters and --refine-iters must be >= 0")
-        body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
-        prior, meta = load_prior(self.checkpoint or shipped_capture_prior_path(), body)
-        enc, _ = load_encoder(self.encoder or shipped_encoder_path(), body)
-        pv = None
-        if "perframe-slerp" in methods:
-            pv, _ = load_pose_vae(self.pose_vae or asset_path("pose_vae_anny.safetensors"), body)
-        single = None
-        if "single-code" in methods:
-            single, smeta = load_prior(self.single_code or asset_path("prior_single_code_anny.safetensors"), body)
-            if smeta["normalisation"] != meta["normalisation"]:
-                raise PrimocapError(
-                    "the single-code prior was trained with another normalisation than the prior", self.single_code
-                )
-        models = Models(prior, enc, Normalisation(**meta["normalisation"]), pv, body, body_full, single)
+        models = load_models(
+            self.checkpoint,
+            self.encoder,
+            pose_vae=self.pose_vae if "perframe-slerp" in methods else False,
+            single_code=self.single_code if "single-code" in methods else False,
+        )
+        body_full = models.body_full
         motions = _motions(self.motions, self.data, body_full)
         if self.max_motions is not None and len(motions) > self.max_motions:
             import numpy as np
@@ -513,25 +493,21 @@ class DemoCmd:
         import numpy as np
         import torch
 
-        from primocap.body.registry import load_body
         from primocap.capture.capture import CaptureSettings, capture, output_timestamps, result_arrays
         from primocap.data.synth import SynthSettings, synthesize, write_synth
         from primocap.evaluate.evaluate import evaluate
         from primocap.evaluate.metrics import chamfer_mm
         from primocap.io.atomic import atomic_path, check_output_path
-        from primocap.model.checkpoint import load_prior
-        from primocap.model.config import Normalisation
-        from primocap.model.shipped import ASSETS, shipped_capture_prior_path, shipped_encoder_path
-        from primocap.train.mapping import load_encoder
+        from primocap.model.shipped import ASSETS
         from primocap.viz.html import write_viewer
         from primocap.viz.render import plot_per_frame, render_frames, write_gif, write_mp4
 
         check_output_path(self.out, self.force)
         clip = ASSETS / "samples" / "01_03.bvh"
-        body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
-        prior, meta = load_prior(shipped_capture_prior_path(), body)
-        enc, _ = load_encoder(shipped_encoder_path(), body)
-        norm = Normalisation(**meta["normalisation"])
+        from primocap.evaluate.models import load_models
+
+        models = load_models()
+        prior, enc, norm, body, body_full = models.prior, models.encoder, models.norm, models.body, models.body_full
         print(f"1/4 synthesizing {self.points} points/frame at {self.fps:g} fps from {clip.name} ({self.views} views)")
         motion = load_motion_any(clip, body_full)
         seq, gt = synthesize(
@@ -550,7 +526,7 @@ class DemoCmd:
             init = capture(seq, prior, enc, norm, body, body_full, s0, seq.timestamps, progress=False)
             from primocap.io.atomic import save_npz_atomic
 
-            save_npz_atomic(root / "result.npz", **result_arrays(res, body_full, s, str(clip), meta["licence"], 30.0))
+            save_npz_atomic(root / "result.npz", **result_arrays(res, body_full, s, str(clip), models.licence, 30.0))
             from primocap.data.export import export_motion
             from primocap.evaluate.evaluate import load_result_motion
 

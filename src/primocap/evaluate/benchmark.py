@@ -10,7 +10,6 @@ and per-vertex error (mm). Work can be split with ``--shard i/n`` and joined wit
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ from tqdm import tqdm
 
 from primocap.capture.capture import CaptureSettings
 from primocap.errors import PrimocapError
+from primocap.evaluate.models import Models
 
 #: the paper's Table 1 (Chamfer, mm): {method: {(points, fps): value}}
 PAPER_TABLE1 = {
@@ -43,18 +43,6 @@ def check_methods(methods: list[str]) -> None:
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
         raise PrimocapError(f"unknown method(s) {', '.join(bad) or '(none given)'}; choose from {', '.join(METHODS)}")
-
-
-@dataclass
-class Models:
-    prior: object
-    encoder: object
-    norm: object
-    pose_vae: object | None
-    body: object
-    body_full: object
-    single_code: object | None = None
-    """The m = 1 prior of the single-code baseline (None: that method is unavailable)."""
 
 
 def run_method(

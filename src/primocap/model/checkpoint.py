@@ -8,6 +8,7 @@ match the architecture the config describes.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -104,3 +105,35 @@ def check_body(meta: dict, body, path) -> None:
     modelled = [body.joint_names[i] for i in body.modelled_indices]
     if meta["modelled_joints"] != modelled:
         raise PrimocapError("checkpoint models a different joint set than the body model", path)
+
+
+def file_sha256(path) -> str:
+    """Hex SHA-256 of a file's bytes (a checkpoint's identity, e.g. the prior an encoder was trained into)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_encoder(path, body=None):
+    """-> (PointCloudEncoder in eval mode, metadata), strictly loaded."""
+    from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
+
+    meta, state = read_checkpoint(path)
+    if meta.get("kind") != "pointcloud-encoder":
+        raise PrimocapError(f"checkpoint holds a {meta.get('kind')!r}, not a point-cloud encoder", path)
+    check_body(meta, body, path)
+    pc = meta.get("pointnet", {})
+    pcfg = PointEncoderConfig(
+        widths=tuple(pc.get("widths", (64, 128, 128))),
+        max_points=pc.get("max_points", 256),
+        heading=pc.get("heading", False),
+        heading_points=pc.get("heading_points", 96),
+    )
+    enc = PointCloudEncoder(config_from_meta(meta, path), pcfg)
+    try:
+        enc.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise PrimocapError(f"checkpoint weights do not match its config ({str(e).splitlines()[0]})", path) from None
+    return enc.eval(), meta

@@ -25,7 +25,7 @@ from primocap.body.metrics import full_rotations
 from primocap.errors import PrimocapError
 from primocap.geometry.rotations import rotation_z
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
-from primocap.model.checkpoint import load_prior, read_checkpoint, save_checkpoint
+from primocap.model.checkpoint import file_sha256, load_encoder, load_prior, save_checkpoint
 from primocap.model.config import Normalisation
 from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig, heading_targets, subsample_points
 from primocap.model.prior import kl_gaussians
@@ -231,6 +231,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         raise PrimocapError("run folder exists; pass --resume to continue it or --force to start afresh", out)
     body = load_body("anny", resolution="decimated")
     prior, pmeta = load_prior(cfg.prior, body)
+    prior_sha = file_sha256(cfg.prior)
     for p in prior.parameters():
         p.requires_grad_(False)
     norm = Normalisation(**pmeta["normalisation"])
@@ -254,6 +255,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         )
         m["kind"] = "pointcloud-encoder"
         m["pointnet"] = asdict(pcfg)
+        m["prior_sha256"] = prior_sha
         return m
 
     if cfg.resume and (out / "ckpt").exists():
@@ -385,26 +387,4 @@ def init_from_parametric(enc: PointCloudEncoder, prior) -> None:
     assert not unexpected and all(k.startswith("embed.") for k in missing), (missing, unexpected)
 
 
-def load_encoder(path, body=None):
-    """-> (PointCloudEncoder in eval mode, metadata), strictly loaded."""
-    from primocap.model.checkpoint import check_body
-
-    meta, state = read_checkpoint(path)
-    if meta.get("kind") != "pointcloud-encoder":
-        raise PrimocapError(f"checkpoint holds a {meta.get('kind')!r}, not a point-cloud encoder", path)
-    check_body(meta, body, path)
-    pc = meta.get("pointnet", {})
-    from primocap.model.checkpoint import config_from_meta
-
-    pcfg = PointEncoderConfig(
-        widths=tuple(pc.get("widths", (64, 128, 128))),
-        max_points=pc.get("max_points", 256),
-        heading=pc.get("heading", False),
-        heading_points=pc.get("heading_points", 96),
-    )
-    enc = PointCloudEncoder(config_from_meta(meta, path), pcfg)
-    try:
-        enc.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise PrimocapError(f"checkpoint weights do not match its config ({str(e).splitlines()[0]})", path) from None
-    return enc.eval(), meta
+__all__ = ["TrainMappingConfig", "load_encoder", "train_mapping"]
