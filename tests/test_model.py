@@ -13,6 +13,7 @@ from primocap.model.config import PRESETS, PriorConfig, preset
 from primocap.model.pointnet import (
     PointCloudEncoder,
     PointEncoderConfig,
+    cloud_centre,
     heading_pair,
     heading_targets,
     subsample_points,
@@ -475,3 +476,16 @@ def test_encoder_without_heading_refuses_hypotheses(pc_encoder):
     with pytest.raises(ValueError, match="heading"):
         pc_encoder.hypotheses(pts, mask, t)
     assert (pc_encoder.read(pts, mask, t)[2] == 0).all()
+
+
+def test_cloud_centre_is_the_mean_of_frame_centroids():
+    """Naive reference: frames with no points are skipped; every frame counts once, whatever its size."""
+    pts, mask, _ = _clouds(2, 3, 6)
+    mask[0, 1, 2:] = False  # frame of 2 points
+    mask[1, 2] = False  # empty frame
+    got = cloud_centre(pts, mask)
+    for b in range(2):
+        cents = [pts[b, i][mask[b, i]].mean(0) for i in range(3) if mask[b, i].any()]
+        want = torch.stack(cents).mean(0)
+        torch.testing.assert_close(got[b, :2], want[:2])
+        assert got[b, 2] == 0

@@ -214,10 +214,9 @@ class CaptureCmd:
     """The input axis that points up: auto (the normal of the floor found in the points, else +z), x, y, z,
     -x, -y or -z. The points are brought upright for the capture and the result is written in the input's frame."""
     checkpoint: Path | None = None
-    """Motion-prior checkpoint (default: the shipped prior the shipped encoder maps into, prior_anny_v1)."""
+    """Motion-prior checkpoint (default: the shipped prior the shipped encoder maps into)."""
     encoder: Path | None = None
     """Point-cloud encoder checkpoint (default: the shipped one)."""
-    device: Literal["cpu", "cuda"] = "cpu"
     meshes: Path | None = None
     """Write per-frame PLY meshes (full resolution) to this folder."""
     glb: Path | None = None
@@ -240,11 +239,6 @@ class CaptureCmd:
                 check_output_path(extra, self.force)
         if self.iters < 0 or self.refine_iters < 0:
             raise PrimocapError(f"--iters and --refine-iters must be >= 0, got {self.iters} and {self.refine_iters}")
-        if self.device == "cuda":
-            import torch
-
-            if not torch.cuda.is_available():
-                raise PrimocapError("--device cuda: no CUDA device is available")
         # streamed: frames are read from disk window by window, so memory does not grow with the input
         seq = read_sequence(self.input, input_fps=self.input_fps, units=self.units, stream=True)
         from primocap.geometry.scene import SceneCleaner, pool_indices, up_rotation
@@ -362,7 +356,7 @@ class BenchmarkCmd:
     shard: str = "0/1"
     """i/n: run every n-th job starting at i (merge shards with `primocap benchmark merge`)."""
     checkpoint: Path | None = None
-    """Motion-prior checkpoint (default: the shipped prior the shipped encoder maps into, prior_anny_v1)."""
+    """Motion-prior checkpoint (default: the shipped prior the shipped encoder maps into)."""
     encoder: Path | None = None
     pose_vae: Path | None = None
     """Per-frame pose VAE for perframe-slerp (default: the shipped one)."""

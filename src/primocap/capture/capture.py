@@ -40,6 +40,7 @@ from primocap.geometry.rotations import (
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
+from primocap.model.pointnet import cloud_centre
 
 
 @dataclass
@@ -200,16 +201,16 @@ class WindowFit:
         self.t_a, self.dur = t_a, max(t_b - t_a, 1e-3)
         self.t_in = torch.as_tensor((seq.timestamps[idx] - t_a) / self.dur, dtype=torch.float32)
         pts = [seq.points[i] for i in idx]
-        cents = np.stack([p.mean(0) for p in pts])
-        self.center = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
         enc_pts = _subsample(pts, s.encoder_points, rng)
         P = max(len(p) for p in enc_pts)
         n = len(idx)
         buf = torch.zeros(1, n, P, 3)
         mask = torch.zeros(1, n, P, dtype=torch.bool)
         for i, p in enumerate(enc_pts):
-            buf[0, i, : len(p)] = (torch.as_tensor(p) - self.center) / norm.trans_scale
+            buf[0, i, : len(p)] = torch.as_tensor(p)
             mask[0, i, : len(p)] = True
+        self.center = cloud_centre(buf, mask)[0]  # as in training: the encoder reads clouds relative to it
+        buf = torch.where(mask[..., None], (buf - self.center) / norm.trans_scale, 0.0)
         # the starting hypotheses (z0, yaw, offset, flip), each a front/back reading of the window
         zero = (torch.zeros(3), 0.0)
         if encoder is None:  # no point-cloud encoder: start from the prior's mean, z = 0

@@ -117,6 +117,17 @@ class PointCloudEncoder(nn.Module):
         return h, torch.stack(mus, 1), torch.stack(lvs, 1), torch.stack(cs, 1)
 
 
+def cloud_centre(pts: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The horizontal centre the encoder's clouds are taken relative to, in training and capture
+    alike: the mean over frames that hold points of each frame's centroid, height zeroed.
+    (B, n, P, 3), (B, n, P) -> (B, 3)."""
+    w = mask.to(pts.dtype)[..., None]
+    c = (pts * w).sum(2) / w.sum(2).clamp_min(1)  # (B, n, 3)
+    valid = mask.any(-1).to(pts.dtype)[..., None]
+    c = (c * valid).sum(1) / valid.sum(1).clamp_min(1)
+    return c * torch.tensor([1.0, 1.0, 0.0], dtype=pts.dtype)
+
+
 def heading_pair(out: torch.Tensor) -> torch.Tensor:
     """Frame outputs (B, >= 4) -> (B, 2) headings: the axis angle (from cos 2h, sin 2h) on the side
     nearer the predicted direction (cos h, sin h), then the opposite one."""

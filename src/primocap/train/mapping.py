@@ -27,7 +27,13 @@ from primocap.geometry.rotations import rotation_z
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.model.checkpoint import file_sha256, load_encoder, load_prior, save_checkpoint
 from primocap.model.config import Normalisation
-from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig, heading_targets, subsample_points
+from primocap.model.pointnet import (
+    PointCloudEncoder,
+    PointEncoderConfig,
+    cloud_centre,
+    heading_targets,
+    subsample_points,
+)
 from primocap.model.prior import kl_gaussians
 from primocap.train.data import WindowSampler
 from primocap.train.runstate import (
@@ -161,17 +167,8 @@ def sample_clouds(
         mask[:, :k] = True
     pts = pts.reshape(B, n, -1, 3)
     mask = mask.reshape(B, n, -1)
-    center = cloud_center(pts, mask)
+    center = cloud_centre(pts, mask)
     return (pts - center[:, None, None]) / norm.trans_scale, mask, center / norm.trans_scale
-
-
-def cloud_center(pts: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """(B, n, P, 3), (B, n, P) -> (B, 3): mean over frames of the cloud centroids, horizontal only."""
-    w = mask.float()[..., None]
-    c = (pts * w).sum(2) / w.sum(2).clamp_min(1)  # (B, n, 3)
-    valid = (mask.any(-1)).float()[..., None]
-    c = (c * valid).sum(1) / valid.sum(1).clamp_min(1)
-    return c * torch.tensor([1.0, 1.0, 0.0])
 
 
 def make_batch(sampler, body, faces, norm, modelled, cfg: TrainMappingConfig, step: int):
