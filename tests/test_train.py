@@ -605,3 +605,16 @@ def test_init_fine_tunes_from_a_checkpoint(prior_run, cache_val, tmp_path, body)
         torch.testing.assert_close(e0[k], e1[k])
     with pytest.raises(PrimocapError, match="not a point-cloud encoder"):
         train_mapping(_tiny_mapping_cfg(src, cache_val, tmp_path / "map3", init=src))
+
+
+def test_window_sampler_still_windows_hold_one_frame(cache, body):
+    from primocap.data.prepare import MotionCache
+
+    c = MotionCache.load(cache)
+    norm = Normalisation(frames=16)
+    still = WindowSampler(c, "train", body.modelled_indices, norm, seed=3, still=1.0).batch(0, 3)
+    moving = WindowSampler(c, "train", body.modelled_indices, norm, seed=3).batch(0, 3)
+    torch.testing.assert_close(still.pose6d, still.pose6d[:, :1].expand_as(still.pose6d))
+    torch.testing.assert_close(still.trans, still.trans[:, :1].expand_as(still.trans))
+    assert (still.t[:, -1] > 0.5).all()  # the timestamps still span the window
+    assert not torch.allclose(moving.pose6d, moving.pose6d[:, :1].expand_as(moving.pose6d))

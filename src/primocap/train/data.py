@@ -62,6 +62,7 @@ class WindowSampler:
         mirror: bool = True,
         seed: int = 0,
         speed: tuple[float, float] = (1.0, 1.0),
+        still: float = 0.0,
     ):
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
@@ -75,6 +76,8 @@ class WindowSampler:
         self.seed = seed
         self.speed = speed
         """(lo, hi): each window plays its clip at a speed drawn log-uniformly in [lo, hi]."""
+        self.still = still
+        """Probability that a window holds its first frame still over its timestamps (a person standing still)."""
         frames = np.array([cache.clips[c]["frames"] for c in self.clips], dtype=np.float64)
         self.p = frames / frames.sum()
         names = cache.meta["joint_names"]
@@ -102,8 +105,9 @@ class WindowSampler:
         idx = np.nonzero((times >= t0) & (times <= t0 + dur + 1e-6))[0]
         n = norm.frames if frames is None else frames
         pick = np.sort(rng.choice(idx, size=n, replace=len(idx) < n)) if len(idx) != n else idx
-        r6 = torch.from_numpy(np.asarray(self.cache.rot6d[a + pick], dtype=np.float32))[:, self.modelled]  # (n, J, 6)
-        tr = torch.from_numpy(np.asarray(self.cache.trans[a + pick], dtype=np.float32))
+        shown = np.full_like(pick, pick[0]) if self.still > 0 and rng.random() < self.still else pick
+        r6 = torch.from_numpy(np.asarray(self.cache.rot6d[a + shown], dtype=np.float32))[:, self.modelled]  # (n, J, 6)
+        tr = torch.from_numpy(np.asarray(self.cache.trans[a + shown], dtype=np.float32))
         t = torch.from_numpy(((times[pick] - times[idx[0]]) / max(dur, 1e-6)).astype(np.float32))
         beta = torch.from_numpy(np.array(self.cache.shapes[c], dtype=np.float32))
         R = sixd_to_rotmat(r6)

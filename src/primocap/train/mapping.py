@@ -181,10 +181,6 @@ def make_batch(sampler, body, faces, norm, modelled, cfg: TrainMappingConfig, st
     from primocap.train.data import Batch
 
     batch = Batch(*(torch.stack(x) for x in zip(*items)))
-    still = torch.as_tensor(rng.random(cfg.batch_size) < cfg.static_prob)
-    if bool(still.any()):
-        batch.pose6d[still] = batch.pose6d[still, :1].expand_as(batch.pose6d[still]).clone()
-        batch.trans[still] = batch.trans[still, :1].expand_as(batch.trans[still]).clone()
     P = int(rng.integers(cfg.points_range[0], cfg.points_range[1] + 1))
     noise = rng.uniform(0, cfg.noise_mm_max) / 1000 if rng.random() < 0.5 else 0.0
     partial = bool(rng.random() < cfg.partial_prob)
@@ -268,7 +264,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         elif cfg.init_from_prior:
             init_from_parametric(enc, prior)
         clear_run(out)
-    sampler = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed)
+    sampler = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed, still=cfg.static_prob)
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
         if cache.clip_indices("val")

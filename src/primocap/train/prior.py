@@ -62,6 +62,8 @@ class TrainPriorConfig:
     canonical_heading: bool = True
     """Turn each window to a zero mean heading (carried outside the latent, like its centre);
     off: a random yaw per window, learned by the latent."""
+    still: float = 0.0
+    """Probability that a training window is its first frame held still (a person standing still)."""
     speed: tuple[float, float] = (0.7, 1.6)
     """Time-scaling augmentation: each training window plays its clip at a speed drawn
     log-uniformly in this range."""
@@ -177,7 +179,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
             write_text_atomic(out / "config.json", json.dumps(jsonable(asdict(cfg)), indent=1))
     D.barrier(info)
     net = D.wrap(model, info)
-    train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed, speed=cfg.speed)
+    train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed, speed=cfg.speed, still=cfg.still)
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
         if cache.clip_indices("val")
