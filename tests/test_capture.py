@@ -512,7 +512,7 @@ def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
     enc = _encoder_reading(prior, h0, c)
     norm = Normalisation()
     res = capture(
-        seq, prior, enc, norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0), seq.timestamps, progress=False
+        seq, prior, enc, norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0, headings=1), seq.timestamps, progress=False
     )
     cents = np.stack([p.mean(0) for p in seq.points])
     centre = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
@@ -529,6 +529,10 @@ def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
     offset = rotation_z(torch.tensor(h0)) @ torch.tensor([c[0], c[1], 0.0]) * norm.trans_scale
     T = (dec.trans[0] * norm.trans_scale) @ rotation_z(torch.tensor(h0)).T + centre + offset
     torch.testing.assert_close(torch.as_tensor(res.trans), T, atol=1e-4, rtol=0)
+    # with 4 headings, the turns tried are spaced from the reading: the kept one is h0 + k pi / 2
+    res4 = capture(seq, prior, enc, norm, _dec, _dec, replace(s, headings=4), seq.timestamps, progress=False)
+    turn = heading(torch.as_tensor(res4.rotations[:, 0])) - heading(sixd_to_rotmat(dec.pose6d[0, :, 0])) - h0
+    torch.testing.assert_close(torch.cos(4 * turn), torch.ones_like(turn), atol=1e-4, rtol=0)
 
 
 def test_flip_probe_tries_the_encoders_other_reading(_dec):
@@ -551,7 +555,7 @@ def test_flip_probe_tries_the_encoders_other_reading(_dec):
         norm,
         _dec,
         _dec,
-        CaptureSettings(iters=0, refine_iters=0),
+        CaptureSettings(iters=0, refine_iters=0, headings=1),
         seq0.timestamps,
         progress=False,
     )
@@ -560,7 +564,7 @@ def test_flip_probe_tries_the_encoders_other_reading(_dec):
     )
     seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))
     backwards = _encoder_reading(prior, math.pi, (0.0, 0.0))
-    base = dict(surface_samples=600, fit_points=300, iters=30, refine_iters=0)
+    base = dict(surface_samples=600, fit_points=300, iters=30, refine_iters=0, headings=1)
     plain = capture(
         seq,
         prior,

@@ -56,8 +56,8 @@ class CaptureSettings:
     lr_yaw: float = 0.01
     """Learning rate of a global turn about the vertical (radians), beyond the paper."""
     headings: int = 4
-    """Global turns tried before optimising (the best by Chamfer is kept); 1 to disable. Only for
-    a point-cloud encoder that does not read the heading (an encoder that does gives it)."""
+    """Global turns, evenly spaced from the starting heading (the encoder's reading, or 0), tried
+    before optimising (the best by Chamfer is kept); 1 to disable."""
     flip_probe_iters: int = 20
     """Beyond the paper: the latent fit is started twice, from the encoder's two front/back
     readings (an encoder that reads the heading) or with the body as decoded and turned half-way
@@ -224,7 +224,6 @@ class WindowFit:
             with torch.no_grad():
                 mu, _ = encoder(buf, mask, self.t_in[None])
             self.starts = [(mu[0], 0.0, *zero), (mu[0], 0.0, torch.zeros(3), math.pi)]
-        self.reads_heading = encoder is not None and getattr(encoder.pcfg, "heading", False)
         self.z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim, requires_grad=True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
         self.offset = torch.zeros(3, requires_grad=True)
@@ -312,15 +311,17 @@ class WindowFit:
 
     @torch.no_grad()
     def pick_heading(self, candidates: int, gen) -> None:
-        """Start from the best of ``candidates`` global turns (guards against front/back flips)."""
+        """Start from the best by Chamfer of ``candidates`` global turns evenly spaced from the
+        current one (guards against front/back flips and a heading read far off)."""
         if candidates <= 1:
             return
-        best, best_yaw = None, 0.0
+        start = float(self.yaw)
+        best, best_yaw = None, start
         for k in range(candidates):
-            self.yaw.fill_(2 * math.pi * k / candidates)
+            self.yaw.fill_(start + 2 * math.pi * k / candidates)
             cd, _ = self.loss(gen)
             if best is None or cd < best:
-                best, best_yaw = float(cd), 2 * math.pi * k / candidates
+                best, best_yaw = float(cd), start + 2 * math.pi * k / candidates
         self.yaw.fill_(best_yaw)
 
     def optimise(self, iters: int, bar=None, refine_iters: int = 0):
@@ -337,8 +338,7 @@ class WindowFit:
         if probe > 0:
             hist, opt = self._probe_flips(groups, probe, gen, bar)
         else:
-            if not self.reads_heading:
-                self.pick_heading(self.s.headings, gen)
+            self.pick_heading(self.s.headings, gen)
             hist, opt = [], torch.optim.Adam(groups)
         hist += self._run(opt, iters - probe, gen, bar)
         if refine_iters > 0:
@@ -404,8 +404,7 @@ class WindowFit:
         best, scores = None, []
         for k in range(len(self.starts)):
             self.start(k)
-            if not self.reads_heading:
-                self.pick_heading(self.s.headings, gen)
+            self.pick_heading(self.s.headings, gen)
             opt = torch.optim.Adam(groups)
             h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:]))
