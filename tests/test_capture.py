@@ -511,9 +511,8 @@ def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
     h0, c = 2.0, (0.05, -0.1)
     enc = _encoder_reading(prior, h0, c)
     norm = Normalisation()
-    res = capture(
-        seq, prior, enc, norm, _dec, _dec, CaptureSettings(iters=0, refine_iters=0, headings=1), seq.timestamps, progress=False
-    )
+    s = CaptureSettings(iters=0, refine_iters=0, headings=1)
+    res = capture(seq, prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
     cents = np.stack([p.mean(0) for p in seq.points])
     centre = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
     pts = (torch.as_tensor(np.stack(seq.points)) - centre)[None] / norm.trans_scale  # 300 points: all read
