@@ -6,8 +6,9 @@ on a person standing still, side by side (global and local MPJPE, root position 
 
 Rows: the cache's ``test`` and ``val`` splits; each ``--bvh`` clip (any mapped skeleton, read as
 ``primocap evaluate prior`` reads it); ``still``: the first frame of each ``--bvh`` clip (or of
-the shipped sample clip) held for 4.5 s at 30 fps. Default checkpoints: the shipped prior and
-the first shipped prior (``prior_anny_v1``).
+the shipped sample clip) held for 4.5 s at 30 fps.
+Default checkpoint: the shipped prior (compare others, e.g. the first shipped prior,
+``git show 66b06e4:src/primocap/assets/prior_anny_v1.safetensors``, with ``--checkpoint``).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def main():
     from primocap.data.prepare import MotionCache
     from primocap.evaluate.prior_eval import evaluate_prior
     from primocap.model.checkpoint import load_prior
-    from primocap.model.shipped import ASSETS, shipped_capture_prior_path, shipped_prior_path
+    from primocap.model.shipped import ASSETS, shipped_prior_path
 
     body = load_body("anny", "decimated")
     cache = MotionCache.load(a.data)
@@ -57,7 +58,7 @@ def main():
     still_src = clips or [load_motion_any(ASSETS / "samples" / "01_03.bvh", body)]
     sets["still"] = [standing_still(m) for m in still_src]
     durations = [float(x) for x in a.durations.split(",")]
-    ckpts = a.checkpoint or [shipped_prior_path(), shipped_capture_prior_path()]
+    ckpts = a.checkpoint or [shipped_prior_path()]
     print("MPJPE global / local (mm), root position (mm) / orientation (deg), mean over windows\n")
     print("| prior | motions | " + " | ".join(f"{d:g} s" for d in durations) + " |")
     print("|---|---|" + "---:|" * len(durations))

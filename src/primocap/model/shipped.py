@@ -10,7 +10,7 @@ ASSETS = Path(__file__).resolve().parent.parent / "assets"
 PRIOR = "prior_anny.safetensors"
 """The motion prior (canonical heading, time-anchored primitives): ``evaluate prior``, ``train --init``."""
 ENCODER = "pointcloud_encoder_anny.safetensors"
-CAPTURE_PRIOR = "prior_anny_v1.safetensors"
+CAPTURE_PRIOR = PRIOR
 """The prior whose latent space the shipped point-cloud encoder was trained into (stage 2):
 capture, the benchmark and the demo decode the encoder's codes with it."""
 
