@@ -121,3 +121,21 @@ def test_benchmark_realistic_inputs(anny_decimated, anny_full, motion):
     assert np.isfinite(r["height_error_mm"]) and r["height_error_mm"] > 0
     with pytest.raises(PrimocapError, match="--shapes"):
         benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], 0, 0, 0, 0, 1, (0, 1), shapes="thin")
+
+
+def test_score_root_orientation_error(anny_full):
+    """A result equal to the truth scores 0 degrees; its root turned 90 degrees about z, 90."""
+    from primocap.cli import load_motion_any
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.evaluate.benchmark import score
+    from primocap.geometry.rotations import rotation_z
+    from primocap.model.shipped import ASSETS
+
+    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
+    _, gt = synthesize(motion, anny_full, SynthSettings(points=50, fps=5.0, duration=0.5, seed=0))
+    same = {"rotations": gt["rotations"], "trans": gt["trans"], "shape": gt["shape"]}
+    assert score(same, gt, anny_full)["root_deg"] == pytest.approx(0.0, abs=0.05)
+    R = gt["rotations"].copy()
+    R[:, 0] = rotation_z(torch.tensor(np.pi / 2)).numpy() @ R[:, 0]
+    turned = score(dict(same, rotations=R), gt, anny_full)
+    assert turned["root_deg"] == pytest.approx(90.0, abs=0.05)

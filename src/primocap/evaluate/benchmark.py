@@ -99,7 +99,10 @@ def score(result: dict, gt: dict, body_full) -> dict:
         V = torch.cat([body_full(sh, R[a : a + 64], T[a : a + 64]).vertices for a in range(0, len(R), 64)])
         h = body_full.height(torch.stack([sh[0].float(), torch.as_tensor(gt["shape"], dtype=torch.float32)]))
     gt_v = torch.as_tensor(gt["vertices"])
+    Rg = torch.as_tensor(gt["rotations"][:, 0], dtype=torch.float64)
+    cos = ((R[:, 0].double().transpose(-1, -2) @ Rg).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
     return {
+        "root_deg": float(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).mean()),
         "chamfer_mm": surface_chamfer_mm(V, gt_v, body_full.faces(), gt["faces"]),
         "vertex_error_mm": vertex_error_mm(V, gt_v),
         "vertex_error_area_mm": area_vertex_error_mm(V, gt_v, body_full.faces()),
@@ -255,6 +258,8 @@ def summarise(recs: list[dict]) -> dict:
             "height_error_mm": (
                 float(np.mean([r["height_error_mm"] for r in rs])) if all("height_error_mm" in r for r in rs) else None
             ),
+            "root_deg": float(np.mean([r["root_deg"] for r in rs])) if all("root_deg" in r for r in rs) else None,
+            "root_deg_worst": float(max(r["root_deg"] for r in rs)) if all("root_deg" in r for r in rs) else None,
             "seconds": float(np.mean([r["seconds"] for r in rs])),
         }
     return out
