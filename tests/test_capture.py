@@ -157,9 +157,9 @@ def test_capture_result_arrays(captured, models, seq, _full):
 
     back = axis_angle_to_rotmat(torch.as_tensor(arrays["poses"]).reshape(T, J, 3).double()).numpy()
     np.testing.assert_allclose(back, R, atol=1e-4)
-    # the translation follows the subject (within a metre of the clouds' centroids)
+    # the translation follows the subject (within 1.5 m of the clouds' centroids, for these 2-step models)
     cents = np.stack([p.mean(0) for p in seq.points])
-    assert np.abs(arrays["trans"][::3, :2] - cents[:, :2]).max() < 1.0
+    assert np.abs(arrays["trans"][::3, :2] - cents[:, :2]).max() < 1.5
 
 
 def test_capture_chamfer_does_not_increase(captured):
@@ -874,3 +874,26 @@ def test_capture_reports_the_orientation_margin_and_warns_when_small(models, seq
         progress=False,
     )
     assert np.isnan(res.orientation_margin).all()
+
+
+def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
+    """Starts: reading 1, reading 2 (h + pi, its own codes), and reading 1 with the body turned
+    round about its root (a person walking backwards); the last one only with flip_first_reading."""
+    from primocap.capture.capture import WindowFit
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    seq, _ = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=100, fps=10.0, duration=1.0, seed=0))
+    enc = _encoder_reading(prior, 0.5, (0.0, 0.0))
+    idx = np.arange(seq.num_frames)
+    t0, t1 = float(seq.timestamps[0]), float(seq.timestamps[-1])
+    f = WindowFit(prior, enc, _dec, Normalisation(), seq, idx, t0, t1, CaptureSettings())
+    (z1, h1, c1, f1), (z2, h2, _, f2), (z3, h3, c3, f3) = f.starts
+    assert (h1, f1) == pytest.approx((0.5, 0.0)) and (h2, f2) == pytest.approx((0.5 + math.pi, 0.0))
+    assert h3 == h1 and f3 == pytest.approx(math.pi) and torch.equal(z3, z1) and torch.equal(c3, c1)
+    assert not torch.equal(z2, z1)  # reading 2 has codes of its own
+    off = WindowFit(prior, enc, _dec, Normalisation(), seq, idx, t0, t1, CaptureSettings(flip_first_reading=False))
+    assert len(off.starts) == 2

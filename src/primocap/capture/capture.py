@@ -64,6 +64,10 @@ class CaptureSettings:
     round about its own vertical axis (its trajectory kept), for this many iterations each; the
     lower Chamfer goes on. Guards against front/back flips, e.g. a person walking backwards that
     the encoder reads as walking forwards (0: the encoder's first reading, or the body as decoded)."""
+    flip_first_reading: bool = True
+    """With an encoder that reads the heading, also start from its first reading with the body
+    turned half-way round about its root and the trajectory kept (a person walking backwards,
+    whom the encoder reads as walking forwards the other way)."""
     margin_warn: float = 0.05
     """Warn (stderr) when the front/back hypothesis kept beat the other by less than this
     fraction of its Chamfer: the orientation of that window is then not to be trusted."""
@@ -135,8 +139,8 @@ class CaptureResult:
     frames_in: int
     history: list = field(default_factory=list)
     orientation_margin: np.ndarray | None = None
-    """(W,) per window: (runner-up - kept) / kept, the mean Chamfer over the last front/back
-    probe steps of the two hypotheses (NaN where the probe did not run)."""
+    """(W,) per window: (best facing the other way - kept) / kept, the mean Chamfer over the last
+    front/back probe steps of the starting hypotheses (NaN where the probe did not run)."""
 
 
 def in_input_frame(res: CaptureResult, body, Q: np.ndarray) -> CaptureResult:
@@ -220,6 +224,8 @@ class WindowFit:
             with torch.no_grad():
                 h, mu, _, c = encoder.hypotheses(buf, mask, self.t_in[None], gen=torch.Generator().manual_seed(s.seed))
             self.starts = [(mu[0, k], float(h[0, k]), c[0, k] * norm.trans_scale, 0.0) for k in range(2)]
+            if s.flip_first_reading:  # the first reading's motion with the body turned round (walking backwards)
+                self.starts.append((mu[0, 0], float(h[0, 0]), c[0, 0] * norm.trans_scale, math.pi))
         else:  # an encoder in a prior's latent space without heading: the body turned by pi
             with torch.no_grad():
                 mu, _ = encoder(buf, mask, self.t_in[None])
@@ -401,7 +407,7 @@ class WindowFit:
         """Fit ``iters`` steps from each front/back starting hypothesis (the encoder's two readings,
         or the decoded body and it turned by pi about its root); keep the one with the lower mean
         Chamfer over its last steps. -> (history, optimiser)."""
-        best, scores = None, []
+        best, scores, facing = None, [], []
         for k in range(len(self.starts)):
             self.start(k)
             self.pick_heading(self.s.headings, gen)
@@ -409,11 +415,13 @@ class WindowFit:
             h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:]))
             scores.append(score)
+            facing.append(float(self.yaw) + self.flip)
             if best is None or score < best[0]:
                 best = (score, k, [v.detach().clone() for v in self._variables()], opt, h)
         _, k, values, opt, h = best
         self.start(k)  # its flip and z0
-        self.orientation_margin = (max(scores) - min(scores)) / max(min(scores), 1e-9)
+        other = [sc for sc, f in zip(scores, facing) if math.cos(f - facing[k]) < 0]  # the body facing the other way
+        self.orientation_margin = (min(other) - best[0]) / max(best[0], 1e-9) if other else float("nan")
         self._set_variables(values)
         return h, opt
 
