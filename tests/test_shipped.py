@@ -1,6 +1,7 @@
 """The weights that ship in the package load strictly, match the Anny body, and capture."""
 
 import numpy as np
+import pytest
 
 from primocap.model.checkpoint import load_encoder, load_prior
 from primocap.model.shipped import ASSETS, shipped_capture_prior_path, shipped_encoder_path
@@ -37,7 +38,6 @@ def test_shipped_models_load_and_capture(anny_decimated, anny_full):
 
 def test_load_models_refuses_an_encoder_of_another_prior(tmp_path):
     """An encoder names the SHA-256 of the prior it was trained into; load_models checks it."""
-    import pytest
 
     from primocap.errors import PrimocapError
     from primocap.evaluate.models import load_models
@@ -53,3 +53,36 @@ def test_load_models_refuses_an_encoder_of_another_prior(tmp_path):
     )
     m = load_models(encoder=tmp_path / "same.safetensors")
     assert m.pose_vae is None and m.single_code is None and "CC-BY-NC-4.0" in m.licence
+
+
+@pytest.mark.slow
+def test_shipped_models_face_a_person_standing_still_the_right_way(anny_decimated, anny_full):
+    """The sample clip (CMU skeleton, not a training source) with its first frame held for 4 s,
+    1000 points at 10 fps, default capture: the body faces the right way (root within 30 deg)."""
+    from dataclasses import replace
+
+    import roma
+    import torch
+
+    from primocap.capture.capture import CaptureSettings, capture
+    from primocap.cli import load_motion_any
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.evaluate.models import load_models
+
+    m = load_models()
+    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
+    T = 135
+    still = replace(
+        motion,
+        timestamps=np.arange(T) / 30.0,
+        rotations=np.repeat(motion.rotations[:1], T, 0),
+        trans=np.repeat(motion.trans[:1], T, 0),
+    )
+    seq, gt = synthesize(still, anny_full, SynthSettings(points=1000, fps=10, duration=4.0, seed=0))
+    r = capture(
+        seq, m.prior, m.encoder, m.norm, m.body, m.body_full, CaptureSettings(), gt["timestamps"], progress=False
+    )
+    err = roma.rotmat_geodesic_distance(
+        torch.as_tensor(r.rotations[:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float()
+    )
+    assert float(err.mean()) * 57.2958 < 30
