@@ -10,7 +10,6 @@ front/back readings (the one capture's front/back probe can keep), degrees.
 from __future__ import annotations
 
 import argparse
-import math
 
 import numpy as np
 import torch
@@ -27,6 +26,7 @@ def main():
     torch.set_num_threads(a.threads)
     from primocap.data.prepare import MotionCache
     from primocap.evaluate.models import load_models
+    from primocap.geometry.rotations import angle_between
     from primocap.train.data import WindowSampler
     from primocap.train.mapping import TrainMappingConfig, make_batch
 
@@ -39,8 +39,7 @@ def main():
         for i in range(a.batches):
             b, p, mask, _ = make_batch(val, body, body.faces(), m.norm, body.modelled_indices, cfg, 10_000_000 + i)
             h = m.encoder.hypotheses(p, mask, b.t, gen=torch.Generator().manual_seed(0))[0]
-            d = (h - b.heading[:, None]).remainder(2 * math.pi)
-            err = torch.rad2deg(torch.minimum(d, 2 * math.pi - d))
+            err = torch.rad2deg(angle_between(h, b.heading[:, None]))
             first += err[:, 0].tolist()
             better += err.min(1).values.tolist()
     first, better = np.array(first), np.array(better)

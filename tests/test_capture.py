@@ -879,7 +879,7 @@ def test_capture_reports_the_orientation_margin_and_warns_when_small(models, seq
 def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
     """Starts: reading 1, reading 2 (h + pi, its own codes), and reading 1 with the body turned
     round about its root (a person walking backwards); the last one only with flip_first_reading."""
-    from primocap.capture.capture import WindowFit
+    from primocap.capture.capture import WindowFit, start_count
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.config import preset
     from primocap.model.prior import MotionPrior
@@ -897,3 +897,4 @@ def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
     assert not torch.equal(z2, z1)  # reading 2 has codes of its own
     off = WindowFit(prior, enc, _dec, Normalisation(), seq, idx, t0, t1, CaptureSettings(flip_first_reading=False))
     assert len(off.starts) == 2
+    assert start_count(enc, CaptureSettings()) == 3 and start_count(enc, CaptureSettings(flip_first_reading=False)) == 2

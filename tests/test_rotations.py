@@ -259,3 +259,34 @@ def test_slerp_endpoints_and_midpoint():
     d0 = rotmat_to_axis_angle(mid.transpose(-1, -2) @ R0).norm(dim=-1)
     d1 = rotmat_to_axis_angle(mid.transpose(-1, -2) @ R1).norm(dim=-1)
     torch.testing.assert_close(d0, d1, atol=1e-8, rtol=0)
+
+
+def test_turn_about_z_matches_a_loop():
+    from primocap.geometry.rotations import rotation_z, turn_about_z
+
+    g = torch.Generator().manual_seed(0)
+    angle = torch.randn(3, generator=g, dtype=torch.float64)
+    for shape in ((3, 3), (3, 4, 3), (3, 2, 5, 3)):
+        x = torch.randn(*shape, generator=g, dtype=torch.float64)
+        got = turn_about_z(x, angle)
+        for b in range(3):
+            want = (rotation_z(angle[b]) @ x[b].reshape(-1, 3).T).T.reshape(x[b].shape)
+            torch.testing.assert_close(got[b], want)
+
+
+def test_rotation_angle_and_angle_between():
+    import roma
+
+    from primocap.geometry.rotations import angle_between, rotation_angle
+
+    g = torch.Generator().manual_seed(1)
+    Ra = roma.rotvec_to_rotmat(torch.randn(50, 3, generator=g, dtype=torch.float64))
+    Rb = roma.rotvec_to_rotmat(torch.randn(50, 3, generator=g, dtype=torch.float64))
+    torch.testing.assert_close(rotation_angle(Ra, Rb), roma.rotmat_geodesic_distance(Ra, Rb))
+    assert float(rotation_angle(Ra, Ra).max()) < 1e-6
+    a = torch.tensor([0.1, 3.0, -3.0, 7.0, 0.0], dtype=torch.float64)
+    b = torch.tensor([-0.1, -3.0, 3.0, 0.0, torch.pi], dtype=torch.float64)
+    want = torch.tensor(
+        [0.2, 2 * torch.pi - 6.0, 2 * torch.pi - 6.0, 7.0 - 2 * torch.pi, torch.pi], dtype=torch.float64
+    )
+    torch.testing.assert_close(angle_between(a, b), want)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 
 from primocap.body.base import forward_kinematics
-from primocap.geometry.rotations import sixd_to_rotmat
+from primocap.geometry.rotations import rotation_angle, sixd_to_rotmat
 
 
 def full_rotations(pose6d: torch.Tensor, modelled: list[int], num_joints: int) -> torch.Tensor:
@@ -46,11 +46,10 @@ def motion_errors(body, pred6d, pred_trans, gt6d, gt_trans, beta) -> dict[str, f
     jg = posed_joints(body, gt6d, gt_trans.float(), beta)
     local6d = torch.cat([gt6d[..., :1, :], pred6d[..., 1:, :]], dim=-2)
     jl = posed_joints(body, local6d, gt_trans.float(), beta)
-    Rp, Rg = sixd_to_rotmat(pred6d[..., 0, :]), sixd_to_rotmat(gt6d[..., 0, :])
-    cos = (((Rp.transpose(-1, -2) @ Rg).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    root_angle = rotation_angle(sixd_to_rotmat(pred6d[..., 0, :]), sixd_to_rotmat(gt6d[..., 0, :]))
     return {
         "mpjpe_mm": float((jp - jg).norm(dim=-1).mean() * 1000),
         "local_mm": float((jl - jg).norm(dim=-1).mean() * 1000),
         "root_mm": float((jp[..., 0, :] - jg[..., 0, :]).norm(dim=-1).mean() * 1000),
-        "root_deg": float(torch.rad2deg(torch.arccos(cos)).mean()),
+        "root_deg": float(torch.rad2deg(root_angle).mean()),
     }

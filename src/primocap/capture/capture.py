@@ -59,11 +59,12 @@ class CaptureSettings:
     """Global turns, evenly spaced from the starting heading (the encoder's reading, or 0), tried
     before optimising (the best by Chamfer is kept); 1 to disable."""
     flip_probe_iters: int = 20
-    """Beyond the paper: the latent fit is started twice, from the encoder's two front/back
-    readings (an encoder that reads the heading) or with the body as decoded and turned half-way
-    round about its own vertical axis (its trajectory kept), for this many iterations each; the
-    lower Chamfer goes on. Guards against front/back flips, e.g. a person walking backwards that
-    the encoder reads as walking forwards (0: the encoder's first reading, or the body as decoded)."""
+    """Beyond the paper: the latent fit is started from each front/back hypothesis, the encoder's
+    two readings (an encoder that reads the heading; see ``flip_first_reading`` for a third) or
+    the body as decoded and turned half-way round about its own vertical axis (its trajectory
+    kept), for this many iterations each; the lowest Chamfer goes on. Guards against front/back
+    flips, e.g. a person walking backwards that the encoder reads as walking forwards (0: the
+    encoder's first reading, or the body as decoded)."""
     flip_first_reading: bool = True
     """With an encoder that reads the heading, also start from its first reading with the body
     turned half-way round about its root and the trajectory kept (a person walking backwards,
@@ -194,6 +195,16 @@ def _subsample(points: list[np.ndarray], k: int, rng) -> list[np.ndarray]:
     return [p if len(p) <= k else p[rng.choice(len(p), k, replace=False)] for p in points]
 
 
+def reads_heading(encoder) -> bool:
+    """Whether ``encoder`` (or None) reads the heading and root centre (:class:`primocap.model.pointnet.PointEncoderConfig`)."""
+    return encoder is not None and encoder.pcfg.heading
+
+
+def start_count(encoder, s: CaptureSettings) -> int:
+    """How many starting hypotheses :class:`WindowFit` tries with the front/back probe."""
+    return 3 if reads_heading(encoder) and s.flip_first_reading else 2
+
+
 class WindowFit:
     """Latent fit of one window (holds its variables; the models stay stateless)."""
 
@@ -216,20 +227,19 @@ class WindowFit:
         self.center = cloud_centre(buf, mask)[0]  # as in training: the encoder reads clouds relative to it
         buf = torch.where(mask[..., None], (buf - self.center) / norm.trans_scale, 0.0)
         # the starting hypotheses (z0, yaw, offset, flip), each a front/back reading of the window
-        zero = (torch.zeros(3), 0.0)
-        if encoder is None:  # no point-cloud encoder: start from the prior's mean, z = 0
-            z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim)
-            self.starts = [(z, 0.0, *zero), (z, 0.0, torch.zeros(3), math.pi)]
-        elif getattr(encoder.pcfg, "heading", False):  # the encoder reads heading and centre
+        if reads_heading(encoder):  # the encoder reads heading and centre
             with torch.no_grad():
                 h, mu, _, c = encoder.hypotheses(buf, mask, self.t_in[None], gen=torch.Generator().manual_seed(s.seed))
             self.starts = [(mu[0, k], float(h[0, k]), c[0, k] * norm.trans_scale, 0.0) for k in range(2)]
             if s.flip_first_reading:  # the first reading's motion with the body turned round (walking backwards)
                 self.starts.append((mu[0, 0], float(h[0, 0]), c[0, 0] * norm.trans_scale, math.pi))
-        else:  # an encoder in a prior's latent space without heading: the body turned by pi
-            with torch.no_grad():
-                mu, _ = encoder(buf, mask, self.t_in[None])
-            self.starts = [(mu[0], 0.0, *zero), (mu[0], 0.0, torch.zeros(3), math.pi)]
+        else:  # the decoded body and it turned by pi; z = 0 (the prior's mean) without an encoder
+            if encoder is None:
+                z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim)
+            else:
+                with torch.no_grad():
+                    z = encoder(buf, mask, self.t_in[None])[0][0]
+            self.starts = [(z, 0.0, torch.zeros(3), flip) for flip in (0.0, math.pi)]
         self.z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim, requires_grad=True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
         self.offset = torch.zeros(3, requires_grad=True)
@@ -517,9 +527,8 @@ def capture(
             )
     total_iters = s.iters + s.refine_iters
     unfold_extra = (2 ** len(unfold_joints(body, s.unfold)) - 1) * min(s.unfold_probe_iters, s.refine_iters)
-    bar_iters = (
-        total_iters + min(s.flip_probe_iters, s.iters) + unfold_extra
-    )  # the probes run their steps more than once
+    # the probes run their steps once per start or combination
+    bar_iters = total_iters + (start_count(encoder, s) - 1) * min(s.flip_probe_iters, s.iters) + unfold_extra
     bar = tqdm(
         total=len(windows) * bar_iters,
         desc="capture",

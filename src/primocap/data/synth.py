@@ -223,6 +223,16 @@ def synthesize(motion: Motion, body: BodyModel, s: SynthSettings) -> tuple[Point
 ADULT_AGE = (0.5, 1.0)  # Anny's age phenotype range drawn by --shape random
 
 
+def random_adult_phenotypes(rng: np.random.Generator, size: int | None = None) -> np.ndarray:
+    """Anny phenotypes as ``--shape random`` draws them: each uniform in [0.05, 0.95], the age an
+    adult's; (6,), or (size, 6)."""
+    from primocap.body.anny import PHENOTYPE_LABELS
+
+    phen = rng.uniform(0.05, 0.95, (len(PHENOTYPE_LABELS),) if size is None else (size, len(PHENOTYPE_LABELS)))
+    phen[..., PHENOTYPE_LABELS.index("age")] = rng.uniform(*ADULT_AGE, size)
+    return phen
+
+
 def reshaped(motion: Motion, body: BodyModel, spec: str, seed: int = 0) -> Motion:
     """``motion`` on the body shape ``spec`` (see :attr:`SynthSettings.shape`)."""
     from dataclasses import replace
@@ -234,9 +244,7 @@ def reshaped(motion: Motion, body: BodyModel, spec: str, seed: int = 0) -> Motio
         raise PrimocapError(f"--shape sets Anny phenotypes; the body is {body.body_id}")
     phen = beta_to_phenotype(torch.as_tensor(motion.shape, dtype=torch.float64)).numpy()
     if spec.strip().lower() == "random":
-        rng = np.random.default_rng([int(seed), 31])
-        phen = rng.uniform(0.05, 0.95, len(PHENOTYPE_LABELS))
-        phen[PHENOTYPE_LABELS.index("age")] = rng.uniform(*ADULT_AGE)
+        phen = random_adult_phenotypes(np.random.default_rng([int(seed), 31]))
     else:
         for part in spec.split(","):
             name, _, val = part.partition("=")

@@ -19,6 +19,7 @@ from tqdm import tqdm
 from primocap.capture.capture import CaptureSettings
 from primocap.errors import PrimocapError
 from primocap.evaluate.models import Models
+from primocap.geometry.rotations import rotation_angle
 
 #: the paper's Table 1 (Chamfer, mm): {method: {(points, fps): value}}
 PAPER_TABLE1 = {
@@ -99,10 +100,9 @@ def score(result: dict, gt: dict, body_full) -> dict:
         V = torch.cat([body_full(sh, R[a : a + 64], T[a : a + 64]).vertices for a in range(0, len(R), 64)])
         h = body_full.height(torch.stack([sh[0].float(), torch.as_tensor(gt["shape"], dtype=torch.float32)]))
     gt_v = torch.as_tensor(gt["vertices"])
-    Rg = torch.as_tensor(gt["rotations"][:, 0], dtype=torch.float64)
-    cos = ((R[:, 0].double().transpose(-1, -2) @ Rg).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    root_angle = rotation_angle(R[:, 0].double(), torch.as_tensor(gt["rotations"][:, 0], dtype=torch.float64))
     return {
-        "root_deg": float(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).mean()),
+        "root_deg": float(torch.rad2deg(root_angle).mean()),
         "chamfer_mm": surface_chamfer_mm(V, gt_v, body_full.faces(), gt["faces"]),
         "vertex_error_mm": vertex_error_mm(V, gt_v),
         "vertex_error_area_mm": area_vertex_error_mm(V, gt_v, body_full.faces()),

@@ -110,6 +110,27 @@ def rotation_z(angle: torch.Tensor) -> torch.Tensor:
     return torch.stack([c, -s, z, s, c, z, z, z, o], dim=-1).reshape(*angle.shape, 3, 3)
 
 
+def turn_about_z(x: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Points or vectors (B, ..., 3) turned about the vertical by ``angle`` (B,) radians, one angle
+    per leading index: x @ rotation_z(angle)^T."""
+    Rt = rotation_z(angle).transpose(-1, -2)
+    if x.dim() == 2:
+        return (x[:, None] @ Rt)[:, 0]
+    return x @ Rt.reshape(Rt.shape[0], *([1] * (x.dim() - 3)), 3, 3)
+
+
+def rotation_angle(Ra: torch.Tensor, Rb: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) x2 -> (...,) the geodesic angle between two rotations (radians)."""
+    cos = ((Ra.transpose(-1, -2) @ Rb).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return torch.arccos(cos.clamp(-1, 1))
+
+
+def angle_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Angles (radians, broadcast) -> their absolute difference on the circle, in [0, pi]."""
+    d = (a - b).remainder(2 * torch.pi)
+    return torch.minimum(d, 2 * torch.pi - d)
+
+
 def heading(R: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) -> (...,) heading: the angle of the rotation's twist about +z (radians).
 

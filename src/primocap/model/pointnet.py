@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from primocap.geometry.rotations import rotation_z
+from primocap.geometry.rotations import turn_about_z
 from primocap.model.config import PriorConfig
 from primocap.model.layers import SequenceToPrimitives
 
@@ -110,10 +110,9 @@ class PointCloudEncoder(nn.Module):
         h = heading_pair(self.read(sub, smask, t, fmask)[2])
         mus, lvs, cs = [], [], []
         for k in range(2):
-            Rt = rotation_z(-h[:, k])  # (B, 3, 3): clouds -> canonical frame
-            mu, lv, out = self.read(pts @ Rt[:, None].transpose(-1, -2), pmask, t, fmask)
+            mu, lv, out = self.read(turn_about_z(pts, -h[:, k]), pmask, t, fmask)  # clouds -> canonical frame
             c = torch.cat([out[:, 4:6], torch.zeros_like(out[:, :1])], -1)
-            mus.append(mu), lvs.append(lv), cs.append((Rt.transpose(-1, -2) @ c[..., None])[..., 0])
+            mus.append(mu), lvs.append(lv), cs.append(turn_about_z(c, h[:, k]))
         return h, torch.stack(mus, 1), torch.stack(lvs, 1), torch.stack(cs, 1)
 
 

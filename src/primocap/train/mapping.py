@@ -12,7 +12,6 @@ Same run-folder layout, resume and logging as :mod:`primocap.train.prior`.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ from tqdm import tqdm
 
 from primocap.body.metrics import full_rotations
 from primocap.errors import PrimocapError
-from primocap.geometry.rotations import rotation_z
+from primocap.geometry.rotations import angle_between, rotation_z, turn_about_z
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 from primocap.model.checkpoint import file_sha256, load_encoder, load_prior, save_checkpoint
 from primocap.model.config import Normalisation
@@ -195,15 +194,14 @@ def random_shapes(body, beta: torch.Tensor, prob: float, rng) -> tuple[torch.Ten
     random``) and the leg-length ratio that scales its motion: (beta (B, S), scale (B,)), or None
     (no window drawn, or not an Anny body)."""
     from primocap.body.anny import PHENOTYPE_LABELS, phenotype_to_beta
-    from primocap.data.synth import ADULT_AGE
+    from primocap.data.synth import random_adult_phenotypes
 
     if not body.body_id.startswith("anny") or body.shape_dim != len(PHENOTYPE_LABELS):
         return None
     pick = torch.as_tensor(rng.random(len(beta)) < prob)
     if not bool(pick.any()):
         return None
-    phen = rng.uniform(0.05, 0.95, (len(beta), len(PHENOTYPE_LABELS)))
-    phen[:, PHENOTYPE_LABELS.index("age")] = rng.uniform(*ADULT_AGE, len(beta))
+    phen = random_adult_phenotypes(rng, len(beta))
     new = torch.where(pick[:, None], phenotype_to_beta(torch.as_tensor(phen)).float(), beta)
     with torch.no_grad():
         scale = body.leg_length(new) / body.leg_length(beta)
@@ -281,11 +279,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
         gen = torch.Generator().manual_seed(cfg.seed * 104729 + step)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             terms = mapping_losses(enc, cfg, (mu, lv), batch, pts, mask, centre, gen)
-        loss = (
-            terms["kl"] + cfg.heading_weight * terms["heading"] + cfg.centre_weight * terms["centre"]
-            if cfg.heading
-            else terms["kl"]
-        )
+        loss = terms["total"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(enc.parameters(), 1.0)
@@ -329,21 +323,24 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
 def mapping_losses(enc, cfg: TrainMappingConfig, target, batch, pts, mask, centre, gen) -> dict[str, torch.Tensor]:
     """Eq. 5's KL to the parametric encoder's Gaussians ``target`` (mu, logvar), and with
     ``cfg.heading`` the heading error (on the clouds as given) and the root-centre error (on the
-    clouds turned to the true heading plus jitter, which also give the codes)."""
+    clouds turned to the true heading plus jitter, which also give the codes); ``total``: their
+    weighted sum, the training loss."""
     mu, lv = target
     if not cfg.heading:
         mu2, lv2 = enc(pts, mask, batch.t)
-        return {"kl": kl_gaussians(mu, lv, mu2.float(), lv2.float())}
+        kl = kl_gaussians(mu, lv, mu2.float(), lv2.float())
+        return {"kl": kl, "total": kl}
     h = batch.heading.float()
     sub, smask = subsample_points(pts, mask, enc.pcfg.heading_points, gen)
     out1 = enc.read(sub, smask, batch.t)[2].float()
     heading = (out1[:, :4] - heading_targets(h)).pow(2).sum(-1).mean()
     hc = h + torch.randn(h.shape, generator=gen) * cfg.heading_jitter
-    Rt = rotation_z(-hc)
-    mu2, lv2, out2 = enc.read(pts @ Rt[:, None].transpose(-1, -2), mask, batch.t)
-    root = (Rt @ (-centre)[..., None])[..., 0]  # root centre from the clouds' centre, turned frame
+    mu2, lv2, out2 = enc.read(turn_about_z(pts, -hc), mask, batch.t)
+    root = turn_about_z(-centre, -hc)  # root centre from the clouds' centre, turned frame
     centre_err = (out2.float()[:, 4:6] - root[:, :2]).pow(2).sum(-1).mean()
-    return {"kl": kl_gaussians(mu, lv, mu2.float(), lv2.float()), "heading": heading, "centre": centre_err}
+    kl = kl_gaussians(mu, lv, mu2.float(), lv2.float())
+    total = kl + cfg.heading_weight * heading + cfg.centre_weight * centre_err
+    return {"kl": kl, "heading": heading, "centre": centre_err, "total": total}
 
 
 @torch.no_grad()
@@ -359,9 +356,7 @@ def validate(enc, prior, batch_pts, norm: Normalisation) -> dict[str, float]:
     h, m2, l2, c = enc.hypotheses(pts, mask, batch.t, gen=torch.Generator().manual_seed(0))
     kl = torch.stack([kl_gaussians(m1, l1, m2[:, k], l2[:, k], reduce=False) for k in range(2)], 1)  # (B, 2)
     best = kl.argmin(1)
-    err = torch.rad2deg(
-        (h - batch.heading[:, None]).remainder(2 * math.pi).sub(math.pi).abs().sub(math.pi).abs()
-    )  # (B, 2)
+    err = torch.rad2deg(angle_between(h, batch.heading[:, None]))  # (B, 2)
     b = torch.arange(len(best))
     cerr = (c[b, best, :2] - (-centre)[:, :2]).norm(dim=-1) * norm.trans_scale * 1000
     return {
