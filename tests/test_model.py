@@ -195,6 +195,67 @@ def test_blending_weights_formula(prior):
     torch.testing.assert_close(dec.trans, (w[..., None] * dec.seg_trans).sum(1), atol=1e-5, rtol=0)
 
 
+def test_top_k_blend_decodes_the_k_largest_masks_at_each_frame():
+    """blend_top_k: per frame, the k primitives of largest mask, blended by their renormalised
+    masks (a naive reference built from the full decoder's segments)."""
+    torch.manual_seed(0)
+    cfg = _cfg(num_primitives=6)
+    full_mod = ImplicitDecoder(cfg)
+    top_mod = ImplicitDecoder(_cfg(num_primitives=6, blend_top_k=2))
+    top_mod.load_state_dict(full_mod.state_dict())
+    z, beta = _z(2, cfg, seed=3) * 3, torch.randn(2, S)
+    t = torch.linspace(-0.1, 1.1, 17).expand(2, 17)
+    with torch.no_grad():
+        full, top = full_mod(z, beta, t), top_mod(z, beta, t)
+    assert top.seg_pose6d.shape == (2, 2, 17, J, 6) and top.masks.shape == (2, 2, 17)
+    for b in range(2):
+        for f in range(17):
+            keep = full.masks[b, :, f].argsort(descending=True)[:2]
+            torch.testing.assert_close(top.masks[b, :, f], full.masks[b, keep, f], atol=1e-6, rtol=1e-5)
+            torch.testing.assert_close(top.seg_pose6d[b, :, f], full.seg_pose6d[b, keep, f], atol=1e-5, rtol=1e-5)
+            w = full.masks[b, keep, f] / full.masks[b, keep, f].sum()
+            ref = (w[:, None, None] * full.seg_pose6d[b, keep, f]).sum(0)
+            torch.testing.assert_close(top.pose6d[b, f], ref, atol=1e-5, rtol=1e-5)
+            ref_t = (w[:, None] * full.seg_trans[b, keep, f]).sum(0)
+            torch.testing.assert_close(top.trans[b, f], ref_t, atol=1e-5, rtol=1e-5)
+    # k >= m is the full decoder
+    same = ImplicitDecoder(_cfg(num_primitives=6, blend_top_k=6))
+    same.load_state_dict(full_mod.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(same(z, beta, t).pose6d, full.pose6d)
+
+
+def test_top_4_blend_is_the_full_blend_with_default_segments():
+    """The claim in PriorConfig.blend_top_k: with segments of the default length, the primitives
+    beyond the 4 of largest mask weigh less than 1e-6 at any frame, so top-4 decodes as all m."""
+    m = 16
+    d = torch.full((m,), 1.0 / m)
+    centre = (torch.arange(m) + 0.5) / m
+    t = torch.linspace(0, 1, 2001)
+    logits = -(((t[None] - centre[:, None]) / (d[:, None] / 2)) ** 2)
+    w = torch.softmax(logits.double(), 0)
+    dropped = w.sort(0, descending=True).values[4:].sum(0)
+    assert float(dropped.max()) < 1e-6
+    torch.manual_seed(0)
+    cfg = _cfg(num_primitives=m)
+    full_mod, top_mod = ImplicitDecoder(cfg), ImplicitDecoder(_cfg(num_primitives=m, blend_top_k=4))
+    top_mod.load_state_dict(full_mod.state_dict())
+    z = torch.zeros(2, m, cfg.latent_dim)  # the initial durations: near 1/m
+    beta, tt = torch.randn(2, S), torch.rand(2, 40)
+    with torch.no_grad():
+        torch.testing.assert_close(top_mod(z, beta, tt).pose6d, full_mod(z, beta, tt).pose6d, atol=1e-5, rtol=0)
+
+
+def test_top_k_blend_gradcheck():
+    torch.manual_seed(0)
+    cfg = _cfg(num_primitives=5, blend_top_k=3, dropout=0.0)
+    dec_mod = ImplicitDecoder(cfg).double()
+    z = (_z(1, cfg, seed=2, dtype=torch.float64) * 2).requires_grad_()
+    beta = torch.randn(1, S, dtype=torch.float64)
+    t = torch.tensor([[0.05, 0.31, 0.52, 0.77, 0.93]], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda z: dec_mod(z, beta, t).pose6d, (z,), eps=1e-6, atol=1e-5)
+
+
 def test_fixed_segments():
     torch.manual_seed(0)
     cfg = _cfg(fixed_segments=True)

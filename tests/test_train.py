@@ -593,6 +593,18 @@ def test_init_fine_tunes_from_a_checkpoint(prior_run, cache_val, tmp_path, body)
     assert _steps(out) == [1]
     with pytest.raises(PrimocapError, match="another model config"):
         train_prior(_tiny_prior_cfg(cache_val, tmp_path / "ft2", preset="ablation-m4", init=src))
+    # a field that changes decoding only (DECODING_FIELDS) may differ; a size may not
+    from primocap.model.config import PriorConfig
+    from primocap.model.prior import MotionPrior
+    from primocap.train.prior import init_weights
+
+    meta, _ = read_checkpoint(src)
+    top = {**meta["config"], "blend_top_k": 2}
+    model = MotionPrior(PriorConfig(**top))
+    init_weights(model, src, top, body)
+    torch.testing.assert_close(model.state_dict()["decoder.segment.0.weight"], w0["decoder.segment.0.weight"])
+    with pytest.raises(PrimocapError, match="another model config"):
+        init_weights(model, src, {**top, "dropout": 0.3}, body)
     # the encoder: init from an encoder of the same prior; a prior checkpoint is not an encoder
     enc_run = tmp_path / "map"
     train_mapping(_tiny_mapping_cfg(src, cache_val, enc_run))

@@ -43,6 +43,11 @@ class PriorConfig:
     """Frequencies of the encoders' absolute-time encoding (None: ``time_frequencies``)."""
     segment_time: bool = False
     """Encode the decoder's local time t - tau_i in units of a default segment (times m)."""
+    blend_top_k: int = 0
+    """Decode and blend, at each frame, only the k primitives of largest mask (0: all m, as in the
+    paper). The others' weights are dropped: with segments of the default length, the primitives
+    beyond a frame's 4 of largest mask weigh less than 1e-6 together (``tests/test_model.py``),
+    and the decoder's cost falls by about m / k."""
     num_joints: int = 21
     """Modelled joints (set from the body model)."""
     shape_dim: int = 6
@@ -56,6 +61,10 @@ class PriorConfig:
     def absolute_time_frequencies(self) -> int:
         return self.time_frequencies if self.encoder_time_frequencies is None else self.encoder_time_frequencies
 
+
+DECODING_FIELDS = ("blend_top_k",)
+"""PriorConfig fields that change how a prior decodes but not its weights (``train prior --init``
+may change them)."""
 
 # primitives anchored in time (the recipe of the trained presets; all off reproduces the first prior)
 ANCHORED = dict(
@@ -82,7 +91,7 @@ PRESETS: dict[str, PriorConfig] = {
     # trains on two CPU cores (the shipped prior)
     "cpu": PriorConfig(**_CPU),
     # twice the primitives at half the code size (primitives of 0.25 s on 4 s windows)
-    "cpu-m16": PriorConfig(**_CPU | {"num_primitives": 16, "latent_dim": 32}),
+    "cpu-m16": PriorConfig(**_CPU | {"num_primitives": 16, "latent_dim": 32, "blend_top_k": 4}),
     # the first shipped prior's architecture (no time anchoring, no dropout)
     "cpu-v1": PriorConfig(
         **{**_CPU, "dropout": 0.0, **{k: PriorConfig.__dataclass_fields__[k].default for k in ANCHORED}}

@@ -30,9 +30,10 @@ class Decoded:
         pose6d: (B, n, J, 6) blended local rotations (6D, not yet orthonormalised).
         rotations: (B, n, J, 3, 3) orthonormalised rotations.
         trans: (B, n, 3) normalised root translation.
-        seg_pose6d: (B, m, n, J, 6) per-segment poses after R_i.
-        seg_trans: (B, m, n, 3) per-segment translations after R_i.
-        masks: (B, m, n) Gaussian temporal masks G_i(t).
+        seg_pose6d: (B, k, n, J, 6) per-segment poses after R_i of the k primitives decoded at
+            each frame (k = m, or ``PriorConfig.blend_top_k``: those of largest mask at that frame).
+        seg_trans: (B, k, n, 3) their translations after R_i.
+        masks: (B, k, n) their Gaussian temporal masks G_i(t).
         durations: (B, m) d_i; starts: (B, m) tau_i (normalised time).
     """
 
@@ -104,32 +105,47 @@ class ImplicitDecoder(nn.Module):
         n = t.shape[1]
         J = self.cfg.num_joints
         d, tau, R, offs = self.segments(z, beta)
-        local_t = t[:, None, :] - tau[:, :, None]  # (B, m, n)
+        center = tau + d / 2
+        logits = -(((t[:, None, :] - center[:, :, None]) / (d[:, :, None] / 2)) ** 2)  # (B, m, n)
+        k = self.cfg.blend_top_k
+        if 0 < k < m:  # decode, at each frame, only the k primitives of largest mask
+            idx = logits.topk(k, dim=1).indices  # (B, k, n)
+            logits = logits.gather(1, idx)
+            zf, tau_f, R_f, offs_f = (at_frames(x, idx) for x in (z, tau, R, offs))
+        else:
+            k = m
+            zf, tau_f, R_f, offs_f = (
+                z[:, :, None].expand(-1, -1, n, -1),
+                tau[:, :, None],
+                R[:, :, None],
+                offs[:, :, None],
+            )
+        local_t = t[:, None, :] - tau_f  # (B, k, n)
         if self.cfg.segment_time:  # in units of a default segment, so the low frequencies vary within one
             local_t = local_t * m
         inp = torch.cat(
-            [
-                z[:, :, None].expand(-1, -1, n, -1),
-                beta[:, None, None].expand(-1, m, n, -1),
-                time_encoding(local_t, self.cfg.time_frequencies),
-            ],
-            dim=-1,
+            [zf, beta[:, None, None].expand(-1, k, n, -1), time_encoding(local_t, self.cfg.time_frequencies)], dim=-1
         )
-        out = self.primitive(inp)  # (B, m, n, 6J + 3)
-        pose = out[..., : 6 * J].reshape(B, m, n, J, 6) + self.identity6d
+        out = self.primitive(inp)  # (B, k, n, 6J + 3)
+        pose = out[..., : 6 * J].reshape(B, k, n, J, 6) + self.identity6d
         tr = out[..., 6 * J :]
         # R_i: segment space -> input space, on the root orientation and the translation
-        Rb = R[:, :, None]  # (B, m, 1, 3, 3)
-        root = pose[..., 0, :].reshape(B, m, n, 2, 3)
-        root = (Rb[:, :, :, None] @ root[..., None]).squeeze(-1).reshape(B, m, n, 6)
+        root = pose[..., 0, :].reshape(B, k, n, 2, 3)
+        root = (R_f[:, :, :, None] @ root[..., None]).squeeze(-1).reshape(B, k, n, 6)
         pose = torch.cat([root[..., None, :], pose[..., 1:, :]], dim=-2)
-        tr = (Rb @ tr[..., None]).squeeze(-1) + offs[:, :, None]
-        center = tau + d / 2
-        logits = -(((t[:, None, :] - center[:, :, None]) / (d[:, :, None] / 2)) ** 2)  # (B, m, n)
+        tr = (R_f @ tr[..., None]).squeeze(-1) + offs_f
         w = torch.softmax(logits, dim=1)
         pose6d = (w[..., None, None] * pose).sum(1)
         trans = (w[..., None] * tr).sum(1)
         return Decoded(pose6d, sixd_to_rotmat(pose6d), trans, pose, tr, logits.exp(), d, tau)
+
+
+def at_frames(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Per-primitive values x (B, m, ...) picked per frame by idx (B, k, n) -> (B, k, n, ...)."""
+    B, k, n = idx.shape
+    rest = x.shape[2:]
+    full = x[:, :, None].expand(B, x.shape[1], n, *rest)
+    return full.gather(1, idx.reshape(B, k, n, *[1] * len(rest)).expand(B, k, n, *rest))
 
 
 class MotionPrior(nn.Module):

@@ -37,13 +37,13 @@ def prior_losses(
         dec: decoder output at the input timestamps; pose6d (B, n, J, 6), trans (B, n, 3) ground truth.
         vertex_term, joint_term: optional precomputed squared position errors (scalars, m^2).
     """
-    m = dec.seg_pose6d.shape[1]
+    m = dec.durations.shape[1]
     rec_pose = (dec.pose6d - pose6d).pow(2).mean()
     rec_trans = (dec.trans - trans).pow(2).mean()
     seg_err = (dec.seg_pose6d - pose6d[:, None]).pow(2).mean((-1, -2)) + w.trans * (dec.seg_trans - trans[:, None]).pow(
         2
     ).mean(-1)
-    segment = (dec.masks * seg_err).mean()
+    segment = (dec.masks * seg_err).sum(1).mean() / m  # mean over all m (masks of primitives not decoded: ~0)
     kl = kl_standard_normal(mu, logvar)
     reg = (dec.durations - 1.0 / m).pow(2).sum(-1).mean()
     anneal = min(1.0, step / w.kl_anneal_steps) if w.kl_anneal_steps > 0 else 1.0

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +34,7 @@ from primocap.model.pointnet import (
     subsample_points,
 )
 from primocap.model.prior import kl_gaussians
+from primocap.runtime import configure_cpu, native_bf16
 from primocap.train.data import WindowSampler
 from primocap.train.runstate import (
     clear_run,
@@ -94,7 +95,8 @@ class TrainMappingConfig:
     log_every: int = 25
     seed: int = 0
     max_minutes: float | None = None
-    bf16: bool = True
+    bf16: bool = field(default_factory=native_bf16)
+    """bf16 autocast on CPU; by default on where the CPU has native bf16 (:func:`primocap.runtime.native_bf16`)."""
     resume: bool = False
     force: bool = False
     init: Path | None = None
@@ -213,8 +215,7 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
     from primocap.data.prepare import MotionCache
     from primocap.model.checkpoint import prior_meta
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    configure_cpu(cfg.threads)
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1:
         raise PrimocapError("--steps and --batch-size must be >= 1")

@@ -23,8 +23,9 @@ from primocap.body.metrics import full_rotations, motion_errors, posed_joints
 from primocap.errors import PrimocapError
 from primocap.io.atomic import write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
-from primocap.model.config import Normalisation, preset
+from primocap.model.config import DECODING_FIELDS, Normalisation, preset
 from primocap.model.prior import MotionPrior
+from primocap.runtime import configure_cpu, native_bf16
 from primocap.train.data import Batch, WindowSampler
 from primocap.train.losses import LossWeights, prior_losses
 from primocap.train.runstate import (
@@ -76,8 +77,9 @@ class TrainPriorConfig:
     seed: int = 0
     max_minutes: float | None = None
     """Stop (with a checkpoint) after this much wall time."""
-    bf16: bool = True
-    """bf16 autocast on CPU (about 2x faster here)."""
+    bf16: bool = field(default_factory=native_bf16)
+    """bf16 autocast on CPU; by default on where the CPU has native bf16 (:func:`primocap.runtime.native_bf16`:
+    there about 3x faster than float32; elsewhere about 2x slower)."""
     resume: bool = False
     """Continue the run in --out from its last checkpoint."""
     force: bool = False
@@ -126,7 +128,11 @@ def init_weights(
     meta, state = read_checkpoint(path)
     if any(meta.get(k) != v for k, v in (expect or {}).items()):
         raise PrimocapError(f"--init is not a {what}", path)
-    if meta.get("config") != config:
+
+    def weights_of(c):
+        return {k: v for k, v in c.items() if k not in DECODING_FIELDS}
+
+    if weights_of(meta.get("config") or {}) != weights_of(config):
         raise PrimocapError("--init checkpoint has another model config than this run (check --preset)", path)
     if meta.get("body_model") != body.body_id:
         raise PrimocapError(f"--init checkpoint is for body {meta.get('body_model')}, not {body.body_id}", path)
@@ -140,8 +146,7 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
     from primocap.body.registry import load_body
     from primocap.data.prepare import MotionCache
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    configure_cpu(cfg.threads)
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.frames < 2:
         raise PrimocapError("--steps and --batch-size must be >= 1 and --frames >= 2")
