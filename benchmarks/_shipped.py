@@ -32,7 +32,7 @@ def nearest_frames(t_out, t_in):
 
 def looped_sample(body, seconds: float):
     """The shipped sample clip on ``body``, played back and forth (ping-pong) to last ``seconds``."""
-    from primocap.cli import load_motion_any
+    from primocap.data.load import load_motion_any
     from primocap.model.shipped import ASSETS
 
     motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", body)

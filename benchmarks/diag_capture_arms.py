@@ -1,6 +1,6 @@
 """Where a capture's arms are, frame by frame, against the ground truth (validation clips).
 
-    python benchmarks/diag_capture_arms.py --data CACHE --clip bye_happy [--settings '{"unfold": []}'] [--encoder CKPT]
+    python benchmarks/diag_capture_arms.py --data CACHE --clip bye_happy [--settings '{"unfold": false}'] [--encoder CKPT]
 
 Captures 4 s of the named validation clip at 1000 pts / 10 fps (``--settings``: CaptureSettings
 overrides) and prints, every 8th input frame, the position error (mm) of the shoulder, elbow

@@ -57,7 +57,7 @@ def main():
     from _shipped import clips_named, nearest_frames, shipped_models
 
     from primocap.capture.capture import CaptureSettings, capture
-    from primocap.cli import load_motion_any
+    from primocap.data.load import load_motion_any
     from primocap.data.prepare import MotionCache
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.evaluate.metrics import chamfer_distance

@@ -27,7 +27,7 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     from primocap.capture.capture import CaptureSettings, capture
-    from primocap.cli import load_motion_any
+    from primocap.data.load import load_motion_any
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.evaluate.benchmark import score
     from primocap.evaluate.models import load_models

@@ -43,7 +43,7 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     from primocap.body.registry import load_body
-    from primocap.cli import load_motion_any
+    from primocap.data.load import load_motion_any
     from primocap.data.prepare import MotionCache
     from primocap.evaluate.prior_eval import evaluate_prior
     from primocap.model.checkpoint import load_prior

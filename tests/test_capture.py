@@ -772,7 +772,7 @@ def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
     )
     mod = _dec.modelled_indices
     jl, jr = mod.index(left), mod.index(right)
-    assert unfold_joints(_dec, s.unfold) == sorted([jl, jr])
+    assert unfold_joints(_dec, s.unfold_labels) == sorted([jl, jr])
     with torch.no_grad():  # the fit's start: left forearm folded, right as in the clouds
         tk = torch.linspace(0, 1, len(f.dpose))
         Rk = prior.decoder(f.z[None], f.beta[None], tk[None]).rotations[0]
@@ -801,7 +801,7 @@ def test_unfold_settings_refused(models, seq, _dec, _full):
         )
     with pytest.raises(PrimocapError, match="unfold_group_s must be > 0"):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_group_s=0.0), seq.timestamps, progress=False)
-    with pytest.raises(PrimocapError, match="at most 4 unfold labels"):
+    with pytest.raises(PrimocapError, match="at most 4 unfold joints"):
         capture(
             seq,
             prior,
@@ -809,13 +809,21 @@ def test_unfold_settings_refused(models, seq, _dec, _full):
             norm,
             _dec,
             _full,
-            CaptureSettings(unfold=("l_forearm", "r_forearm", "l_shin", "r_shin", "l_hand")),
+            CaptureSettings(unfold_joints=("l_forearm", "r_forearm", "l_shin", "r_shin", "l_hand")),
             seq.timestamps,
             progress=False,
         )
     with pytest.raises(PrimocapError, match="unknown unfold label 'l_elbow'"):
         capture(
-            seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold=("l_elbow",)), seq.timestamps, progress=False
+            seq,
+            prior,
+            enc,
+            norm,
+            _dec,
+            _full,
+            CaptureSettings(unfold_joints=("l_elbow",)),
+            seq.timestamps,
+            progress=False,
         )
 
 
@@ -835,7 +843,7 @@ def test_capture_on_a_body_without_forearm_labels_skips_the_unfold_probe():
         [rng.normal(size=(60, 3)).astype(np.float32) * 0.3 for _ in range(6)], np.arange(6) / 10.0
     )
     s = CaptureSettings(iters=2, refine_iters=2, headings=1, surface_samples=100, fit_points=60, report_points=60)
-    assert unfold_joints(body, s.unfold) == []
+    assert unfold_joints(body, s.unfold_labels) == []
     res = capture(seq, prior, None, Normalisation(), body, body, s, seq.timestamps, progress=False)
     assert np.isfinite(res.chamfer_mm) and len(res.history[0]) == 4
 

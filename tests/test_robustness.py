@@ -814,10 +814,18 @@ def test_export_encrypted_npz_is_refused(tmp_path, capsys):
     assert_refused(rc, err, "export", [src], out)
 
 
-@pytest.mark.parametrize("flag, expect", [([], ["l_forearm", "r_forearm"]), (["--no-unfold"], [])])
+@pytest.mark.parametrize(
+    "flag, expect",
+    [
+        ([], (True, ["l_forearm", "r_forearm"])),
+        (["--no-unfold"], (False, ["l_forearm", "r_forearm"])),
+        (["--unfold-joints", "l_forearm"], (True, ["l_forearm"])),
+    ],
+)
 def test_cli_capture_unfold_flag_reaches_the_settings(flag, expect, files, tmp_path, capsys):
     out = tmp_path / "r.npz"
     rc, err = run_main(capsys, "capture", files.good_seq, "--out", out, "--iters", "1", "--refine-iters", "1", *flag)
     assert rc == 0, err
     with np.load(out) as z:
-        assert json.loads(str(z["settings"]))["unfold"] == expect
+        s = json.loads(str(z["settings"]))
+    assert (s["unfold"], s["unfold_joints"]) == expect

@@ -15,7 +15,7 @@ from primocap.geometry.scene import SceneCleaner, clean_scene, fit_ground_plane
 @pytest.fixture(scope="module")
 def body_frames(anny_full):
     """Clouds of the shipped sample clip: 1,000 points per frame (5 frames) and 100 (5 frames)."""
-    from primocap.cli import load_motion_any
+    from primocap.data.load import load_motion_any
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.shipped import ASSETS
 

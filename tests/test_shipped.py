@@ -10,7 +10,7 @@ from primocap.train.pose_vae import load_pose_vae
 
 def test_shipped_models_load_and_capture(anny_decimated, anny_full):
     from primocap.capture.capture import CaptureSettings, capture, output_timestamps
-    from primocap.cli import load_motion_any
+    from primocap.data.load import load_motion_any
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.config import Normalisation
 
@@ -65,7 +65,7 @@ def test_shipped_models_face_a_person_standing_still_the_right_way(anny_decimate
     import torch
 
     from primocap.capture.capture import CaptureSettings, capture
-    from primocap.cli import load_motion_any
+    from primocap.data.load import load_motion_any
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.evaluate.models import load_models
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from primocap.capture.capture import CaptureSettings
 from primocap.errors import PrimocapError
 from primocap.evaluate.benchmark import Models, benchmark, summarise, table_md
 from primocap.model.config import Normalisation, preset
@@ -13,12 +14,15 @@ from primocap.model.pointnet import PointCloudEncoder
 from primocap.model.pose_vae import PoseVAE, PoseVAEConfig
 from primocap.model.prior import MotionPrior
 
+NO_FIT = CaptureSettings(iters=0, refine_iters=0)
+
 
 @pytest.fixture(scope="module")
-def motion(anny_full, cmu_dev):
-    from primocap.cli import load_motion_any
+def motion(anny_full):
+    from primocap.data.load import load_motion_any
+    from primocap.model.shipped import ASSETS
 
-    return load_motion_any(cmu_dev / "01_01.bvh", anny_full)
+    return load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
 
 
 def test_render_and_viewer(anny_decimated, sliding_body, tmp_path):
@@ -68,13 +72,9 @@ def test_benchmark_plumbing(anny_decimated, anny_full, motion):
         fps=[5.0],
         duration=1.0,
         methods=methods,
-        iters=1,
-        noise_mm=0,
-        views=0,
-        seed=0,
+        settings=CaptureSettings(iters=1, refine_iters=1),
         max_windows=1,
         shard=(0, 1),
-        refine_iters=1,
     )
     assert [r["method"] for r in recs] == methods
     for r in recs:
@@ -84,10 +84,10 @@ def test_benchmark_plumbing(anny_decimated, anny_full, motion):
     md = table_md(summ)
     assert "perframe-slerp" in md and "VPoser+SLERP" in md and "`single-code`: a one-code prior" in md
     with pytest.raises(PrimocapError, match="unknown method"):
-        benchmark([motion], models, [50], [5.0], 1.0, ["vibe"], 0, 0, 0, 0, 1, (0, 1))
+        benchmark([motion], models, [50], [5.0], 1.0, ["vibe"], NO_FIT)
     json.dumps(summ)
     # sharding splits the jobs
-    assert benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], 0, 0, 0, 0, 1, (1, 2)) == []
+    assert benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], NO_FIT, shard=(1, 2)) == []
 
 
 def test_benchmark_realistic_inputs(anny_decimated, anny_full, motion):
@@ -99,33 +99,17 @@ def test_benchmark_realistic_inputs(anny_decimated, anny_full, motion):
     models = Models(
         MotionPrior(cfg).eval(), PointCloudEncoder(cfg).eval(), Normalisation(), None, anny_decimated, anny_full
     )
-    sc = dict(REALISTIC)
-    recs = benchmark(
-        [motion],
-        models,
-        [200],
-        [5.0],
-        1.0,
-        ["encoder-only"],
-        0,
-        sc.pop("noise_mm"),
-        sc.pop("views"),
-        0,
-        1,
-        (0, 1),
-        refine_iters=0,
-        **sc,
-    )
+    recs = benchmark([motion], models, [200], [5.0], 1.0, ["encoder-only"], NO_FIT, **REALISTIC)
     (r,) = recs
     assert r["dropped_floor"] > 0.3 * r["input_points"] / 1.8 and r["dropped_far"] > 0
     assert np.isfinite(r["height_error_mm"]) and r["height_error_mm"] > 0
     with pytest.raises(PrimocapError, match="--shapes"):
-        benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], 0, 0, 0, 0, 1, (0, 1), shapes="thin")
+        benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], NO_FIT, shapes="thin")
 
 
 def test_score_root_orientation_error(anny_full):
     """A result equal to the truth scores 0 degrees; its root turned 90 degrees about z, 90."""
-    from primocap.cli import load_motion_any
+    from primocap.data.load import load_motion_any
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.evaluate.benchmark import score
     from primocap.geometry.rotations import rotation_z

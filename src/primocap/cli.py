@@ -17,6 +17,8 @@ from typing import Annotated, Literal
 
 import tyro
 
+from primocap.capture.capture import CaptureSettings
+from primocap.data.load import load_motion_any
 from primocap.data.synth import SynthSettings
 from primocap.errors import PrimocapError
 
@@ -34,38 +36,6 @@ class BodyArgs:
         from primocap.body.registry import load_body
 
         return load_body(self.body, resolution=resolution, path=self.body_path)
-
-
-def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto"):
-    """A Motion from a BVH (retargeted onto ``body``), an AMASS npz or a primocap motion/result npz."""
-    from primocap.data.motion import Motion, load_npz
-
-    path = Path(path)
-    if not path.exists():
-        raise PrimocapError("file not found", path)
-    if path.suffix.lower() == ".bvh":
-        from primocap.data.bvh import read_bvh
-        from primocap.data.prepare import licence_for
-        from primocap.data.retarget import retarget_bvh
-
-        return retarget_bvh(
-            read_bvh(path), body, joint_map=joint_map, units=units, up=up, licence=licence_for(path.name)
-        )
-    if path.suffix.lower() == ".npz":
-        with load_npz(path) as d:
-            if "rotations" in d and "body_model" in d:
-                m = Motion.from_npz(d, str(path))
-                if m.body_id != body.body_id or m.joint_names != body.joint_names:
-                    raise PrimocapError(
-                        f"motion is on body model {m.body_id} ({len(m.joint_names)} joints), not {body.body_id}", path
-                    )
-                return m
-            if "poses" in d and "trans" in d:
-                from primocap.data.amass import amass_motion
-
-                return amass_motion(path, body)
-        raise PrimocapError("npz is neither a primocap motion nor an AMASS file (no rotations/poses)", path)
-    raise PrimocapError("unsupported motion file (expected .bvh or .npz)", path)
 
 
 def _load_source(path: Path, body_args: BodyArgs, resolution: str, joint_map, units, up):
@@ -191,22 +161,10 @@ class CaptureCmd:
     """Output frame rate."""
     timestamps: Path | None = None
     """Text file of output timestamps (seconds, one per line) instead of --fps."""
-    iters: int = 40
-    """Adam iterations per window on the latent primitives and shape (the paper's fit)."""
-    refine_iters: int = 140
-    """Further iterations that also fit a temporally smooth residual on the decoded motion
-    (beyond the paper; 0 for the paper's fit only; --iters 0 --refine-iters 0: encoder only)."""
     input_fps: float | None = None
     """Frame rate of a folder without an index file (t_i = i / fps)."""
     units: str = "m"
     """Units of the input points: m, cm or mm."""
-    robust: Literal["none", "trim", "huber"] = "none"
-    """Robust Chamfer for noisy or partial clouds."""
-    points_weight: float = 0.85
-    """Share of the points-to-body direction in the fitted Chamfer, in (0, 1) (0.5: the paper's symmetric Chamfer)."""
-    unfold: bool = True
-    """At the start of the refinement, also try each forearm straightened and keep, per half second, what fits best
-    (guards against a forearm folded back onto the upper arm; --no-unfold: off)."""
     crop: bool = True
     """Drop a dominant floor plane and the points far from the person before capture, and say how many
     (a clean cloud of a person is left as it is; --no-crop: keep every point)."""
@@ -223,13 +181,13 @@ class CaptureCmd:
     """Write an animated, skinned glTF binary (.glb) of the capture."""
     json: bool = False
     """Print a JSON summary."""
-    seed: int = 0
+    settings: Annotated[CaptureSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=CaptureSettings)
     force: bool = False
 
     def run(self):
         import numpy as np
 
-        from primocap.capture.capture import CaptureSettings, capture, output_timestamps, result_arrays
+        from primocap.capture.capture import output_timestamps, result_arrays
         from primocap.io.atomic import check_output_path, save_npz_atomic
         from primocap.io.pointclouds import read_sequence
 
@@ -237,8 +195,9 @@ class CaptureCmd:
         for extra in (self.meshes, self.glb):
             if extra is not None:
                 check_output_path(extra, self.force)
-        if self.iters < 0 or self.refine_iters < 0:
-            raise PrimocapError(f"--iters and --refine-iters must be >= 0, got {self.iters} and {self.refine_iters}")
+        s = self.settings
+        if s.iters < 0 or s.refine_iters < 0:
+            raise PrimocapError(f"--iters and --refine-iters must be >= 0, got {s.iters} and {s.refine_iters}")
         # streamed: frames are read from disk window by window, so memory does not grow with the input
         seq = read_sequence(self.input, input_fps=self.input_fps, units=self.units, stream=True)
         from primocap.geometry.scene import SceneCleaner, pool_indices, up_rotation
@@ -247,12 +206,12 @@ class CaptureCmd:
         auto = self.up.lower() == "auto"
         found = None  # the floor, fitted once: in the input's frame when it gives the up direction
         if auto or self.crop:
-            found = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=self.seed).floor
+            found = SceneCleaner.fit([seq.points[i] for i in pool_indices(seq.num_frames, 30)], seed=s.seed).floor
         Q = up_rotation(self.up, found if auto else None)
         if not np.allclose(Q, np.eye(3)):
             seq = seq.mapped(lambda p, i: (p.astype(np.float64) @ Q.T).astype(np.float32))
         if self.crop:  # in the upright frame: "horizontal" extents and the floor below the person
-            cleaner = SceneCleaner(None if found is None else found.turned(Q), seed=self.seed)
+            cleaner = SceneCleaner(None if found is None else found.turned(Q), seed=s.seed)
             seq = seq.mapped(cleaner)
         t_file = None
         if self.timestamps is not None:
@@ -264,18 +223,10 @@ class CaptureCmd:
         from primocap.evaluate.models import load_models
 
         models = load_models(self.checkpoint, self.encoder)
-        prior, enc, norm, body, body_full = models.prior, models.encoder, models.norm, models.body, models.body_full
-        s = CaptureSettings(
-            iters=self.iters,
-            refine_iters=self.refine_iters,
-            robust=None if self.robust == "none" else self.robust,
-            points_weight=self.points_weight,
-            seed=self.seed,
-            unfold=CaptureSettings.unfold if self.unfold else (),
-        )
         from primocap.capture.capture import in_input_frame
 
-        res = in_input_frame(capture(seq, prior, enc, norm, body, body_full, s, t_out), body_full, Q)
+        body_full = models.body_full
+        res = in_input_frame(models.capture(seq, s, t_out), body_full, Q)
         arrays = result_arrays(res, body_full, s, str(self.input), models.licence, self.fps if t_file is None else None)
         arrays["up_rotation"] = Q.astype(np.float32)
         save_npz_atomic(self.out, force=self.force, **arrays)
@@ -331,10 +282,6 @@ class BenchmarkCmd:
     """Use at most this many motions, evenly spaced through the list (for quick runs)."""
     methods: str = "primocap,primocap-paper,encoder-only,perframe-slerp,single-code"
     """Comma-separated: primocap, primocap-paper, encoder-only, perframe-slerp, single-code."""
-    iters: int = 40
-    """Latent iterations of primocap; every optimising method gets iters + refine_iters steps."""
-    refine_iters: int = 140
-    """primocap's refinement iterations (latent + smooth residual)."""
     noise_mm: float = 0.0
     """Gaussian noise on every input point (standard deviation, mm)."""
     views: int = 0
@@ -352,7 +299,6 @@ class BenchmarkCmd:
     protocol: Literal["clean", "realistic"] = "clean"
     """realistic: random shapes, 5 mm noise, 2% outliers, 4 views, floor, 3 boxes, clean-up on
     (overrides the options above)."""
-    seed: int = 0
     shard: str = "0/1"
     """i/n: run every n-th job starting at i (merge shards with `primocap benchmark merge`)."""
     checkpoint: Path | None = None
@@ -362,6 +308,9 @@ class BenchmarkCmd:
     """Per-frame pose VAE for perframe-slerp (default: the shipped one)."""
     single_code: Path | None = None
     """m = 1 prior for single-code (default: the shipped one)."""
+    settings: Annotated[CaptureSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=CaptureSettings)
+    """primocap's capture settings; every optimising method gets iters + refine_iters steps, and the
+    seed draws the inputs too."""
     force: bool = False
 
     def run(self):
@@ -382,7 +331,7 @@ class BenchmarkCmd:
         from primocap.evaluate.benchmark import check_methods
 
         check_methods(methods)
-        if self.iters < 0 or self.refine_iters < 0:
+        if self.settings.iters < 0 or self.settings.refine_iters < 0:
             raise PrimocapError("--iters and --refine-iters must be >= 0")
         models = load_models(
             self.checkpoint,
@@ -410,20 +359,7 @@ class BenchmarkCmd:
         if self.protocol == "realistic":
             scene = dict(REALISTIC)
         recs = benchmark(
-            motions,
-            models,
-            points,
-            fps,
-            self.duration,
-            methods,
-            self.iters,
-            scene.pop("noise_mm"),
-            scene.pop("views"),
-            self.seed,
-            self.max_windows,
-            (i, n),
-            refine_iters=self.refine_iters,
-            **scene,
+            motions, models, points, fps, self.duration, methods, self.settings, self.max_windows, (i, n), **scene
         )
         print(write_results(self.out, recs, force=self.force))
 
@@ -476,109 +412,14 @@ class DemoCmd:
     views: int = 3
     """Virtual cameras (partial clouds); 0 for full clouds."""
     duration: float = 4.0
-    iters: int = 40
-    """Latent iterations per window."""
-    refine_iters: int = 140
-    """Latent + smooth-residual iterations per window (beyond the paper)."""
-    seed: int = 0
+    settings: Annotated[CaptureSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=CaptureSettings)
+    """The capture's settings (the seed also draws the input)."""
     force: bool = False
 
     def run(self):
-        import numpy as np
-        import torch
+        from primocap.demo import run_demo
 
-        from primocap.capture.capture import CaptureSettings, capture, output_timestamps, result_arrays
-        from primocap.data.synth import SynthSettings, synthesize, write_synth
-        from primocap.evaluate.evaluate import evaluate
-        from primocap.evaluate.metrics import chamfer_mm
-        from primocap.io.atomic import atomic_path, check_output_path
-        from primocap.model.shipped import ASSETS
-        from primocap.viz.html import write_viewer
-        from primocap.viz.render import plot_per_frame, render_frames, write_gif, write_mp4
-
-        check_output_path(self.out, self.force)
-        clip = ASSETS / "samples" / "01_03.bvh"
-        from primocap.evaluate.models import load_models
-
-        models = load_models()
-        prior, enc, norm, body, body_full = models.prior, models.encoder, models.norm, models.body, models.body_full
-        print(f"1/4 synthesizing {self.points} points/frame at {self.fps:g} fps from {clip.name} ({self.views} views)")
-        motion = load_motion_any(clip, body_full)
-        seq, gt = synthesize(
-            motion,
-            body_full,
-            SynthSettings(self.points, self.fps, 0.0, self.duration, views=self.views, seed=self.seed),
-        )
-        with atomic_path(self.out, force=self.force) as root:
-            root.mkdir()
-            write_synth(root / "input", seq, gt)
-            print(f"2/4 capturing {seq.num_frames} frames")
-            s = CaptureSettings(iters=self.iters, refine_iters=self.refine_iters, seed=self.seed)
-            t_out = output_timestamps(seq, 30.0, None)
-            res = capture(seq, prior, enc, norm, body, body_full, s, t_out)
-            s0 = CaptureSettings(iters=0, refine_iters=0, seed=self.seed)
-            init = capture(seq, prior, enc, norm, body, body_full, s0, seq.timestamps, progress=False)
-            from primocap.io.atomic import save_npz_atomic
-
-            save_npz_atomic(root / "result.npz", **result_arrays(res, body_full, s, str(clip), models.licence, 30.0))
-            from primocap.data.export import export_motion
-            from primocap.evaluate.evaluate import load_result_motion
-
-            captured = load_result_motion(root / "result.npz")
-            export_motion(captured, body_full, "glb", root / "result.glb")
-            export_motion(captured, body_full, "ply", root / "meshes")
-            print("3/4 scoring and plotting")
-            metrics = evaluate(root / "result.npz", root / "input" / "ground_truth.npz", body=body_full)
-            fin = res.rotations, res.trans
-
-            def per_frame(rot, tr, times):
-                from primocap.data.motion import interpolate_pose
-
-                R, T = interpolate_pose(res.timestamps, rot, tr, times) if len(rot) != len(times) else (rot, tr)
-                with torch.no_grad():
-                    V = body_full(torch.as_tensor(res.shape)[None], torch.as_tensor(R), torch.as_tensor(T)).vertices
-                return chamfer_mm([torch.as_tensor(p) for p in seq.points], V, per_frame=True)
-
-            before = per_frame(init.rotations, init.trans, seq.timestamps)
-            after = per_frame(*fin, seq.timestamps)
-            plot_per_frame(seq.timestamps, before, after, root / "chamfer.png")
-            print("4/4 rendering")
-            with torch.no_grad():
-                Vd = body(
-                    torch.as_tensor(res.shape)[None], torch.as_tensor(res.rotations), torch.as_tensor(res.trans)
-                ).vertices.numpy()
-            near = [int(np.argmin(np.abs(seq.timestamps - t))) for t in res.timestamps]
-            pts = [
-                seq.points[k] if abs(seq.timestamps[k] - t) < 0.5 / 30 else None for k, t in zip(near, res.timestamps)
-            ]
-            frames = render_frames(Vd, body.faces().numpy(), pts, root / "render")
-            write_gif(frames, root / "render.gif", fps=30)
-            try:
-                write_mp4(frames, root / "render.mp4", fps=30)
-                video = "render.mp4 / render.gif"
-            except PrimocapError:  # imageio-ffmpeg not installed: the GIF is enough
-                video = "render.gif (pip install 'primocap[video]' for an MP4)"
-            write_viewer(
-                root / "viewer.html",
-                res.timestamps,
-                Vd,
-                body.faces().numpy(),
-                seq.points,
-                seq.timestamps,
-                title="primocap demo",
-            )
-        print(f"""
-wrote {self.out}/
-  input/            the synthesized input (per-frame PLY + timestamps.txt) and ground_truth.npz
-  result.npz        the capture: shape, rotations, AMASS-style poses, trans at 30 fps, latents
-  result.glb        animated, skinned glTF (Blender: File > Import > glTF; or drag into a browser viewer)
-  meshes/           per-frame PLY meshes of the captured body (full resolution)
-  chamfer.png       per-input-frame Chamfer, encoder initialisation vs after optimisation
-  render/ {video}  input points (left) and the captured body with the points over it (right)
-  viewer.html       offline viewer: timeline, play/pause, drag to orbit
-numbers (mm): Chamfer to the input clouds {res.chamfer_mm_init:.1f} (encoder) -> {res.chamfer_mm:.1f} (optimised);
-  against the ground-truth body at 30 fps: Chamfer {metrics["chamfer_mm"]:.1f}, per-vertex {metrics["vertex_error_mm"]:.1f} (area-weighted {metrics["vertex_error_area_mm"]:.1f}), MPJPE {metrics["mpjpe_mm"]:.1f}
-  (Chamfer: mean of the two mean nearest-neighbour distances, not squared; see README)""")
+        run_demo(self.out, self.points, self.fps, self.views, self.duration, self.settings, self.force)
 
 
 def _result_vertices(path: Path):

@@ -22,6 +22,7 @@ import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -77,11 +78,8 @@ class CaptureSettings:
     overlap_s: float = 1.0
     """Overlap between consecutive windows, seconds (cross-faded)."""
     encoder_points: int = 1000
-    """Points per frame given to the point-cloud encoder (random subset of larger clouds). The
-    encoder was trained on 256 per frame, but reads more points better: on 8 validation clips at
-    1000 pts / 10 fps, per-vertex error 23.7 mm with 256 and 20.3 with 1000 (seed 1: 24 and 21;
-    the gain is the clip ``bow_happy``, 46 -> 19-22 mm, the others move by 1-2 mm either way;
-    previous point-cloud encoder)."""
+    """Points per frame given to the point-cloud encoder (random subset of larger clouds; it was
+    trained on 256 per frame but reads more points better: see docs/experiments.md)."""
     fit_points: int = 1000
     """Points per frame used in the Chamfer fit (random subset of larger clouds)."""
     surface_samples: int = 2000
@@ -89,13 +87,13 @@ class CaptureSettings:
     report_points: int = 5000
     """Points per frame (random subset of larger clouds) and samples on the full body per frame
     behind the reported Chamfer before and after the fit (``chamfer_mm_init``, ``chamfer_mm``)."""
-    robust: str | None = None
-    """None, 'trim' (keep the 90% closest pairs per direction) or 'huber' (2 cm)."""
+    robust: Literal["none", "trim", "huber"] = "none"
+    """Robust Chamfer for noisy or partial clouds: trim (keep the 90% closest pairs per direction)
+    or huber (2 cm)."""
     points_weight: float = 0.85
     """Share of the input-points-to-body direction in the fitted Chamfer, in (0, 1); the
     body-to-points direction gets the rest (0.5: the symmetric Chamfer of eq. 6). Weighting the
-    points that the body leaves unexplained pulls folded limbs out: on 8 validation clips,
-    per-vertex error 86 mm at 0.5, 82 at 0.6, 77 at 0.7, 73 at 0.85."""
+    points that the body leaves unexplained pulls folded limbs out (docs/experiments.md)."""
     latent_weight: float = 1e-3
     """Weight of ||z - z_init||^2 / (m D) keeping the fit near the prior's manifold."""
     refine_iters: int = 140
@@ -110,19 +108,25 @@ class CaptureSettings:
     """Weight of the mean squared residual rotation (rad^2)."""
     smooth_weight: float = 1e-3
     """Weight of the mean squared second difference of the residual between knots."""
-    unfold: tuple[str, ...] = ("l_forearm", "r_forearm")
-    """Beyond the paper: at the start of the refinement, each of these joints (semantic labels,
-    see :class:`primocap.body.base.BodyModel`; labels the body lacks are skipped; at most 4) is
-    tried both as fitted and straightened (its rotation set to the rest pose at every knot,
-    through the residual); each of the 2^k combinations runs ``unfold_probe_iters`` steps and,
-    per stretch of ``unfold_group_s`` seconds, the one with the lowest Chamfer over its frames
-    goes on. Guards against a forearm folded back onto the upper arm while the real one hangs
-    or points away (empty: off)."""
+    unfold: bool = True
+    """Beyond the paper: at the start of the refinement, each of the ``unfold_joints`` is tried
+    both as fitted and straightened (its rotation set to the rest pose at every knot, through the
+    residual); each of the 2^k combinations runs ``unfold_probe_iters`` steps and, per stretch of
+    ``unfold_group_s`` seconds, the one with the lowest Chamfer over its frames goes on. Guards
+    against a forearm folded back onto the upper arm while the real one hangs or points away."""
+    unfold_joints: tuple[str, ...] = ("l_forearm", "r_forearm")
+    """The joints ``unfold`` tries straightened (semantic labels, see
+    :class:`primocap.body.base.BodyModel`; labels the body lacks are skipped; at most 4)."""
     unfold_probe_iters: int = 6
     """Steps each unfold combination runs (on the residual alone) before they are compared."""
     unfold_group_s: float = 0.5
     """The unfold combinations are compared, and the best kept, per stretch of this many seconds."""
     seed: int = 0
+
+    @property
+    def unfold_labels(self) -> tuple[str, ...]:
+        """The joints the unfold probe tries (none when ``unfold`` is off)."""
+        return self.unfold_joints if self.unfold else ()
 
 
 @dataclass
@@ -295,11 +299,7 @@ class WindowFit:
     def chamfer_per_frame(self, gen, reduction: str = "none") -> torch.Tensor:
         """The fitted (weighted, optionally robust) Chamfer of each input frame (n,), metres."""
         S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
-        robust = (
-            {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust)
-            if self.s.robust
-            else None
-        )
+        robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust)
         return chamfer_distance(
             self.fit_pts,
             S,
@@ -369,7 +369,7 @@ class WindowFit:
         residual, at every knot) for ``iters`` steps on the residual alone, then keep, for each
         stretch of ``unfold_group_s`` seconds, the residual of the combination with the lowest
         Chamfer over its frames. -> (history of the best combination overall, a fresh optimiser)."""
-        joints = unfold_joints(self.body, self.s.unfold)
+        joints = unfold_joints(self.body, self.s.unfold_labels)
         if not joints:
             return [], torch.optim.Adam(groups)
         with torch.no_grad():
@@ -425,7 +425,7 @@ class WindowFit:
             h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:]))
             scores.append(score)
-            facing.append(float(self.yaw) + self.flip)
+            facing.append(float(self.yaw.detach()) + self.flip)
             if best is None or score < best[0]:
                 best = (score, k, [v.detach().clone() for v in self._variables()], opt, h)
         _, k, values, opt, h = best
@@ -510,11 +510,13 @@ def capture(
         raise PrimocapError(f"unfold_group_s must be > 0 seconds, got {s.unfold_group_s}")
     from primocap.data.jointmaps import SEMANTIC_LABELS
 
-    for lab in s.unfold:  # a body without one of these joints just has nothing to unfold there
+    if s.robust not in ("none", "trim", "huber"):
+        raise PrimocapError(f"--robust must be none, trim or huber, got {s.robust!r}")
+    for lab in s.unfold_joints:  # a body without one of these joints just has nothing to unfold there
         if lab not in SEMANTIC_LABELS:
             raise PrimocapError(f"unknown unfold label {lab!r}; the semantic labels are {', '.join(SEMANTIC_LABELS)}")
-    if len(set(s.unfold)) > 4:
-        raise PrimocapError(f"at most 4 unfold labels (2^k combinations are tried), got {len(set(s.unfold))}")
+    if len(set(s.unfold_joints)) > 4:
+        raise PrimocapError(f"at most 4 unfold joints (2^k combinations are tried), got {len(set(s.unfold_joints))}")
     torch.manual_seed(s.seed)
     for p in list(prior.parameters()) + (list(encoder.parameters()) if encoder is not None else []):
         p.requires_grad_(False)
@@ -526,7 +528,7 @@ def capture(
                 f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time"
             )
     total_iters = s.iters + s.refine_iters
-    unfold_extra = (2 ** len(unfold_joints(body, s.unfold)) - 1) * min(s.unfold_probe_iters, s.refine_iters)
+    unfold_extra = (2 ** len(unfold_joints(body, s.unfold_labels)) - 1) * min(s.unfold_probe_iters, s.refine_iters)
     # the probes run their steps once per start or combination
     bar_iters = total_iters + (start_count(encoder, s) - 1) * min(s.flip_probe_iters, s.iters) + unfold_extra
     bar = tqdm(

@@ -10,6 +10,7 @@ and per-vertex error (mm). Work can be split with ``--shard i/n`` and joined wit
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -46,42 +47,35 @@ def check_methods(methods: list[str]) -> None:
         raise PrimocapError(f"unknown method(s) {', '.join(bad) or '(none given)'}; choose from {', '.join(METHODS)}")
 
 
-def run_method(
-    method: str,
-    seq,
-    models: Models,
-    t_out: np.ndarray,
-    iters: int,
-    seed: int,
-    refine_iters: int = CaptureSettings.refine_iters,
-) -> dict:
-    """Run one method; ``iters`` latent steps then ``refine_iters`` refinement steps for
-    primocap, the same total budget for the other optimising methods."""
-    from primocap.capture.capture import capture
+def method_settings(method: str, base: CaptureSettings) -> CaptureSettings:
+    """The capture settings of a capture-based method: ``base`` for primocap; the same budget
+    (``iters + refine_iters`` latent steps) and the symmetric Chamfer of eq. 6 for the paper's fit
+    and single-code; no optimisation for encoder-only."""
+    total = base.iters + base.refine_iters
+    if method == "primocap":
+        return base
+    if method in ("primocap-paper", "single-code"):
+        return replace(base, iters=total, refine_iters=0, points_weight=0.5)
+    if method == "encoder-only":
+        return replace(base, iters=0, refine_iters=0)
+    raise PrimocapError(f"{method!r} is not a capture-based method")
+
+
+def run_method(method: str, seq, models: Models, t_out: np.ndarray, settings: CaptureSettings) -> dict:
+    """Run one method with ``settings`` (see :func:`method_settings`; perframe-slerp gets the
+    same total budget of Adam steps)."""
     from primocap.capture.perframe import fit_perframe
 
-    total = iters + refine_iters
-    settings = {
-        "primocap": CaptureSettings(iters=iters, refine_iters=refine_iters, seed=seed),
-        # the paper's fit: the symmetric Chamfer of eq. 6, latent only
-        "primocap-paper": CaptureSettings(iters=total, refine_iters=0, points_weight=0.5, seed=seed),
-        "encoder-only": CaptureSettings(iters=0, refine_iters=0, seed=seed),
-        "single-code": CaptureSettings(iters=total, refine_iters=0, points_weight=0.5, seed=seed),
-    }
-    if method in settings:
-        prior, encoder = models.prior, models.encoder
-        if method == "single-code":
-            if models.single_code is None:
-                raise PrimocapError("single-code needs an m = 1 prior (--single-code CKPT)")
-            prior, encoder = models.single_code, None
-        r = capture(
-            seq, prior, encoder, models.norm, models.body, models.body_full, settings[method], t_out, progress=False
+    if method in ("primocap", "primocap-paper", "encoder-only", "single-code"):
+        r = models.capture(
+            seq, method_settings(method, settings), t_out, progress=False, single_code=method == "single-code"
         )
         return {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
     if method == "perframe-slerp":
         if models.pose_vae is None:
             raise PrimocapError("perframe-slerp needs a pose VAE (--pose-vae)")
-        return fit_perframe(seq, models.pose_vae, models.body, models.body_full, t_out, iters=total, seed=seed)
+        total = settings.iters + settings.refine_iters
+        return fit_perframe(seq, models.pose_vae, models.body, models.body_full, t_out, iters=total, seed=settings.seed)
     raise PrimocapError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
 
 
@@ -117,13 +111,11 @@ def benchmark(
     fps: list[float],
     duration: float,
     methods: list[str],
-    iters: int,
-    noise_mm: float,
-    views: int,
-    seed: int,
-    max_windows: int,
-    shard: tuple[int, int],
-    refine_iters: int = CaptureSettings.refine_iters,
+    settings: CaptureSettings,
+    max_windows: int = 1,
+    shard: tuple[int, int] = (0, 1),
+    noise_mm: float = 0.0,
+    views: int = 0,
     outliers: float = 0.0,
     floor: bool = False,
     clutter: int = 0,
@@ -132,9 +124,12 @@ def benchmark(
 ) -> list[dict]:
     """-> one record per (motion window, cell, method).
 
-    ``shapes``: ``motion`` (the shape estimated from each motion) or ``random`` (a draw per
-    window, see :attr:`primocap.data.synth.SynthSettings.shape`); ``crop``: run the scene
-    clean-up (:func:`primocap.geometry.scene.clean_scene`) on each input before every method."""
+    ``settings``: primocap's capture settings (the other methods' derive from them, see
+    :func:`method_settings`; their seed also draws the inputs); ``shapes``: ``motion`` (the shape
+    estimated from each motion) or ``random`` (a draw per window, see
+    :attr:`primocap.data.synth.SynthSettings.shape`); ``crop``: run the scene clean-up
+    (:func:`primocap.geometry.scene.clean_scene`) on each input before every method."""
+    seed = settings.seed
     check_methods(methods)
     from primocap.data.synth import SynthSettings, synthesize
 
@@ -178,7 +173,7 @@ def benchmark(
             seq = type(seq)(pts, seq.timestamps, seq.source, seq.frame_names)
             extra = {"dropped_floor": rep.dropped_floor, "dropped_far": rep.dropped_far, "input_points": rep.total}
         for meth in methods:
-            res = run_method(meth, seq, models, gt["timestamps"], iters, seed, refine_iters)
+            res = run_method(meth, seq, models, gt["timestamps"], settings)
             sc = score(res, gt, models.body_full)
             recs.append(
                 {
