@@ -24,8 +24,8 @@ from primocap.errors import PrimocapError
 from primocap.io.pointclouds import PointCloudSequence, sequence_from_arrays
 from primocap.model.config import Normalisation
 
-CMU_DEV = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "cmu-dev"
-CLIPS = ("01_01.bvh", "01_03.bvh", "Boxing_Toes.bvh")
+SAMPLE = Path(__file__).resolve().parents[1] / "src" / "primocap" / "assets" / "samples" / "01_03.bvh"
+"""The shipped sample clip (CMU skeleton): the tiny models train on it and the inputs come from it."""
 
 RESULT_KEYS = {
     "timestamps",
@@ -50,11 +50,6 @@ RESULT_KEYS = {
 }
 
 
-def _need_data():
-    if not all((CMU_DEV / c).is_file() for c in CLIPS):
-        pytest.skip(f"shared cmu-dev clips not found in {CMU_DEV}")
-
-
 @pytest.fixture(scope="module")
 def _dec():
     from primocap.body.anny import AnnyBody
@@ -71,17 +66,14 @@ def _full():
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory, _dec):
-    """(prior, encoder, normalisation, licence) from 2-step tiny trainings on the CMU dev clips."""
-    _need_data()
+    """(prior, encoder, normalisation, licence) from 2-step tiny trainings on the shipped sample clip."""
     from primocap.data.prepare import prepare_cache
     from primocap.model.checkpoint import load_prior
     from primocap.train.mapping import TrainMappingConfig, load_encoder, train_mapping
     from primocap.train.prior import TrainPriorConfig, train_prior
 
     root = tmp_path_factory.mktemp("capture-models")
-    with warnings.catch_warnings():  # Boxing_Toes.bvh declares one frame fewer than it holds
-        warnings.filterwarnings("ignore", message=".*declares .* frames")
-        cache = prepare_cache([CMU_DEV / c for c in CLIPS], root / "cache", workers=1)
+    cache = prepare_cache([SAMPLE], root / "cache", workers=1)
     common = dict(steps=2, batch_size=2, log_every=1, ckpt_every=2, warmup_steps=2, bf16=False, threads=1)
     train_prior(TrainPriorConfig(data=cache, out=root / "prior", preset="tiny", frames=16, vertex_frames=8, **common))
     train_mapping(
@@ -101,13 +93,12 @@ def models(tmp_path_factory, _dec):
 
 @pytest.fixture(scope="module")
 def seq(_dec) -> PointCloudSequence:
-    """2 s of 01_01 retargeted onto the decimated Anny, 200 points per frame at 10 fps."""
-    _need_data()
+    """2 s of the sample clip retargeted onto the decimated Anny, 200 points per frame at 10 fps."""
     from primocap.data.bvh import read_bvh
     from primocap.data.retarget import retarget_bvh
     from primocap.data.synth import SynthSettings, synthesize
 
-    motion = retarget_bvh(read_bvh(CMU_DEV / "01_01.bvh"), _dec)
+    motion = retarget_bvh(read_bvh(SAMPLE), _dec)
     s, _gt = synthesize(motion, _dec, SynthSettings(points=200, fps=10.0, start=1.0, duration=2.0, seed=0))
     assert s.num_frames == 21 and (s.lengths == 200).all()
     return s
@@ -268,16 +259,17 @@ def test_window_loss_weights_the_two_chamfer_directions(models, seq, _dec):
         assert cd == pytest.approx(w * a + (1 - w) * b, rel=1e-5)
 
 
-def test_cli_capture_defaults_are_the_capture_settings():
-    """The CLI repeats CaptureSettings' defaults as literals (importing capture at CLI start-up
-    would cost ~0.2 s); this keeps the copies equal."""
+def test_cli_commands_take_the_capture_settings():
+    """capture, benchmark and demo embed CaptureSettings: its defaults, and its options parsed into it."""
+    import tyro
+
     from primocap.cli import BenchmarkCmd, CaptureCmd, DemoCmd
 
-    s = CaptureSettings()
-    for cmd in (CaptureCmd, BenchmarkCmd, DemoCmd):
-        fields = cmd.__dataclass_fields__
-        assert (fields["iters"].default, fields["refine_iters"].default) == (s.iters, s.refine_iters), cmd.__name__
-    assert CaptureCmd.__dataclass_fields__["points_weight"].default == s.points_weight
+    for cmd, args in ((CaptureCmd, ["in", "--out", "r.npz"]), (BenchmarkCmd, ["--out", "b"]), (DemoCmd, [])):
+        assert tyro.cli(cmd, args=args).settings == CaptureSettings(), cmd.__name__
+        got = tyro.cli(cmd, args=args + ["--iters", "7", "--no-unfold", "--robust", "trim", "--seed", "3"]).settings
+        assert (got.iters, got.unfold, got.robust, got.seed) == (7, False, "trim", 3), cmd.__name__
+        assert got.refine_iters == CaptureSettings.refine_iters
 
 
 def test_capture_sparse_frames(models, seq, _dec, _full):
@@ -850,7 +842,6 @@ def test_capture_on_a_body_without_forearm_labels_skips_the_unfold_probe():
 
 def test_capture_reports_the_orientation_margin_and_warns_when_small(models, seq, _dec, _full):
     """Each window records how clearly front/back won; below ``margin_warn`` capture warns."""
-    import warnings
 
     prior, enc, norm, _ = models
     s = CaptureSettings(iters=4, refine_iters=0, flip_probe_iters=2, surface_samples=300, margin_warn=0.0)
@@ -906,3 +897,34 @@ def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
     off = WindowFit(prior, enc, _dec, Normalisation(), seq, idx, t0, t1, CaptureSettings(flip_first_reading=False))
     assert len(off.starts) == 2
     assert start_count(enc, CaptureSettings()) == 3 and start_count(enc, CaptureSettings(flip_first_reading=False)) == 2
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{}, {"flip_probe_iters": 0}, {"refine_iters": 0}, {"iters": 1, "flip_probe_iters": 5}, {"unfold": False}],
+)
+def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
+    """The progress bar's total (stage_steps, per stage) is the number of optimiser steps the
+    stages run; the history has one entry per step of the kept hypothesis."""
+    from primocap.capture.capture import STAGES, WindowFit, stage_steps, start_count, unfold_joints
+
+    prior, enc, norm, _ = models
+    s = CaptureSettings(**{"iters": 4, "refine_iters": 3, "flip_probe_iters": 2, "unfold_probe_iters": 1, **kw})
+    s = replace(s, surface_samples=200, fit_points=100)
+    f = WindowFit(prior, enc, _dec, norm, seq, np.arange(seq.num_frames), seq.timestamps[0], seq.timestamps[-1], s)
+
+    class Bar:
+        n = 0
+
+        def update(self):
+            self.n += 1
+
+        def set_postfix(self, **_):
+            pass
+
+    bar = Bar()
+    hist = f.optimise(bar)
+    steps = stage_steps(s, start_count(enc, s), 2 ** len(unfold_joints(_dec, s.unfold_labels)))
+    assert list(steps) == [stage.__name__ for stage in STAGES]
+    assert bar.n == sum(steps.values())
+    assert len(hist) == s.iters + s.refine_iters

@@ -17,7 +17,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from primocap.capture.capture import CaptureSettings
+from primocap.capture.settings import CaptureSettings
 from primocap.data.load import load_motion_any
 from primocap.data.synth import SynthSettings
 from primocap.errors import PrimocapError

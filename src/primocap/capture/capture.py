@@ -22,13 +22,13 @@ import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
-from typing import Literal
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from primocap.body.metrics import full_rotations
+from primocap.capture.settings import CaptureSettings
 from primocap.errors import PrimocapError
 from primocap.geometry.chamfer import chamfer_distance
 from primocap.geometry.rotations import (
@@ -42,91 +42,6 @@ from primocap.geometry.sampling import interpolate_barycentric, sample_surface_b
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
 from primocap.model.pointnet import cloud_centre
-
-
-@dataclass
-class CaptureSettings:
-    """Options of :func:`capture`."""
-
-    iters: int = 40
-    """Adam iterations per window on (z, beta) (0 with refine_iters 0: encoder initialisation only)."""
-    lr: float = 0.03
-    """Learning rate for the latent primitives."""
-    lr_shape: float = 0.02
-    lr_offset: float = 0.005
-    lr_yaw: float = 0.01
-    """Learning rate of a global turn about the vertical (radians), beyond the paper."""
-    headings: int = 4
-    """Global turns, evenly spaced from the starting heading (the encoder's reading, or 0), tried
-    before optimising (the best by Chamfer is kept); 1 to disable."""
-    flip_probe_iters: int = 20
-    """Beyond the paper: the latent fit is started from each front/back hypothesis, the encoder's
-    two readings (an encoder that reads the heading; see ``flip_first_reading`` for a third) or
-    the body as decoded and turned half-way round about its own vertical axis (its trajectory
-    kept), for this many iterations each; the lowest Chamfer goes on. Guards against front/back
-    flips, e.g. a person walking backwards that the encoder reads as walking forwards (0: the
-    encoder's first reading, or the body as decoded)."""
-    flip_first_reading: bool = True
-    """With an encoder that reads the heading, also start from its first reading with the body
-    turned half-way round about its root and the trajectory kept (a person walking backwards,
-    whom the encoder reads as walking forwards the other way)."""
-    margin_warn: float = 0.05
-    """Warn (stderr) when the front/back hypothesis kept beat the other by less than this
-    fraction of its Chamfer: the orientation of that window is then not to be trusted."""
-    window_s: float = 4.0
-    """Window length for long inputs, seconds."""
-    overlap_s: float = 1.0
-    """Overlap between consecutive windows, seconds (cross-faded)."""
-    encoder_points: int = 1000
-    """Points per frame given to the point-cloud encoder (random subset of larger clouds; it was
-    trained on 256 per frame but reads more points better: see docs/experiments.md)."""
-    fit_points: int = 1000
-    """Points per frame used in the Chamfer fit (random subset of larger clouds)."""
-    surface_samples: int = 2000
-    """Area-uniform samples on the decimated body per frame."""
-    report_points: int = 5000
-    """Points per frame (random subset of larger clouds) and samples on the full body per frame
-    behind the reported Chamfer before and after the fit (``chamfer_mm_init``, ``chamfer_mm``)."""
-    robust: Literal["none", "trim", "huber"] = "none"
-    """Robust Chamfer for noisy or partial clouds: trim (keep the 90% closest pairs per direction)
-    or huber (2 cm)."""
-    points_weight: float = 0.85
-    """Share of the input-points-to-body direction in the fitted Chamfer, in (0, 1); the
-    body-to-points direction gets the rest (0.5: the symmetric Chamfer of eq. 6). Weighting the
-    points that the body leaves unexplained pulls folded limbs out (docs/experiments.md)."""
-    latent_weight: float = 1e-3
-    """Weight of ||z - z_init||^2 / (m D) keeping the fit near the prior's manifold."""
-    refine_iters: int = 140
-    """Beyond the paper: after the latent fit, this many Adam iterations that also optimise a
-    temporally smooth residual (per-joint rotation vectors and a root offset on knots every
-    ``knot_s`` seconds, linearly interpolated) on top of the decoded motion (0: the paper's fit)."""
-    knot_s: float = 0.1
-    """Knot spacing of the residual, seconds (never finer than the input frame spacing)."""
-    lr_residual: float = 0.02
-    """Adam learning rate of the residual (radians, and metres / 10 for the offset)."""
-    residual_weight: float = 1e-4
-    """Weight of the mean squared residual rotation (rad^2)."""
-    smooth_weight: float = 1e-3
-    """Weight of the mean squared second difference of the residual between knots."""
-    unfold: bool = True
-    """Beyond the paper: at the start of the refinement, each of the ``unfold_joints`` is tried
-    both as fitted and straightened (its rotation set to the rest pose at every knot, through the
-    residual); each of the 2^k combinations runs ``unfold_probe_iters`` steps and, per stretch of
-    ``unfold_group_s`` seconds, the one with the lowest Chamfer over its frames goes on. Guards
-    against a forearm folded back onto the upper arm while the real one hangs or points away."""
-    unfold_joints: tuple[str, ...] = ("l_forearm", "r_forearm")
-    """The joints ``unfold`` tries straightened (semantic labels, see
-    :class:`primocap.body.base.BodyModel`; labels the body lacks are skipped; at most 4)."""
-    unfold_probe_iters: int = 6
-    """Steps each unfold combination runs (on the residual alone) before they are compared."""
-    unfold_group_s: float = 0.5
-    """The unfold combinations are compared, and the best kept, per stretch of this many seconds."""
-    seed: int = 0
-
-    @property
-    def unfold_labels(self) -> tuple[str, ...]:
-        """The joints the unfold probe tries (none when ``unfold`` is off)."""
-        return self.unfold_joints if self.unfold else ()
 
 
 @dataclass
@@ -340,29 +255,20 @@ class WindowFit:
                 best, best_yaw = float(cd), start + 2 * math.pi * k / candidates
         self.yaw.fill_(best_yaw)
 
-    def optimise(self, iters: int, bar=None, refine_iters: int = 0):
-        """``iters`` steps on (z, beta, offset, yaw), then ``refine_iters`` with the residual too;
-        with ``flip_probe_iters``, the first of them are run from both front/back hypotheses."""
-        groups = [
-            {"params": [self.z], "lr": self.s.lr},
-            {"params": [self.beta], "lr": self.s.lr_shape},
-            {"params": [self.offset], "lr": self.s.lr_offset},
-            {"params": [self.yaw], "lr": self.s.lr_yaw},
-        ]
-        gen = torch.Generator().manual_seed(self.s.seed)
-        probe = min(self.s.flip_probe_iters, iters)
-        if probe > 0:
-            hist, opt = self._probe_flips(groups, probe, gen, bar)
-        else:
-            self.pick_heading(self.s.headings, gen)
-            hist, opt = [], torch.optim.Adam(groups)
-        hist += self._run(opt, iters - probe, gen, bar)
-        if refine_iters > 0:
-            self.use_residual = True
-            groups.append({"params": [self.dpose, self.dtrans], "lr": self.s.lr_residual})
-            h, opt = self._probe_unfold(groups, min(self.s.unfold_probe_iters, refine_iters), gen, bar)
-            hist += h + self._run(opt, refine_iters - len(h), gen, bar)
-        return hist
+    def optimise(self, bar=None) -> list[float]:
+        """Run the fitting stages (:data:`STAGES`) on this window -> the fitted Chamfer (mm) of every step."""
+        st = FitState(
+            gen=torch.Generator().manual_seed(self.s.seed),
+            groups=[
+                {"params": [self.z], "lr": self.s.lr},
+                {"params": [self.beta], "lr": self.s.lr_shape},
+                {"params": [self.offset], "lr": self.s.lr_offset},
+                {"params": [self.yaw], "lr": self.s.lr_yaw},
+            ],
+        )
+        for stage in STAGES:
+            st = stage(self, st, bar)
+        return st.history
 
     def _probe_unfold(self, groups, iters: int, gen, bar):
         """Try each combination of the ``unfold`` joints kept or straightened (through the
@@ -449,6 +355,66 @@ class WindowFit:
         return hist
 
 
+@dataclass
+class FitState:
+    """What one fitting stage of a window hands to the next (the fitted variables live on the
+    :class:`WindowFit`): the random generator of the surface samples, the optimiser's parameter
+    groups, the optimiser (its moments carry over from the orientation probe into the latent fit)
+    and the fitted Chamfer (mm) of every step so far."""
+
+    gen: torch.Generator
+    groups: list[dict]
+    opt: torch.optim.Optimizer | None = None
+    history: list[float] = field(default_factory=list)
+
+
+def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
+    """Stage 1: from each front/back starting hypothesis, ``flip_probe_iters`` latent steps (the
+    best heading of ``headings`` first); the lowest Chamfer goes on (without the probe: the best
+    heading of the first start)."""
+    probe = min(f.s.flip_probe_iters, f.s.iters)
+    if probe > 0:
+        st.history, st.opt = f._probe_flips(st.groups, probe, st.gen, bar)
+    else:
+        f.pick_heading(f.s.headings, st.gen)
+        st.opt = torch.optim.Adam(st.groups)
+    return st
+
+
+def fit_latent(f: WindowFit, st: FitState, bar) -> FitState:
+    """Stage 2: the paper's fit (eq. 6) of z, beta, offset and yaw, up to ``iters`` steps in all."""
+    st.history += f._run(st.opt, f.s.iters - min(f.s.flip_probe_iters, f.s.iters), st.gen, bar)
+    return st
+
+
+def refine(f: WindowFit, st: FitState, bar) -> FitState:
+    """Stage 3 (beyond the paper): ``refine_iters`` steps that also fit the smooth residual, the
+    unfold probe first."""
+    if f.s.refine_iters > 0:
+        f.use_residual = True
+        st.groups.append({"params": [f.dpose, f.dtrans], "lr": f.s.lr_residual})
+        h, st.opt = f._probe_unfold(st.groups, min(f.s.unfold_probe_iters, f.s.refine_iters), st.gen, bar)
+        st.history += h + f._run(st.opt, f.s.refine_iters - len(h), st.gen, bar)
+    return st
+
+
+STAGES = (choose_orientation, fit_latent, refine)
+"""The fitting stages of a window, in order, between the encoder's initialisation
+(:class:`WindowFit`) and the decoding (:func:`capture`)."""
+
+
+def stage_steps(s: CaptureSettings, starts: int, unfold_combinations: int) -> dict[str, int]:
+    """Optimiser steps of each stage of one window (the progress bar's units): the probes run
+    their steps once per start (``starts``) or unfold combination."""
+    probe = min(s.flip_probe_iters, s.iters)
+    unfold = min(s.unfold_probe_iters, s.refine_iters)
+    return {
+        "choose_orientation": starts * probe,
+        "fit_latent": s.iters - probe,
+        "refine": s.refine_iters + (unfold_combinations - 1) * unfold,
+    }
+
+
 def unfold_joints(body, labels) -> list[int]:
     """Indices, into the body's modelled joints, of the joints whose semantic label is in ``labels``."""
     labels = set(labels)
@@ -528,9 +494,8 @@ def capture(
                 f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time"
             )
     total_iters = s.iters + s.refine_iters
-    unfold_extra = (2 ** len(unfold_joints(body, s.unfold_labels)) - 1) * min(s.unfold_probe_iters, s.refine_iters)
-    # the probes run their steps once per start or combination
-    bar_iters = total_iters + (start_count(encoder, s) - 1) * min(s.flip_probe_iters, s.iters) + unfold_extra
+    steps = stage_steps(s, start_count(encoder, s), 2 ** len(unfold_joints(body, s.unfold_labels)))
+    bar_iters = sum(steps.values())
     bar = tqdm(
         total=len(windows) * bar_iters,
         desc="capture",
@@ -545,7 +510,7 @@ def capture(
         f = WindowFit(prior, encoder, body, norm, seq, idx, a, b, s)
         f.idx = idx
         init.append(f.chamfer_mm(body_full, gen))
-        hist.append(f.optimise(s.iters, bar, s.refine_iters))
+        hist.append(f.optimise(bar))
         final.append(f.chamfer_mm(body_full, gen) if total_iters else init[-1])
         f.release()
         fits.append(f)

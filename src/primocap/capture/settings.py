@@ -1,0 +1,92 @@
+"""The options of a capture (:func:`primocap.capture.capture.capture`), apart from the code that
+runs it, so that the command line can build them without importing the capture's dependencies."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass
+class CaptureSettings:
+    """Options of :func:`capture`."""
+
+    iters: int = 40
+    """Adam iterations per window on (z, beta) (0 with refine_iters 0: encoder initialisation only)."""
+    lr: float = 0.03
+    """Learning rate for the latent primitives."""
+    lr_shape: float = 0.02
+    lr_offset: float = 0.005
+    lr_yaw: float = 0.01
+    """Learning rate of a global turn about the vertical (radians), beyond the paper."""
+    headings: int = 4
+    """Global turns, evenly spaced from the starting heading (the encoder's reading, or 0), tried
+    before optimising (the best by Chamfer is kept); 1 to disable."""
+    flip_probe_iters: int = 20
+    """Beyond the paper: the latent fit is started from each front/back hypothesis, the encoder's
+    two readings (an encoder that reads the heading; see ``flip_first_reading`` for a third) or
+    the body as decoded and turned half-way round about its own vertical axis (its trajectory
+    kept), for this many iterations each; the lowest Chamfer goes on. Guards against front/back
+    flips, e.g. a person walking backwards that the encoder reads as walking forwards (0: the
+    encoder's first reading, or the body as decoded)."""
+    flip_first_reading: bool = True
+    """With an encoder that reads the heading, also start from its first reading with the body
+    turned half-way round about its root and the trajectory kept (a person walking backwards,
+    whom the encoder reads as walking forwards the other way)."""
+    margin_warn: float = 0.05
+    """Warn (stderr) when the front/back hypothesis kept beat the other by less than this
+    fraction of its Chamfer: the orientation of that window is then not to be trusted."""
+    window_s: float = 4.0
+    """Window length for long inputs, seconds."""
+    overlap_s: float = 1.0
+    """Overlap between consecutive windows, seconds (cross-faded)."""
+    encoder_points: int = 1000
+    """Points per frame given to the point-cloud encoder (random subset of larger clouds; it was
+    trained on 256 per frame but reads more points better: see docs/experiments.md)."""
+    fit_points: int = 1000
+    """Points per frame used in the Chamfer fit (random subset of larger clouds)."""
+    surface_samples: int = 2000
+    """Area-uniform samples on the decimated body per frame."""
+    report_points: int = 5000
+    """Points per frame (random subset of larger clouds) and samples on the full body per frame
+    behind the reported Chamfer before and after the fit (``chamfer_mm_init``, ``chamfer_mm``)."""
+    robust: Literal["none", "trim", "huber"] = "none"
+    """Robust Chamfer for noisy or partial clouds: trim (keep the 90% closest pairs per direction)
+    or huber (2 cm)."""
+    points_weight: float = 0.85
+    """Share of the input-points-to-body direction in the fitted Chamfer, in (0, 1); the
+    body-to-points direction gets the rest (0.5: the symmetric Chamfer of eq. 6). Weighting the
+    points that the body leaves unexplained pulls folded limbs out (docs/experiments.md)."""
+    latent_weight: float = 1e-3
+    """Weight of ||z - z_init||^2 / (m D) keeping the fit near the prior's manifold."""
+    refine_iters: int = 140
+    """Beyond the paper: after the latent fit, this many Adam iterations that also optimise a
+    temporally smooth residual (per-joint rotation vectors and a root offset on knots every
+    ``knot_s`` seconds, linearly interpolated) on top of the decoded motion (0: the paper's fit)."""
+    knot_s: float = 0.1
+    """Knot spacing of the residual, seconds (never finer than the input frame spacing)."""
+    lr_residual: float = 0.02
+    """Adam learning rate of the residual (radians, and metres / 10 for the offset)."""
+    residual_weight: float = 1e-4
+    """Weight of the mean squared residual rotation (rad^2)."""
+    smooth_weight: float = 1e-3
+    """Weight of the mean squared second difference of the residual between knots."""
+    unfold: bool = True
+    """Beyond the paper: at the start of the refinement, each of the ``unfold_joints`` is tried
+    both as fitted and straightened (its rotation set to the rest pose at every knot, through the
+    residual); each of the 2^k combinations runs ``unfold_probe_iters`` steps and, per stretch of
+    ``unfold_group_s`` seconds, the one with the lowest Chamfer over its frames goes on. Guards
+    against a forearm folded back onto the upper arm while the real one hangs or points away."""
+    unfold_joints: tuple[str, ...] = ("l_forearm", "r_forearm")
+    """The joints ``unfold`` tries straightened (semantic labels, see
+    :class:`primocap.body.base.BodyModel`; labels the body lacks are skipped; at most 4)."""
+    unfold_probe_iters: int = 6
+    """Steps each unfold combination runs (on the residual alone) before they are compared."""
+    unfold_group_s: float = 0.5
+    """The unfold combinations are compared, and the best kept, per stretch of this many seconds."""
+    seed: int = 0
+
+    @property
+    def unfold_labels(self) -> tuple[str, ...]:
+        """The joints the unfold probe tries (none when ``unfold`` is off)."""
+        return self.unfold_joints if self.unfold else ()
