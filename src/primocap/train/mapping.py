@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,9 +34,10 @@ from primocap.model.pointnet import (
     subsample_points,
 )
 from primocap.model.prior import kl_gaussians
-from primocap.runtime import configure_cpu, native_bf16
+from primocap.runtime import configure_cpu
 from primocap.train.data import WindowSampler
 from primocap.train.runstate import (
+    RunConfig,
     clear_run,
     jsonable,
     load_run_state,
@@ -47,8 +48,8 @@ from primocap.train.runstate import (
 )
 
 
-@dataclass
-class TrainMappingConfig:
+@dataclass(kw_only=True)
+class TrainMappingConfig(RunConfig):
     """Train the point-cloud encoder (stage 2) into a frozen prior's latent space, on synthesized clouds."""
 
     prior: Path
@@ -59,6 +60,7 @@ class TrainMappingConfig:
     """Run folder."""
     steps: int = 4000
     batch_size: int = 16
+    lr: float = 3e-4
     fps_range: tuple[float, float] = (5.0, 60.0)
     points_range: tuple[int, int] = (48, 256)
     """Points per frame fed to the encoder during training (larger clouds are subsampled at inference)."""
@@ -88,20 +90,8 @@ class TrainMappingConfig:
     turned for the codes' pass, as capture's predicted heading is never exact."""
     init_from_prior: bool = True
     """Without --init, start the encoder's transformer from the prior's parametric encoder."""
-    lr: float = 3e-4
-    warmup_steps: int = 200
-    val_every: int = 500
-    ckpt_every: int = 250
-    log_every: int = 25
-    seed: int = 0
-    max_minutes: float | None = None
-    bf16: bool = field(default_factory=native_bf16)
-    """bf16 autocast on CPU; by default on where the CPU has native bf16 (:func:`primocap.runtime.native_bf16`)."""
-    resume: bool = False
-    force: bool = False
     init: Path | None = None
     """Start from this encoder checkpoint's weights (e.g. after fine-tuning its prior)."""
-    threads: int | None = None
 
     def run(self):
         train_mapping(self)

@@ -25,10 +25,11 @@ from primocap.io.atomic import write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
 from primocap.model.config import DECODING_FIELDS, Normalisation, preset
 from primocap.model.prior import MotionPrior
-from primocap.runtime import configure_cpu, native_bf16
+from primocap.runtime import configure_cpu
 from primocap.train.data import Batch, WindowSampler
 from primocap.train.losses import LossWeights, prior_losses
 from primocap.train.runstate import (
+    RunConfig,
     clear_run,
     jsonable,
     load_run_state,
@@ -39,8 +40,8 @@ from primocap.train.runstate import (
 )
 
 
-@dataclass
-class TrainPriorConfig:
+@dataclass(kw_only=True)
+class TrainPriorConfig(RunConfig):
     """Train the motion prior (stage 1) on a motion cache, with checkpoints, validation and resume."""
 
     data: Path
@@ -48,15 +49,10 @@ class TrainPriorConfig:
     out: Path
     """Run folder (checkpoints, metrics.jsonl, loss.png)."""
     preset: str = "cpu"
-    """Model preset: paper, cpu, tiny, ablation-m1, ablation-m4, ablation-m4-fixed."""
-    steps: int = 20000
-    """Length of the run; the learning rate follows a cosine from --lr to --lr / 10 over it."""
-    batch_size: int = 32
+    """Model preset: paper, cpu, cpu-m16, tiny, ablation-m1, ablation-m4, ablation-m4-fixed."""
     frames: int = 64
     """n: frames drawn per training window (the paper uses 100)."""
-    lr: float = 1e-3
     weight_decay: float = 0.0
-    warmup_steps: int = 200
     vertex_frames: int = 0
     """Frames per batch on which the per-vertex loss is computed (0: no vertex loss; the joint
     loss on every frame carries the 3D term)."""
@@ -70,23 +66,9 @@ class TrainPriorConfig:
     log-uniformly in this range."""
     grad_share_every: int = 250
     """Every this many steps, log each loss term's share of the gradient norm (0: never)."""
-    val_every: int = 500
     val_batches: int = 4
-    ckpt_every: int = 250
-    log_every: int = 25
-    seed: int = 0
-    max_minutes: float | None = None
-    """Stop (with a checkpoint) after this much wall time."""
-    bf16: bool = field(default_factory=native_bf16)
-    """bf16 autocast on CPU; by default on where the CPU has native bf16 (:func:`primocap.runtime.native_bf16`:
-    there about 3x faster than float32; elsewhere about 2x slower)."""
-    resume: bool = False
-    """Continue the run in --out from its last checkpoint."""
-    force: bool = False
-    """Start afresh in an existing --out."""
     init: Path | None = None
     """Start from this prior checkpoint's weights (fine-tuning; its config must match --preset)."""
-    threads: int | None = None
     grad_clip: float = 1.0
     """Gradient-norm clipping threshold."""
     weights: LossWeights = field(default_factory=LossWeights)

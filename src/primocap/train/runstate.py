@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -19,6 +20,36 @@ import torch
 from primocap.errors import PrimocapError
 from primocap.io.atomic import atomic_path, write_text_atomic
 from primocap.model.checkpoint import read_checkpoint, save_checkpoint
+from primocap.runtime import native_bf16
+
+
+@dataclass(kw_only=True)
+class RunConfig:
+    """The options every training run has (``train prior``, ``train mapping``): length, learning
+    rate schedule, logging, validation and checkpoint intervals, resume, threads, precision."""
+
+    steps: int = 20000
+    """Length of the run; the learning rate follows a cosine from --lr to --lr / 10 over it."""
+    batch_size: int = 32
+    lr: float = 1e-3
+    warmup_steps: int = 200
+    """Linear learning-rate warm-up from 0 over this many steps."""
+    val_every: int = 500
+    ckpt_every: int = 250
+    log_every: int = 25
+    seed: int = 0
+    max_minutes: float | None = None
+    """Stop (with a checkpoint) after this much wall time."""
+    bf16: bool = field(default_factory=native_bf16)
+    """bf16 autocast on CPU; by default on where the CPU has native bf16 (:func:`primocap.runtime.native_bf16`:
+    there about 3x faster than float32; elsewhere about 2x slower)."""
+    resume: bool = False
+    """Continue the run in --out from its last checkpoint."""
+    force: bool = False
+    """Start afresh in an existing --out."""
+    threads: int | None = None
+    """Torch threads (None: torch's default)."""
+
 
 RUN_FILES = ("metrics.jsonl", "last.safetensors", "best.safetensors", "optim.pt", "state.json", "ckpt")
 
