@@ -40,6 +40,7 @@ RECIPES = {
     "new-clip10": ({}, dict(clip=10.0)),
     "new-joints3": ({}, dict(joints=3.0)),
     "new-j1-trans10": ({}, dict(joints=1.0, trans=10.0)),
+    "new-m16": (dict(num_primitives=16, latent_dim=32, blend_top_k=4), {}),  # the cpu-m16 preset
 }
 
 
@@ -99,7 +100,9 @@ def main():
     ap.add_argument("--vae", action="store_true", help="KL 1e-4 and sampled codes instead of a plain auto-encoder")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
-    torch.set_num_threads(a.threads)
+    from primocap.runtime import configure_cpu
+
+    configure_cpu(a.threads)
     from primocap.body.registry import load_body
     from primocap.data.prepare import MotionCache
 

@@ -25,7 +25,7 @@ from primocap.io.atomic import write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
 from primocap.model.config import DECODING_FIELDS, Normalisation, preset
 from primocap.model.prior import MotionPrior
-from primocap.runtime import configure_cpu
+from primocap.runtime import configure_cpu, native_bf16
 from primocap.train.data import Batch, WindowSampler
 from primocap.train.losses import LossWeights, prior_losses
 from primocap.train.runstate import (
@@ -250,17 +250,17 @@ def training_step(
     step: int,
     vertex_frames: int,
     gen: torch.Generator,
-    bf16: bool = True,
+    bf16: bool | None = None,
     grad_clip: float = 1.0,
     grad_shares: bool = False,
 ) -> dict[str, torch.Tensor]:
     """One stage-1 step on ``batch``: forward (``net``, e.g. DDP-wrapped ``model``) under optional
-    bf16 autocast, the losses of eqs. (2)-(4) (joint positions on every frame unless
+    bf16 autocast (None: where native, :func:`primocap.runtime.native_bf16`), the losses of eqs. (2)-(4) (joint positions on every frame unless
     ``weights.joints`` is 0, per-vertex on ``vertex_frames`` random frames, 0: none), backward,
     gradient clipping and the optimiser step. -> the loss terms, ``grad_norm``, the gradient
     norm before clipping, and with ``grad_shares`` ``share_TERM``: each weighted term's gradient
     norm over the sum of them (one extra backward pass per term)."""
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=native_bf16() if bf16 is None else bf16):
         dec, mu, logvar = net(batch.pose6d, batch.trans, batch.t, batch.beta)
     dec = _float(dec)
     vt = vertex_loss(body, dec, batch, modelled, norm, vertex_frames, gen) if vertex_frames else None
