@@ -1,8 +1,9 @@
 """Stage-1 and stage-2 training on a tiny motion cache: run folders, checkpoints, resume, data.
 
-The cache is built once per module from the shared CMU development clips (skipped when
-absent). Those clips are all split "train" by the Bandai split function; one copy of the cache
-marks 01_03 as "val" so that validation and best-checkpoint selection run too.
+The cache is built once per module from three clips cut from the shipped sample clip (CMU
+skeleton): its first and last 60 % and the whole clip. They are all split "train" by the Bandai
+split function; one copy of the cache marks 01_03 as "val" so that validation and
+best-checkpoint selection run too.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ from primocap.model.checkpoint import load_prior, read_checkpoint, save_checkpoi
 from primocap.model.config import Normalisation
 from primocap.train.data import WindowSampler, mirror_permutation
 
-CMU_DEV = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "cmu-dev"
+SAMPLE = Path(__file__).resolve().parents[1] / "src" / "primocap" / "assets" / "samples" / "01_03.bvh"
 CLIPS = ("01_01.bvh", "01_03.bvh", "Boxing_Toes.bvh")
 REPO = Path(__file__).resolve().parents[1]
 
@@ -83,14 +83,23 @@ def _steps(run: Path) -> list[int]:
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory) -> Path:
     """Tiny cache, all clips in the train split (no validation split)."""
-    if not all((CMU_DEV / c).is_file() for c in CLIPS):
-        pytest.skip(f"shared cmu-dev clips not found in {CMU_DEV}")
     from primocap.data.prepare import prepare_cache
 
     root = tmp_path_factory.mktemp("train-cache")
-    with warnings.catch_warnings():  # Boxing_Toes.bvh declares one frame fewer than it holds
-        warnings.filterwarnings("ignore", message=".*declares .* frames")
-        return prepare_cache([CMU_DEV / c for c in CLIPS], root / "cache", workers=1)
+    return prepare_cache(_sample_clips(root), root / "cache", workers=1)
+
+
+def _sample_clips(root: Path) -> list[Path]:
+    """The clips named CLIPS, cut from the shipped sample: its first 60 %, all of it, its last 60 %."""
+    head, motion = SAMPLE.read_text().split("MOTION\n", 1)
+    lines = motion.strip().splitlines()  # "Frames: N", "Frame Time: dt", one row per frame
+    rows = lines[2:]
+    k = int(len(rows) * 0.6)
+    out = []
+    for name, part in zip(CLIPS, (rows[:k], rows, rows[-k:])):
+        out.append(root / name)
+        out[-1].write_text(head + f"MOTION\nFrames: {len(part)}\n{lines[1]}\n" + "\n".join(part) + "\n")
+    return out
 
 
 @pytest.fixture(scope="module")
