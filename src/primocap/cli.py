@@ -515,7 +515,6 @@ class RenderCmd:
     force: bool = False
 
     def run(self):
-        import numpy as np
 
         from primocap.io.atomic import check_output_path
         from primocap.io.pointclouds import read_sequence
@@ -530,8 +529,12 @@ class RenderCmd:
         pts = None
         if self.points:
             seq = read_sequence(self.points)
-            near = [int(np.argmin(np.abs(seq.timestamps - t))) for t in m.timestamps]
-            pts = [seq.points[k] if abs(seq.timestamps[k] - t) < 0.5 / 30 else None for k, t in zip(near, m.timestamps)]
+            from primocap.viz.live import points_for_frames
+
+            pts = [
+                None if k is None else seq.points[k]
+                for k in points_for_frames(m.timestamps, seq.timestamps, seq.points)
+            ]
         frames_dir = self.out.with_suffix("")
         frames = render_frames(V, body.faces().numpy(), pts, frames_dir.parent / (frames_dir.name + "_frames"))
         write_video(frames, self.out, self.fps, force=self.force)

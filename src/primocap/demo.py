@@ -6,7 +6,6 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from primocap.capture.capture import CaptureSettings, output_timestamps, result_arrays
@@ -21,6 +20,7 @@ from primocap.evaluate.models import load_models
 from primocap.io.atomic import atomic_path, check_output_path, save_npz_atomic
 from primocap.model.shipped import ASSETS
 from primocap.viz.html import write_viewer
+from primocap.viz.live import points_for_frames
 from primocap.viz.render import plot_per_frame, render_frames, write_gif, write_mp4
 
 SAMPLE_CLIP = "01_03.bvh"
@@ -77,8 +77,9 @@ def run_demo(out: Path, points: int, fps: float, views: int, duration: float, se
             Vd = body(
                 torch.as_tensor(res.shape)[None], torch.as_tensor(res.rotations), torch.as_tensor(res.trans)
             ).vertices.numpy()
-        near = [int(np.argmin(np.abs(seq.timestamps - t))) for t in res.timestamps]
-        pts = [seq.points[k] if abs(seq.timestamps[k] - t) < 0.5 / 30 else None for k, t in zip(near, res.timestamps)]
+        pts = [
+            None if k is None else seq.points[k] for k in points_for_frames(res.timestamps, seq.timestamps, seq.points)
+        ]
         frames = render_frames(Vd, body.faces().numpy(), pts, root / "render")
         write_gif(frames, root / "render.gif", fps=30)
         try:

@@ -38,7 +38,7 @@ from primocap.geometry.rotations import (
     rotmat_to_axis_angle,
     sixd_to_rotmat,
 )
-from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
+from primocap.geometry.sampling import sample_surface_padded
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
 from primocap.model.pointnet import cloud_centre
@@ -208,8 +208,7 @@ class WindowFit:
     def surface(self, body, t_norm, gen, samples):
         R, T = self.decode(t_norm)
         V = body(self.beta[None], R, T).vertices
-        fi, bw = sample_surface_barycentric(V, body.faces(), samples, gen)
-        return interpolate_barycentric(V, body.faces(), torch.stack(fi), torch.stack(bw))
+        return sample_surface_padded(V, body.faces(), samples, gen)
 
     def chamfer_per_frame(self, gen, reduction: str = "none") -> torch.Tensor:
         """The fitted (weighted, optionally robust) Chamfer of each input frame (n,), metres."""

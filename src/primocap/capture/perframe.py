@@ -20,7 +20,7 @@ import torch
 from primocap.data.motion import interpolate_pose
 from primocap.geometry.chamfer import chamfer_distance
 from primocap.geometry.rotations import rotmat_to_6d, sixd_to_rotmat
-from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
+from primocap.geometry.sampling import sample_surface_padded
 from primocap.io.pointclouds import PointCloudSequence
 
 
@@ -68,8 +68,7 @@ def fit_perframe(
 
     def surface(b, R, T, beta, k):
         V = b(beta[None], R, T).vertices
-        fi, bw = sample_surface_barycentric(V, b.faces(), k, gen)
-        return interpolate_barycentric(V, b.faces(), torch.stack(fi), torch.stack(bw))
+        return sample_surface_padded(V, b.faces(), k, gen)
 
     def fit(z, root6, trans, beta, steps):
         z, root6, trans, beta = (x.detach().clone().requires_grad_(True) for x in (z, root6, trans, beta))

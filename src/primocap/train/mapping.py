@@ -131,7 +131,7 @@ def sample_clouds(
     K = 2 * P if partial else P
     fi, bw = sample_surface_barycentric(V, faces, K, gen)
     fi, bw = torch.stack(fi), torch.stack(bw)
-    pts = interpolate_barycentric(V, faces, fi, bw)  # (Bn, K, 3)
+    pts = interpolate_barycentric(V, faces, fi, bw)  # (Bn, K, 3); fi also gives the normals below
     mask = torch.ones(B * n, K, dtype=torch.bool)
     if partial:
         tri = V[torch.arange(B * n)[:, None, None], faces[fi]]  # (Bn, K, 3, 3)
