@@ -928,3 +928,29 @@ def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
     assert list(steps) == [stage.__name__ for stage in STAGES]
     assert bar.n == sum(steps.values())
     assert len(hist) == s.iters + s.refine_iters
+
+
+def test_floor_weight_keeps_the_body_above_the_floor(models, seq, _dec, _full):
+    """With a floor 10 cm above the input's lowest points, floor_weight lifts the fitted body out
+    of it; floor_weight 0 (the default) ignores the floor, bit for bit."""
+    from primocap.geometry.scene import Plane
+
+    prior, enc, norm, _ = models
+    floor = Plane(np.array([0.0, 0.0, 1.0]), float(min(p[:, 2].min() for p in seq.points)) + 0.10)
+    s = CaptureSettings(
+        iters=20, refine_iters=0, flip_probe_iters=2, surface_samples=300, fit_points=200, lr_offset=0.05
+    )
+
+    def depth_below(res):
+        with torch.no_grad():
+            V = _dec(torch.as_tensor(res.shape)[None], torch.as_tensor(res.rotations), torch.as_tensor(res.trans))
+        return float(torch.relu(floor.offset - V.vertices[..., 2]).mean())
+
+    t = seq.timestamps
+    plain = capture(seq, prior, enc, norm, _dec, _full, s, t, progress=False)
+    ignored = capture(seq, prior, enc, norm, _dec, _full, s, t, progress=False, floor=floor)
+    np.testing.assert_array_equal(plain.trans, ignored.trans)
+    lifted = capture(seq, prior, enc, norm, _dec, _full, replace(s, floor_weight=30.0), t, progress=False, floor=floor)
+    assert depth_below(lifted) < 0.5 * depth_below(plain), (depth_below(lifted), depth_below(plain))
+    with pytest.raises(PrimocapError, match="--floor-weight must be >= 0"):
+        capture(seq, prior, enc, norm, _dec, _full, replace(s, floor_weight=-1.0), t, progress=False, floor=floor)

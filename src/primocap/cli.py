@@ -226,7 +226,8 @@ class CaptureCmd:
         from primocap.capture.capture import in_input_frame
 
         body_full = models.body_full
-        res = in_input_frame(models.capture(seq, s, t_out), body_full, Q)
+        floor = None if found is None else found.turned(Q)  # the ground, upright like the points
+        res = in_input_frame(models.capture(seq, s, t_out, floor=floor), body_full, Q)
         arrays = result_arrays(res, body_full, s, str(self.input), models.licence, self.fps if t_file is None else None)
         arrays["up_rotation"] = Q.astype(np.float32)
         save_npz_atomic(self.out, force=self.force, **arrays)

@@ -39,6 +39,7 @@ from primocap.geometry.rotations import (
     sixd_to_rotmat,
 )
 from primocap.geometry.sampling import sample_surface_padded
+from primocap.geometry.scene import Plane
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
 from primocap.model.pointnet import cloud_centre
@@ -128,9 +129,19 @@ class WindowFit:
     """Latent fit of one window (holds its variables; the models stay stateless)."""
 
     def __init__(
-        self, prior, encoder, body, norm: Normalisation, seq: PointCloudSequence, idx, t_a, t_b, s: CaptureSettings
+        self,
+        prior,
+        encoder,
+        body,
+        norm: Normalisation,
+        seq: PointCloudSequence,
+        idx,
+        t_a,
+        t_b,
+        s: CaptureSettings,
+        floor: Plane | None = None,
     ):
-        self.prior, self.body, self.norm, self.s = prior, body, norm, s
+        self.prior, self.body, self.norm, self.s, self.floor = prior, body, norm, s, floor
         rng = np.random.default_rng([s.seed, int(t_a * 1000)])
         self.t_a, self.dur = t_a, max(t_b - t_a, 1e-3)
         self.t_in = torch.as_tensor((seq.timestamps[idx] - t_a) / self.dur, dtype=torch.float32)
@@ -212,7 +223,16 @@ class WindowFit:
 
     def chamfer_per_frame(self, gen, reduction: str = "none") -> torch.Tensor:
         """The fitted (weighted, optionally robust) Chamfer of each input frame (n,), metres."""
-        S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
+        return self._chamfer(self.surface(self.body, self.t_in, gen, self.s.surface_samples), reduction)
+
+    def below_floor(self, S: torch.Tensor) -> torch.Tensor:
+        """Mean depth (metres) of the surface samples S (n, K, 3) below the floor (0 without one)."""
+        if self.floor is None:
+            return S.new_zeros(())
+        normal = torch.as_tensor(self.floor.normal, dtype=S.dtype)
+        return torch.relu(self.floor.offset - S @ normal).mean()
+
+    def _chamfer(self, S: torch.Tensor, reduction: str) -> torch.Tensor:
         robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust)
         return chamfer_distance(
             self.fit_pts,
@@ -224,8 +244,11 @@ class WindowFit:
         )
 
     def loss(self, gen):
-        cd = self.chamfer_per_frame(gen, reduction="mean")
+        S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
+        cd = self._chamfer(S, reduction="mean")
         reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
+        if self.floor is not None and self.s.floor_weight > 0:
+            reg = reg + self.s.floor_weight * self.below_floor(S)
         if self.use_residual:
             reg = reg + self.s.residual_weight * self.dpose.pow(2).mean()
             if len(self.dpose) > 2:
@@ -455,8 +478,12 @@ def capture(
     s: CaptureSettings,
     out_timestamps: np.ndarray,
     progress: bool = True,
+    floor: Plane | None = None,
 ) -> CaptureResult:
     """Capture ``seq`` and decode at ``out_timestamps`` (seconds, inside the input span).
+
+    ``floor``: the ground plane under the person (in the frame of ``seq``, e.g. found by
+    :class:`primocap.geometry.scene.SceneCleaner`); with ``floor_weight`` the body is kept above it.
 
     ``encoder=None`` starts every window from z = 0 (the prior's mean) instead of the
     point-cloud encoder's prediction."""
@@ -467,6 +494,8 @@ def capture(
         raise PrimocapError(f"--refine-iters must be >= 0, got {s.refine_iters}")
     if s.flip_probe_iters < 0:
         raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
+    if not s.floor_weight >= 0:
+        raise PrimocapError(f"--floor-weight must be >= 0, got {s.floor_weight}")
     if not 0.0 < s.points_weight < 1.0:
         raise PrimocapError(f"points_weight must be in (0, 1), got {s.points_weight}")
     if s.unfold_probe_iters < 0:
@@ -506,7 +535,7 @@ def capture(
     # one window at a time: its points are dropped once it is fitted, so what capture adds to
     # the input grows far slower than the input (benchmarks/bench_memory.py)
     for (a, b), idx in zip(windows, frames):
-        f = WindowFit(prior, encoder, body, norm, seq, idx, a, b, s)
+        f = WindowFit(prior, encoder, body, norm, seq, idx, a, b, s, floor)
         f.idx = idx
         init.append(f.chamfer_mm(body_full, gen))
         hist.append(f.optimise(bar))

@@ -57,6 +57,9 @@ class CaptureSettings:
     """Share of the input-points-to-body direction in the fitted Chamfer, in (0, 1); the
     body-to-points direction gets the rest (0.5: the symmetric Chamfer of eq. 6). Weighting the
     points that the body leaves unexplained pulls folded limbs out (docs/experiments.md)."""
+    floor_weight: float = 0.0
+    """Weight of the mean depth (metres) of the body's surface samples below the floor, where a
+    floor is known (``capture --crop`` finds one in the points); 0: off. Not tuned yet."""
     latent_weight: float = 1e-3
     """Weight of ||z - z_init||^2 / (m D) keeping the fit near the prior's manifold."""
     refine_iters: int = 140

@@ -24,9 +24,10 @@ class Models:
     licence: str = ""
     """The prior's licence note (written into results)."""
 
-    def capture(self, seq, settings, t_out, progress: bool = True, single_code: bool = False):
+    def capture(self, seq, settings, t_out, progress: bool = True, single_code: bool = False, floor=None):
         """:func:`primocap.capture.capture.capture` of ``seq`` with these models (``single_code``:
-        with the m = 1 prior and no encoder, the single-code baseline) -> CaptureResult."""
+        with the m = 1 prior and no encoder, the single-code baseline; ``floor``: the ground plane,
+        see ``capture``) -> CaptureResult."""
         from primocap.capture.capture import capture
 
         prior, encoder = self.prior, self.encoder
@@ -34,7 +35,9 @@ class Models:
             if self.single_code is None:
                 raise PrimocapError("single-code needs an m = 1 prior (--single-code CKPT)")
             prior, encoder = self.single_code, None
-        return capture(seq, prior, encoder, self.norm, self.body, self.body_full, settings, t_out, progress=progress)
+        return capture(
+            seq, prior, encoder, self.norm, self.body, self.body_full, settings, t_out, progress=progress, floor=floor
+        )
 
 
 def load_models(
