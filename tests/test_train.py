@@ -151,6 +151,8 @@ def test_cache_layout(cache):
 
 
 def test_train_prior_smoke(prior_run):
+    # the run flushed denormals while it ran, not after it (hypothesis' float strategies need them)
+    assert float(torch.tensor([1e-39]) * 1.0) != 0.0
     for f in (
         "last.safetensors",
         "best.safetensors",

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
 
 
 def configure_cpu(threads: int | None = None) -> None:
-    """Set torch's intra-op thread count (None: leave it) and flush denormal floats to zero.
+    """For scripts: set torch's intra-op thread count (None: leave it) and flush denormal floats
+    to zero for the rest of the process (library code uses :func:`denormals_flushed`).
 
     Tiny gradients (and Adam's moments) fall into the denormal range, where x86 arithmetic is
     10-100 times slower; flushing them changes results by less than 1e-38 and, on CPUs without
@@ -17,6 +20,17 @@ def configure_cpu(threads: int | None = None) -> None:
     if threads:
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
+
+
+@contextlib.contextmanager
+def denormals_flushed() -> Iterator[None]:
+    """Flush denormal floats to zero inside the block (see :func:`configure_cpu`), and stop
+    flushing them after it: a training run called from Python leaves IEEE arithmetic as it was."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
 
 
 @functools.cache

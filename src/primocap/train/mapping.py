@@ -34,7 +34,7 @@ from primocap.model.pointnet import (
     subsample_points,
 )
 from primocap.model.prior import kl_gaussians
-from primocap.runtime import configure_cpu
+from primocap.runtime import denormals_flushed
 from primocap.train.data import WindowSampler
 from primocap.train.runstate import (
     RunConfig,
@@ -201,11 +201,18 @@ def random_shapes(body, beta: torch.Tensor, prob: float, rng) -> tuple[torch.Ten
 
 
 def train_mapping(cfg: TrainMappingConfig) -> Path:
+    """Run ``cfg``'s training (denormals flushed while it runs) -> its run folder."""
+    with denormals_flushed():
+        return _train_mapping(cfg)
+
+
+def _train_mapping(cfg: TrainMappingConfig) -> Path:
     from primocap.body.registry import load_body
     from primocap.data.prepare import MotionCache
     from primocap.model.checkpoint import prior_meta
 
-    configure_cpu(cfg.threads)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1:
         raise PrimocapError("--steps and --batch-size must be >= 1")

@@ -25,7 +25,7 @@ from primocap.io.atomic import write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
 from primocap.model.config import DECODING_FIELDS, Normalisation, preset
 from primocap.model.prior import MotionPrior
-from primocap.runtime import configure_cpu, native_bf16
+from primocap.runtime import denormals_flushed, native_bf16
 from primocap.train.data import Batch, WindowSampler
 from primocap.train.losses import LossWeights, prior_losses
 from primocap.train.runstate import (
@@ -125,10 +125,17 @@ def init_weights(
 
 
 def train_prior(cfg: TrainPriorConfig) -> Path:
+    """Run ``cfg``'s training (denormals flushed while it runs) -> its run folder."""
+    with denormals_flushed():
+        return _train_prior(cfg)
+
+
+def _train_prior(cfg: TrainPriorConfig) -> Path:
     from primocap.body.registry import load_body
     from primocap.data.prepare import MotionCache
 
-    configure_cpu(cfg.threads)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.frames < 2:
         raise PrimocapError("--steps and --batch-size must be >= 1 and --frames >= 2")
