@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from primocap.model.checkpoint import load_encoder, load_prior
 from primocap.model.shipped import ASSETS, shipped_capture_prior_path, shipped_encoder_path
@@ -9,9 +10,10 @@ from primocap.train.pose_vae import load_pose_vae
 
 
 def test_shipped_models_load_and_capture(anny_decimated, anny_full):
-    from primocap.capture.capture import CaptureSettings, capture, output_timestamps
+    from primocap.capture.capture import CaptureSettings, capture
     from primocap.data.load import load_motion_any
     from primocap.data.synth import SynthSettings, synthesize
+    from primocap.evaluate.metrics import vertex_error_mm
     from primocap.model.config import Normalisation
 
     prior, meta = load_prior(shipped_capture_prior_path(), anny_decimated)
@@ -20,7 +22,7 @@ def test_shipped_models_load_and_capture(anny_decimated, anny_full):
     assert "CC-BY-NC-4.0" in meta["licence"] and "CC-BY-NC-4.0" in emeta["licence"]
     assert (ASSETS / "LICENCE-weights.md").exists() and (ASSETS / "samples" / "LICENCE.md").exists()
     motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
-    seq, _ = synthesize(motion, anny_full, SynthSettings(points=200, fps=10, duration=1.5, seed=0))
+    seq, gt = synthesize(motion, anny_full, SynthSettings(points=200, fps=10, duration=1.5, seed=0))
     res = capture(
         seq,
         prior,
@@ -29,11 +31,16 @@ def test_shipped_models_load_and_capture(anny_decimated, anny_full):
         anny_decimated,
         anny_full,
         CaptureSettings(iters=5, refine_iters=5),
-        output_timestamps(seq, 30.0, None),
+        gt["timestamps"],
         progress=False,
     )
     assert np.isfinite(res.chamfer_mm) and res.chamfer_mm <= res.chamfer_mm_init + 1.0
     assert res.rotations.shape == (len(res.timestamps), anny_full.num_joints, 3, 3)
+    # absolute bounds, about 1.5 times what the shipped pair gives here
+    with torch.no_grad():
+        V = anny_full(torch.as_tensor(res.shape)[None], torch.as_tensor(res.rotations), torch.as_tensor(res.trans))
+    assert res.chamfer_mm < 80.0
+    assert vertex_error_mm(V.vertices, torch.as_tensor(gt["vertices"])) < 200.0
 
 
 def test_load_models_refuses_an_encoder_of_another_prior(tmp_path):

@@ -14,9 +14,10 @@ def configure_cpu(threads: int | None = None) -> None:
     """For scripts: set torch's intra-op thread count (None: leave it) and flush denormal floats
     to zero for the rest of the process (library code uses :func:`denormals_flushed`).
 
-    Tiny gradients (and Adam's moments) fall into the denormal range, where x86 arithmetic is
-    10-100 times slower; flushing them changes results by less than 1e-38 and, on CPUs without
-    native bf16, makes a float32 prior step about 2.5 times faster (``benchmarks/bench_train_step.py``)."""
+    Tiny values (the blending weights of far primitives and their gradients) fall into the
+    denormal range, where x86 arithmetic is 10-100 times slower; flushing them changes results by
+    less than 1e-38 and made a float32 step of a prior that decodes every primitive at every frame
+    2.3 times faster (``benchmarks/bench_train_step.py``)."""
     if threads:
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
