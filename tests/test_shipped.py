@@ -93,3 +93,24 @@ def test_shipped_models_face_a_person_standing_still_the_right_way(anny_decimate
         torch.as_tensor(r.rotations[:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float()
     )
     assert float(err.mean()) * 57.2958 < 30
+
+
+def test_shipped_prior_loads_and_decodes(anny_decimated):
+    """The prior `evaluate prior` and `train --init` use (cpu-m16, top-4 blend) loads strictly,
+    carries its licence and auto-encodes a window of the sample clip to finite poses."""
+    import torch
+
+    from primocap.model.shipped import shipped_prior_path
+
+    prior, meta = load_prior(shipped_prior_path(), anny_decimated)
+    assert (prior.cfg.num_primitives, prior.cfg.latent_dim, prior.cfg.blend_top_k) == (16, 32, 4)
+    assert "CC-BY-NC-4.0" in meta["licence"]
+    n = 64
+    with torch.no_grad():
+        mu, _ = prior.encoder(
+            torch.zeros(1, n, prior.cfg.num_joints, 6) + prior.decoder.identity6d,
+            torch.zeros(1, n, 3),
+            torch.linspace(0, 1, n)[None],
+        )
+        dec = prior.decoder(mu, torch.zeros(1, prior.cfg.shape_dim), torch.linspace(0, 1, n)[None])
+    assert torch.isfinite(dec.pose6d).all() and dec.seg_pose6d.shape[1] == 4

@@ -8,11 +8,13 @@ from primocap.errors import PrimocapError
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 PRIOR = "prior_anny.safetensors"
-"""The motion prior (canonical heading, time-anchored primitives): ``evaluate prior``, ``train --init``."""
+"""The motion prior (``cpu-m16``: 16 primitives, canonical heading, time-anchored primitives):
+``evaluate prior``, ``train --init``."""
 ENCODER = "pointcloud_encoder_anny.safetensors"
-CAPTURE_PRIOR = PRIOR
-"""The prior whose latent space the shipped point-cloud encoder was trained into (stage 2):
-capture, the benchmark and the demo decode the encoder's codes with it."""
+CAPTURE_PRIOR = "prior_anny_m8.safetensors"
+"""The prior whose latent space the shipped point-cloud encoder was trained into (stage 2; the
+``cpu`` preset, m = 8): capture, the benchmark and the demo decode the encoder's codes with it,
+until an encoder is trained into :data:`PRIOR`."""
 
 
 def asset_path(name: str) -> Path:
