@@ -98,8 +98,6 @@ def test_shipped_models_face_a_person_standing_still_the_right_way(anny_decimate
 def test_shipped_prior_loads_and_decodes(anny_decimated):
     """The prior `evaluate prior` and `train --init` use (cpu-m16, top-4 blend) loads strictly,
     carries its licence and auto-encodes a window of the sample clip to finite poses."""
-    import torch
-
     from primocap.model.shipped import shipped_prior_path
 
     prior, meta = load_prior(shipped_prior_path(), anny_decimated)

@@ -210,8 +210,9 @@ class CaptureCmd:
         Q = up_rotation(self.up, found if auto else None)
         if not np.allclose(Q, np.eye(3)):
             seq = seq.mapped(lambda p, i: (p.astype(np.float64) @ Q.T).astype(np.float32))
+        floor = None if found is None else found.turned(Q)  # the ground, upright like the points
         if self.crop:  # in the upright frame: "horizontal" extents and the floor below the person
-            cleaner = SceneCleaner(None if found is None else found.turned(Q), seed=s.seed)
+            cleaner = SceneCleaner(floor, seed=s.seed)
             seq = seq.mapped(cleaner)
         t_file = None
         if self.timestamps is not None:
@@ -226,7 +227,6 @@ class CaptureCmd:
         from primocap.capture.capture import in_input_frame
 
         body_full = models.body_full
-        floor = None if found is None else found.turned(Q)  # the ground, upright like the points
         res = in_input_frame(models.capture(seq, s, t_out, floor=floor), body_full, Q)
         arrays = result_arrays(res, body_full, s, str(self.input), models.licence, self.fps if t_file is None else None)
         arrays["up_rotation"] = Q.astype(np.float32)

@@ -247,7 +247,7 @@ class WindowFit:
         S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
         cd = self._chamfer(S, reduction="mean")
         reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
-        if self.floor is not None and self.s.floor_weight > 0:
+        if self.s.floor_weight > 0:
             reg = reg + self.s.floor_weight * self.below_floor(S)
         if self.use_residual:
             reg = reg + self.s.residual_weight * self.dpose.pow(2).mean()
