@@ -265,3 +265,35 @@ def test_evaluate_prior_window_of_the_whole_clip(anny_decimated):
     res = evaluate_prior(model, meta, [m], body, durations=(4.0, 4.2))
     assert res["windows"] == [1, 0] and np.isfinite(res["mpjpe_mm"][0]) and np.isnan(res["mpjpe_mm"][1])
     assert res["local_mm"][0] <= res["mpjpe_mm"][0] + 1e-3
+
+
+def test_upper_body_joints_and_mixing(sample_cache, anny_decimated):
+    from primocap.data.prepare import MotionCache
+    from primocap.errors import PrimocapError
+    from primocap.train.data import WindowSampler, upper_body_joints
+
+    cache, body = MotionCache.load(sample_cache), anny_decimated
+    up = upper_body_joints(body.joint_names, body.parents)
+    names = {body.joint_names[i] for i in up}
+    assert {"Spine", "Head", "LeftHand", "RightArm"} <= names
+    assert not names & {"Hips", "LowerBack", "LeftUpLeg", "RightFoot"}
+    with pytest.raises(PrimocapError, match="spine"):
+        upper_body_joints(["root", "leg", "arm"], [-1, 0, 0])
+    mod = body.modelled_indices
+    norm = Normalisation(frames=16, canonical_heading=True)
+    with pytest.raises(PrimocapError, match="upper"):
+        WindowSampler(cache, "train", mod, norm, seed=0, mix_upper=0.5)
+    plain = WindowSampler(cache, "train", mod, norm, seed=0).batch(2, 6)
+    mixed = WindowSampler(cache, "train", mod, norm, seed=0, mix_upper=1.0, upper=up).batch(2, 6)
+    um = [mod.index(j) for j in up if j in mod]
+    lm = [i for i in range(len(mod)) if i not in um]
+    # the lower body, root and trajectory stay; every window's upper body changes ...
+    assert torch.equal(plain.pose6d[:, :, lm], mixed.pose6d[:, :, lm])
+    assert torch.equal(plain.trans, mixed.trans) and torch.equal(plain.t, mixed.t)
+    assert all(not torch.equal(plain.pose6d[i][:, um], mixed.pose6d[i][:, um]) for i in range(6))
+    # ... to the upper body of another window, frame for frame
+    for i in range(6):
+        for k in range(16):
+            row = mixed.pose6d[i, k, um]
+            hits = [d for d in range(6) if d != i and (plain.pose6d[d][:, um] == row).all(-1).all(-1).any()]
+            assert hits, (i, k)

@@ -3,7 +3,10 @@
 Each sample is a random window of 3-5 s (configurable) of one clip, ``n`` frames drawn at
 random (sorted, irregular timestamps), optionally played faster or slower (``speed``), with
 optional left/right mirroring, a random yaw, horizontal centring, translation and time
-normalisation, and (``Normalisation.canonical_heading``) its heading turned to zero.
+normalisation, and (``Normalisation.canonical_heading``) its heading turned to zero. With
+``mix_upper``, some windows take their upper body's joint rotations from another window of the
+batch (sampled at the same normalised times), so that joint-angle combinations the clips never
+show together appear in training.
 """
 
 from __future__ import annotations
@@ -28,6 +31,26 @@ class Batch:
     center: torch.Tensor  # (B, 3) subtracted before scaling (metres)
     duration: torch.Tensor  # (B,) seconds of the window as presented
     heading: torch.Tensor  # (B,) turn about +z removed (radians): world = R_z(heading) (trans * scale) + center
+
+
+def upper_body_joints(joint_names: list[str], parents: list[int]) -> list[int]:
+    """Indices of the first joint whose name contains "spine" (case-insensitive) and of all its
+    descendants (joints are ordered parents first): the trunk above the lower back, the neck, the
+    head and the arms.
+
+    Raises:
+        PrimocapError: no joint name contains "spine".
+    """
+    first = next((i for i, n in enumerate(joint_names) if "spine" in n.lower()), None)
+    if first is None:
+        from primocap.errors import PrimocapError
+
+        raise PrimocapError(f"no joint named like 'spine' among {joint_names}: cannot tell the upper body")
+    upper = {first}
+    for i, p in enumerate(parents):
+        if p in upper:
+            upper.add(i)
+    return sorted(upper)
 
 
 def mirror_permutation(joint_names: list[str]) -> list[int]:
@@ -63,6 +86,8 @@ class WindowSampler:
         seed: int = 0,
         speed: tuple[float, float] = (1.0, 1.0),
         still: float = 0.0,
+        mix_upper: float = 0.0,
+        upper: list[int] | None = None,
     ):
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
@@ -78,6 +103,15 @@ class WindowSampler:
         """(lo, hi): each window plays its clip at a speed drawn log-uniformly in [lo, hi]."""
         self.still = still
         """Probability that a window holds its first frame still over its timestamps (a person standing still)."""
+        self.mix_upper = mix_upper
+        """Probability that a window takes its upper body (``upper``) from another window of the batch."""
+        if mix_upper > 0:
+            if upper is None:
+                from primocap.errors import PrimocapError
+
+                raise PrimocapError("mix_upper needs the upper body's joints (upper=...)")
+            mod = list(modelled)
+            self.upper_mod = torch.as_tensor([mod.index(j) for j in upper if j in mod])
         frames = np.array([cache.clips[c]["frames"] for c in self.clips], dtype=np.float64)
         self.p = frames / frames.sum()
         names = cache.meta["joint_names"]
@@ -90,7 +124,24 @@ class WindowSampler:
     def batch(self, step: int, batch_size: int) -> Batch:
         rng = np.random.default_rng([self.seed, step])
         out = [self.window(rng) for _ in range(batch_size)]
-        return Batch(*(torch.stack(x) for x in zip(*out)))
+        b = Batch(*(torch.stack(x) for x in zip(*out)))
+        if self.mix_upper > 0 and batch_size > 1:
+            self._mix_upper(b, np.random.default_rng([self.seed, step, 1]))
+        return b
+
+    def _mix_upper(self, b: Batch, rng) -> None:
+        """In place: each chosen window's upper-body rotations become those of another window
+        (a random derangement of the batch), taken at the nearest frame in normalised time."""
+        B = b.t.shape[0]
+        donor = (np.arange(B) + rng.integers(1, B, size=B)) % B
+        chosen = np.nonzero(rng.random(B) < self.mix_upper)[0]
+        src = b.pose6d.clone()
+        for i in chosen:
+            d = int(donor[i])
+            t_d, t_i = b.t[d].numpy(), b.t[i].numpy()
+            j = np.clip(np.searchsorted(t_d, t_i), 1, len(t_d) - 1)
+            j = np.where(np.abs(t_d[j - 1] - t_i) <= np.abs(t_d[j] - t_i), j - 1, j)
+            b.pose6d[i][:, self.upper_mod] = src[d][torch.from_numpy(j)][:, self.upper_mod]
 
     def window(self, rng, duration: float | None = None, clip: int | None = None, frames: int | None = None):
         norm = self.norm

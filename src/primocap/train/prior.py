@@ -26,7 +26,7 @@ from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoi
 from primocap.model.config import DECODING_FIELDS, Normalisation, preset
 from primocap.model.prior import MotionPrior
 from primocap.runtime import denormals_flushed, native_bf16
-from primocap.train.data import Batch, WindowSampler
+from primocap.train.data import Batch, WindowSampler, upper_body_joints
 from primocap.train.losses import LossWeights, prior_losses
 from primocap.train.runstate import (
     RunConfig,
@@ -61,6 +61,9 @@ class TrainPriorConfig(RunConfig):
     off: a random yaw per window, learned by the latent."""
     still: float = 0.0
     """Probability that a training window is its first frame held still (a person standing still)."""
+    mix_upper: float = 0.0
+    """Probability that a training window takes its upper body's joint rotations (the spine up,
+    arms and head) from another window of the batch (:class:`~primocap.train.data.WindowSampler`)."""
     speed: tuple[float, float] = (0.7, 1.6)
     """Time-scaling augmentation: each training window plays its clip at a speed drawn
     log-uniformly in this range."""
@@ -139,6 +142,9 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.frames < 2:
         raise PrimocapError("--steps and --batch-size must be >= 1 and --frames >= 2")
+    for name in ("still", "mix_upper"):
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            raise PrimocapError(f"--{name.replace('_', '-')} is a probability in [0, 1], got {getattr(cfg, name)}")
     from primocap.train import distributed as D
 
     info = D.setup_distributed()
@@ -173,7 +179,18 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
             write_text_atomic(out / "config.json", json.dumps(jsonable(asdict(cfg)), indent=1))
     D.barrier(info)
     net = D.wrap(model, info)
-    train = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed, speed=cfg.speed, still=cfg.still)
+    train = WindowSampler(
+        cache,
+        "train",
+        modelled,
+        norm,
+        mirror=True,
+        seed=cfg.seed,
+        speed=cfg.speed,
+        still=cfg.still,
+        mix_upper=cfg.mix_upper,
+        upper=upper_body_joints(body.joint_names, body.parents),
+    )
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
         if cache.clip_indices("val")
