@@ -50,9 +50,13 @@ def last_json(stdout: str) -> dict:
     return json.loads(stdout.strip().splitlines()[-1])
 
 
+#: the shipped sample clip (CMU 01_03, ASF skeleton, 120 fps): these tests need nothing beside the clone
+SAMPLE = Path(__file__).resolve().parents[1] / "src" / "primocap" / "assets" / "samples" / "01_03.bvh"
+
+
 @pytest.fixture(scope="module")
-def clip(cmu_dev) -> Path:
-    return cmu_dev / "01_03.bvh"
+def clip() -> Path:
+    return SAMPLE
 
 
 @pytest.fixture(scope="module")
@@ -245,10 +249,10 @@ def test_data_prepare_bandai_splits(bandai_files, tmp_path):
 
 
 # ------------------------------------------------------------------------- errors
-def test_refuses_to_overwrite(cmu_dev, tmp_path, capsys):
+def test_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "m.npz"
     out.write_text("keep me")
-    rc = main(["data", "import", str(cmu_dev / "01_01.bvh"), "--out", str(out)])
+    rc = main(["data", "import", str(SAMPLE), "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 2 and "--force" in err and str(out) in err
     assert out.read_text() == "keep me"
@@ -256,18 +260,18 @@ def test_refuses_to_overwrite(cmu_dev, tmp_path, capsys):
     d = tmp_path / "synth"
     d.mkdir()
     (d / "mine.txt").write_text("x")
-    assert main(["synth", str(cmu_dev / "01_03.bvh"), "--out", str(d), *SYNTH_ARGS]) == 2
+    assert main(["synth", str(SAMPLE), "--out", str(d), *SYNTH_ARGS]) == 2
     assert "--force" in capsys.readouterr().err
     assert sorted(p.name for p in d.iterdir()) == ["mine.txt"]
     # prepare too
-    assert main(["data", "prepare", str(cmu_dev / "01_01.bvh"), "--out", str(d), "--workers", "1"]) == 2
+    assert main(["data", "prepare", str(SAMPLE), "--out", str(d), "--workers", "1"]) == 2
     assert "--force" in capsys.readouterr().err
 
 
-def test_force_overwrites(cmu_dev, tmp_path):
+def test_force_overwrites(tmp_path):
     out = tmp_path / "m.npz"
     out.write_text("old")
-    assert main(["data", "import", str(cmu_dev / "Boxing_Toes.bvh"), "--out", str(out), "--force"]) == 0
+    assert main(["data", "import", str(SAMPLE), "--out", str(out), "--force"]) == 0
     assert Motion.load(out).num_frames > 100
 
 
@@ -299,10 +303,10 @@ def test_subprocess_missing_input(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_subprocess_refuses_to_overwrite(cmu_dev, tmp_path):
+def test_subprocess_refuses_to_overwrite(tmp_path):
     out = tmp_path / "m.npz"
     out.write_bytes(b"precious")
-    r = run_cli("data", "import", cmu_dev / "01_01.bvh", "--out", out)
+    r = run_cli("data", "import", SAMPLE, "--out", out)
     assert r.returncode == 2
     lines = stderr_lines(r.stderr)
     assert len(lines) == 1 and "--force" in lines[0] and str(out) in lines[0], r.stderr
