@@ -9,18 +9,13 @@ from pathlib import Path
 
 import pytest
 
-CMU = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "cmu-dev"
-
 
 @pytest.mark.slow
-def test_torchrun_two_processes(tmp_path):
-    if not (CMU / "01_01.bvh").exists():
-        pytest.skip(f"shared data not found at {CMU}")
+def test_torchrun_two_processes(sample_cache, tmp_path):
+    """On the cache of the shipped sample clip (``conftest.sample_cache``)."""
     if shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists():
         pytest.skip("torchrun not on PATH")
-    from primocap.data.prepare import prepare_cache
-
-    cache = prepare_cache([CMU / "01_01.bvh"], tmp_path / "cache", workers=1)
+    cache = sample_cache
     torchrun = shutil.which("torchrun") or str(Path(sys.executable).parent / "torchrun")
     env = dict(os.environ, OMP_NUM_THREADS="1")
     out = tmp_path / "run"
