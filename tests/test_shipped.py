@@ -95,6 +95,43 @@ def test_shipped_models_face_a_person_standing_still_the_right_way(anny_decimate
     assert float(err.mean()) * 57.2958 < 30
 
 
+@pytest.mark.slow
+def test_shipped_models_face_a_t_pose_the_right_way(anny_decimated, anny_full):
+    """Anny's rest pose (every joint's local rotation the identity: arms out) held for 4 s, turned
+    by 2 rad about the vertical, on the sample clip's first root position: 1000 points at 10 fps,
+    default capture; the body faces the right way (root within 30 deg)."""
+    from dataclasses import replace
+
+    import roma
+    import torch
+
+    from primocap.capture.capture import CaptureSettings, capture
+    from primocap.data.load import load_motion_any
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.evaluate.models import load_models
+    from primocap.geometry.rotations import rotation_z
+
+    m = load_models()
+    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
+    T = 135
+    rest = np.repeat(np.eye(3, dtype=np.float32)[None, None], motion.rotations.shape[1], 1)
+    rest[0, 0] = rotation_z(torch.tensor(2.0)).numpy()
+    tpose = replace(
+        motion,
+        timestamps=np.arange(T) / 30.0,
+        rotations=np.repeat(rest, T, 0),
+        trans=np.repeat(motion.trans[:1], T, 0),
+    )
+    seq, gt = synthesize(tpose, anny_full, SynthSettings(points=1000, fps=10, duration=4.0, seed=0))
+    r = capture(
+        seq, m.prior, m.encoder, m.norm, m.body, m.body_full, CaptureSettings(), gt["timestamps"], progress=False
+    )
+    err = roma.rotmat_geodesic_distance(
+        torch.as_tensor(r.rotations[:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float()
+    )
+    assert float(err.mean()) * 57.2958 < 30
+
+
 def test_shipped_prior_loads_and_decodes(anny_decimated):
     """The prior `evaluate prior` and `train --init` use (cpu-m16, top-4 blend) loads strictly,
     carries its licence and auto-encodes a window of the sample clip to finite poses."""
