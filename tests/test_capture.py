@@ -954,39 +954,3 @@ def test_floor_weight_keeps_the_body_above_the_floor(models, seq, _dec, _full):
     assert depth_below(lifted) < 0.5 * depth_below(plain), (depth_below(lifted), depth_below(plain))
     with pytest.raises(PrimocapError, match="--floor-weight must be >= 0"):
         capture(seq, prior, enc, norm, _dec, _full, replace(s, floor_weight=-1.0), t, progress=False, floor=floor)
-
-
-def test_fit_frames_subsets_each_step(models, seq, _dec, _full):
-    """--fit-frames k: each step fits k random frames, each against its own points; k >= n (or 0)
-    is the full fit, bit for bit; a negative k is refused."""
-    from primocap.capture.capture import WindowFit
-
-    prior, enc, norm, _ = models
-    n = seq.num_frames
-    idx = np.arange(n)
-    f = WindowFit(
-        prior, enc, _dec, norm, seq, idx, seq.timestamps[0], seq.timestamps[-1], CaptureSettings(fit_frames=5)
-    )
-    gen = torch.Generator().manual_seed(0)
-    frames = f.step_frames(gen)
-    assert frames.shape == (5,) and len(set(frames.tolist())) == 5 and torch.equal(frames, frames.sort().values)
-    assert not torch.equal(frames, f.step_frames(gen))  # a new subset at the next step
-    with torch.no_grad():
-        S = f.surface(_dec, f.t_in, torch.Generator().manual_seed(1), 300)
-        full = f._chamfer(S, reduction="none")
-        sub = f._chamfer(S[frames], reduction="none", frames=frames)
-    torch.testing.assert_close(sub, full[frames])
-    for k in (n, n + 3):
-        whole = WindowFit(
-            prior, enc, _dec, norm, seq, idx, seq.timestamps[0], seq.timestamps[-1], CaptureSettings(fit_frames=k)
-        )
-        assert whole.step_frames(torch.Generator().manual_seed(0)) is None
-    s = CaptureSettings(iters=2, refine_iters=1, surface_samples=300, fit_points=100)
-    t = np.array([seq.timestamps[0], seq.timestamps[-1]])
-    a = capture(seq, prior, enc, norm, _dec, _full, s, t, progress=False)
-    b = capture(seq, prior, enc, norm, _dec, _full, replace(s, fit_frames=n), t, progress=False)
-    np.testing.assert_array_equal(a.rotations, b.rotations)
-    c = capture(seq, prior, enc, norm, _dec, _full, replace(s, fit_frames=4), t, progress=False)
-    assert np.isfinite(c.rotations).all() and not np.array_equal(a.rotations, c.rotations)
-    with pytest.raises(PrimocapError, match="fit-frames"):
-        capture(seq, prior, enc, norm, _dec, _full, replace(s, fit_frames=-1), t, progress=False)

@@ -232,13 +232,10 @@ class WindowFit:
         normal = torch.as_tensor(self.floor.normal, dtype=S.dtype)
         return torch.relu(self.floor.offset - S @ normal).mean()
 
-    def _chamfer(self, S: torch.Tensor, reduction: str, frames: torch.Tensor | None = None) -> torch.Tensor:
-        """The fitted Chamfer of the surface samples S (n or len(frames), K, 3) against the fit
-        points of every input frame, or of ``frames`` (indices) only."""
+    def _chamfer(self, S: torch.Tensor, reduction: str) -> torch.Tensor:
         robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust)
-        pts = self.fit_pts if frames is None else [self.fit_pts[i] for i in frames.tolist()]
         return chamfer_distance(
-            pts,
+            self.fit_pts,
             S,
             robust=robust,
             workers=torch.get_num_threads(),
@@ -246,19 +243,9 @@ class WindowFit:
             reduction=reduction,
         )
 
-    def step_frames(self, gen) -> torch.Tensor | None:
-        """The input frames (sorted indices) of one optimiser step: ``fit_frames`` drawn at random
-        with ``gen``, or None (every frame; nothing drawn) when that covers the window."""
-        n, k = len(self.t_in), self.s.fit_frames
-        if k <= 0 or k >= n:
-            return None
-        return torch.randperm(n, generator=gen)[:k].sort().values
-
     def loss(self, gen):
-        frames = self.step_frames(gen)
-        t = self.t_in if frames is None else self.t_in[frames]
-        S = self.surface(self.body, t, gen, self.s.surface_samples)
-        cd = self._chamfer(S, reduction="mean", frames=frames)
+        S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
+        cd = self._chamfer(S, reduction="mean")
         reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
         if self.s.floor_weight > 0:
             reg = reg + self.s.floor_weight * self.below_floor(S)
@@ -509,8 +496,6 @@ def capture(
         raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
     if not s.floor_weight >= 0:
         raise PrimocapError(f"--floor-weight must be >= 0, got {s.floor_weight}")
-    if s.fit_frames < 0:
-        raise PrimocapError(f"--fit-frames must be >= 0 (0: every frame), got {s.fit_frames}")
     if not 0.0 < s.points_weight < 1.0:
         raise PrimocapError(f"points_weight must be in (0, 1), got {s.points_weight}")
     if s.unfold_probe_iters < 0:

@@ -47,10 +47,6 @@ class CaptureSettings:
     """Points per frame used in the Chamfer fit (random subset of larger clouds)."""
     surface_samples: int = 2000
     """Area-uniform samples on the decimated body per frame."""
-    fit_frames: int = 0
-    """Input frames per optimiser step: a random subset of the window's frames at each step (a
-    stochastic estimate of the Chamfer over all of them, about n / fit_frames times cheaper);
-    0: every frame at every step. The reported Chamfer always uses every frame."""
     report_points: int = 5000
     """Points per frame (random subset of larger clouds) and samples on the full body per frame
     behind the reported Chamfer before and after the fit (``chamfer_mm_init``, ``chamfer_mm``)."""
