@@ -90,8 +90,9 @@ def test_benchmark_plumbing(anny_decimated, anny_full, motion):
     assert benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], NO_FIT, shard=(1, 2)) == []
 
 
-def test_benchmark_realistic_inputs(anny_decimated, anny_full, motion):
-    """Random shapes, floor, clutter, outliers and the clean-up reach every record."""
+def test_benchmark_realistic_inputs(anny_decimated, anny_full, motion, monkeypatch):
+    """Random shapes, floor, clutter, outliers and the clean-up reach every record; the floor the
+    clean-up finds reaches the capture (for --floor-weight)."""
     from primocap.evaluate.benchmark import REALISTIC
 
     torch.manual_seed(0)
@@ -99,8 +100,19 @@ def test_benchmark_realistic_inputs(anny_decimated, anny_full, motion):
     models = Models(
         MotionPrior(cfg).eval(), PointCloudEncoder(cfg).eval(), Normalisation(), None, anny_decimated, anny_full
     )
+    floors, real = [], Models.capture
+
+    def spy(self, *args, floor=None, **kw):
+        floors.append(floor)
+        return real(self, *args, floor=floor, **kw)
+
+    monkeypatch.setattr(Models, "capture", spy)
     recs = benchmark([motion], models, [200], [5.0], 1.0, ["encoder-only"], NO_FIT, **REALISTIC)
     (r,) = recs
+    (floor,) = floors
+    assert floor is not None and abs(float(np.asarray(floor.normal)[2])) > 0.99
+    benchmark([motion], models, [200], [5.0], 1.0, ["encoder-only"], NO_FIT)
+    assert floors[1] is None  # no clean-up, no floor
     assert r["dropped_floor"] > 0.3 * r["input_points"] / 1.8 and r["dropped_far"] > 0
     assert np.isfinite(r["height_error_mm"]) and r["height_error_mm"] > 0
     with pytest.raises(PrimocapError, match="--shapes"):

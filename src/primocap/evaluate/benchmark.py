@@ -61,14 +61,20 @@ def method_settings(method: str, base: CaptureSettings) -> CaptureSettings:
     raise PrimocapError(f"{method!r} is not a capture-based method")
 
 
-def run_method(method: str, seq, models: Models, t_out: np.ndarray, settings: CaptureSettings) -> dict:
+def run_method(method: str, seq, models: Models, t_out: np.ndarray, settings: CaptureSettings, floor=None) -> dict:
     """Run one method with ``settings`` (see :func:`method_settings`; perframe-slerp gets the
-    same total budget of Adam steps)."""
+    same total budget of Adam steps). ``floor``: the ground plane the scene clean-up found, given
+    to the capture-based methods (it weighs in their fit with ``floor_weight`` > 0)."""
     from primocap.capture.perframe import fit_perframe
 
     if method in ("primocap", "primocap-paper", "encoder-only", "single-code"):
         r = models.capture(
-            seq, method_settings(method, settings), t_out, progress=False, single_code=method == "single-code"
+            seq,
+            method_settings(method, settings),
+            t_out,
+            progress=False,
+            single_code=method == "single-code",
+            floor=floor,
         )
         return {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
     if method == "perframe-slerp":
@@ -165,15 +171,16 @@ def benchmark(
             seed=shape_seed,
         )
         seq, gt = synthesize(m, models.body_full, st)
-        extra = {}
+        extra, found = {}, None
         if crop:
             from primocap.geometry.scene import clean_scene
 
             pts, rep = clean_scene(list(seq.points), seed=seed)
             seq = type(seq)(pts, seq.timestamps, seq.source, seq.frame_names)
             extra = {"dropped_floor": rep.dropped_floor, "dropped_far": rep.dropped_far, "input_points": rep.total}
+            found = rep.floor
         for meth in methods:
-            res = run_method(meth, seq, models, gt["timestamps"], settings)
+            res = run_method(meth, seq, models, gt["timestamps"], settings, floor=found)
             sc = score(res, gt, models.body_full)
             recs.append(
                 {
