@@ -62,74 +62,59 @@ def test_load_models_refuses_an_encoder_of_another_prior(tmp_path):
     assert m.pose_vae is None and m.single_code is None and "CC-BY-NC-4.0" in m.licence
 
 
+def _held_root_error_deg(rotations, trans) -> float:
+    """Mean root-orientation error (degrees) of the default capture of one pose (``rotations``
+    (J, 3, 3), ``trans`` (3,)) held for 4.5 s, seen as 1000 points at 10 fps, shipped models."""
+    from dataclasses import replace
+
+    import roma
+
+    from primocap.capture.capture import CaptureSettings, capture
+    from primocap.data.load import load_motion_any
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.evaluate.models import load_models
+
+    m = load_models()
+    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", m.body_full)
+    T = 135
+    held = replace(
+        motion,
+        timestamps=np.arange(T) / 30.0,
+        rotations=np.repeat(np.asarray(rotations, np.float32)[None], T, 0),
+        trans=np.repeat(np.asarray(trans, np.float32)[None], T, 0),
+    )
+    seq, gt = synthesize(held, m.body_full, SynthSettings(points=1000, fps=10, duration=4.0, seed=0))
+    r = capture(
+        seq, m.prior, m.encoder, m.norm, m.body, m.body_full, CaptureSettings(), gt["timestamps"], progress=False
+    )
+    err = roma.rotmat_geodesic_distance(
+        torch.as_tensor(r.rotations[:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float()
+    )
+    return float(err.mean()) * 57.2958
+
+
 @pytest.mark.slow
-def test_shipped_models_face_a_person_standing_still_the_right_way(anny_decimated, anny_full):
+def test_shipped_models_face_a_person_standing_still_the_right_way(anny_full):
     """The sample clip (CMU skeleton, not a training source) with its first frame held for 4 s,
     1000 points at 10 fps, default capture: the body faces the right way (root within 30 deg)."""
-    from dataclasses import replace
-
-    import roma
-    import torch
-
-    from primocap.capture.capture import CaptureSettings, capture
     from primocap.data.load import load_motion_any
-    from primocap.data.synth import SynthSettings, synthesize
-    from primocap.evaluate.models import load_models
 
-    m = load_models()
     motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
-    T = 135
-    still = replace(
-        motion,
-        timestamps=np.arange(T) / 30.0,
-        rotations=np.repeat(motion.rotations[:1], T, 0),
-        trans=np.repeat(motion.trans[:1], T, 0),
-    )
-    seq, gt = synthesize(still, anny_full, SynthSettings(points=1000, fps=10, duration=4.0, seed=0))
-    r = capture(
-        seq, m.prior, m.encoder, m.norm, m.body, m.body_full, CaptureSettings(), gt["timestamps"], progress=False
-    )
-    err = roma.rotmat_geodesic_distance(
-        torch.as_tensor(r.rotations[:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float()
-    )
-    assert float(err.mean()) * 57.2958 < 30
+    assert _held_root_error_deg(motion.rotations[0], motion.trans[0]) < 30
 
 
 @pytest.mark.slow
-def test_shipped_models_face_a_t_pose_the_right_way(anny_decimated, anny_full):
+def test_shipped_models_face_a_t_pose_the_right_way(anny_full):
     """Anny's rest pose (every joint's local rotation the identity: arms out) held for 4 s, turned
-    by 2 rad about the vertical, on the sample clip's first root position: 1000 points at 10 fps,
-    default capture; the body faces the right way (root within 30 deg)."""
-    from dataclasses import replace
-
-    import roma
-    import torch
-
-    from primocap.capture.capture import CaptureSettings, capture
+    by 2 rad about the vertical, on the sample clip's first root position: the body faces the
+    right way (root within 30 deg)."""
     from primocap.data.load import load_motion_any
-    from primocap.data.synth import SynthSettings, synthesize
-    from primocap.evaluate.models import load_models
     from primocap.geometry.rotations import rotation_z
 
-    m = load_models()
     motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
-    T = 135
-    rest = np.repeat(np.eye(3, dtype=np.float32)[None, None], motion.rotations.shape[1], 1)
-    rest[0, 0] = rotation_z(torch.tensor(2.0)).numpy()
-    tpose = replace(
-        motion,
-        timestamps=np.arange(T) / 30.0,
-        rotations=np.repeat(rest, T, 0),
-        trans=np.repeat(motion.trans[:1], T, 0),
-    )
-    seq, gt = synthesize(tpose, anny_full, SynthSettings(points=1000, fps=10, duration=4.0, seed=0))
-    r = capture(
-        seq, m.prior, m.encoder, m.norm, m.body, m.body_full, CaptureSettings(), gt["timestamps"], progress=False
-    )
-    err = roma.rotmat_geodesic_distance(
-        torch.as_tensor(r.rotations[:, 0]).float(), torch.as_tensor(gt["rotations"][:, 0]).float()
-    )
-    assert float(err.mean()) * 57.2958 < 30
+    rest = np.repeat(np.eye(3, dtype=np.float32)[None], motion.rotations.shape[1], 0)
+    rest[0] = rotation_z(torch.tensor(2.0)).numpy()
+    assert _held_root_error_deg(rest, motion.trans[0]) < 30
 
 
 def test_shipped_prior_loads_and_decodes(anny_decimated):
