@@ -289,3 +289,16 @@ def test_axis_angle():
     # a known rotation: 90 degrees about +Z on joint 1
     m.rotations[0, 1] = rodrigues([0, 0, 1], np.pi / 2)
     np.testing.assert_allclose(m.axis_angle()[0, 3:6], [0, 0, np.pi / 2], atol=1e-5)
+
+
+def test_nearest_times_matches_argmin():
+    """Against a naive argmin (first minimum: ties go to the earlier time), inside, outside and
+    between the source times, and for a single source time."""
+    from primocap.data.motion import nearest_times
+
+    rng = np.random.default_rng(0)
+    src = np.sort(rng.uniform(0, 4, 40))
+    query = np.concatenate([rng.uniform(-1, 5, 200), src, (src[:-1] + src[1:]) / 2])
+    ref = np.array([int(np.argmin(np.abs(src - q))) for q in query])
+    np.testing.assert_array_equal(nearest_times(src, query), ref)
+    np.testing.assert_array_equal(nearest_times([2.0], [-1.0, 2.0, 9.0]), [0, 0, 0])

@@ -188,6 +188,16 @@ class _SafeNpz:
             raise PrimocapError(f"array {key!r} is corrupt ({e})", self._path) from None
 
 
+def nearest_times(t_src, t_query) -> np.ndarray:
+    """Index into ``t_src`` (T,) increasing, T >= 1, of the time nearest each of ``t_query``
+    (T',); a tie goes to the earlier. -> (T',) int64."""
+    t_src, t_query = np.asarray(t_src, np.float64), np.asarray(t_query, np.float64)
+    if len(t_src) == 1:
+        return np.zeros(len(t_query), np.int64)
+    j = np.clip(np.searchsorted(t_src, t_query), 1, len(t_src) - 1)
+    return np.where(np.abs(t_src[j - 1] - t_query) <= np.abs(t_src[j] - t_query), j - 1, j).astype(np.int64)
+
+
 def interpolate_pose(t_src, rotations, trans, t_new):
     """SLERP rotations and lerp translations from ``t_src`` (T,) to ``t_new`` (T',).
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from primocap.data.motion import nearest_times
 from primocap.geometry.rotations import rotation_z, rotmat_to_6d, sixd_to_rotmat
 from primocap.model.config import Normalisation
 
@@ -138,10 +139,8 @@ class WindowSampler:
         src = b.pose6d.clone()
         for i in chosen:
             d = int(donor[i])
-            t_d, t_i = b.t[d].numpy(), b.t[i].numpy()
-            j = np.clip(np.searchsorted(t_d, t_i), 1, len(t_d) - 1)
-            j = np.where(np.abs(t_d[j - 1] - t_i) <= np.abs(t_d[j] - t_i), j - 1, j)
-            b.pose6d[i][:, self.upper_mod] = src[d][torch.from_numpy(j)][:, self.upper_mod]
+            j = torch.from_numpy(nearest_times(b.t[d].numpy(), b.t[i].numpy()))
+            b.pose6d[i][:, self.upper_mod] = src[d][j][:, self.upper_mod]
 
     def window(self, rng, duration: float | None = None, clip: int | None = None, frames: int | None = None):
         norm = self.norm

@@ -189,7 +189,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         speed=cfg.speed,
         still=cfg.still,
         mix_upper=cfg.mix_upper,
-        upper=upper_body_joints(body.joint_names, body.parents),
+        upper=upper_body_joints(body.joint_names, body.parents) if cfg.mix_upper > 0 else None,
     )
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)

@@ -26,13 +26,12 @@ def points_for_frames(times: np.ndarray, point_times: np.ndarray | None, points:
     within half an output frame)."""
     if points is None or point_times is None or len(point_times) == 0:
         return [None] * len(times)
-    pt = np.asarray(point_times, dtype=np.float64)
+    from primocap.data.motion import nearest_times
+
+    pt, times = np.asarray(point_times, dtype=np.float64), np.asarray(times, dtype=np.float64)
     half = 0.5 * (float(np.median(np.diff(times))) if len(times) > 1 else np.inf)
-    out = []
-    for t in times:
-        k = int(np.argmin(np.abs(pt - t)))
-        out.append(k if abs(pt[k] - t) <= half + 1e-9 else None)
-    return out
+    nearest = nearest_times(pt, times)
+    return [int(k) if abs(pt[k] - t) <= half + 1e-9 else None for k, t in zip(nearest, times)]
 
 
 class LiveViewer:
