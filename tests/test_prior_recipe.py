@@ -297,3 +297,24 @@ def test_upper_body_joints_and_mixing(sample_cache, anny_decimated):
             row = mixed.pose6d[i, k, um]
             hits = [d for d in range(6) if d != i and (plain.pose6d[d][:, um] == row).all(-1).all(-1).any()]
             assert hits, (i, k)
+
+
+def test_joint_jitter_turns_each_joint_by_one_constant_rotation(sample_cache, anny_decimated):
+    from primocap.data.prepare import MotionCache
+    from primocap.geometry.rotations import rotation_angle, sixd_to_rotmat
+    from primocap.train.data import WindowSampler
+
+    cache, mod = MotionCache.load(sample_cache), anny_decimated.modelled_indices
+    norm = Normalisation(frames=16, canonical_heading=True)
+    plain = WindowSampler(cache, "train", mod, norm, mirror=False, seed=4).batch(1, 4)
+    jit = WindowSampler(cache, "train", mod, norm, mirror=False, seed=4, jitter_deg=10.0).batch(1, 4)
+    # the root, trajectory and timestamps stay (the yaw drawn after the offsets is removed again)
+    torch.testing.assert_close(jit.pose6d[:, :, 0], plain.pose6d[:, :, 0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(jit.trans, plain.trans, atol=1e-5, rtol=0)
+    assert torch.equal(jit.t, plain.t)
+    Rp, Rj = sixd_to_rotmat(plain.pose6d[:, :, 1:]), sixd_to_rotmat(jit.pose6d[:, :, 1:])
+    off = Rp.transpose(-1, -2) @ Rj  # (B, n, J-1, 3, 3): the offset, in the joint's frame
+    torch.testing.assert_close(off, off[:, :1].expand_as(off), atol=1e-4, rtol=0)  # constant in time
+    deg = torch.rad2deg(rotation_angle(Rp[:, 0], Rj[:, 0]))  # (B, J-1)
+    assert (deg.amax(-1) > 0.5).all() and deg.max() < 60.0  # every window turned, none wildly
+    assert deg.std(-1).gt(0).all()  # one offset per joint, not one for all

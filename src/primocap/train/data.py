@@ -6,7 +6,8 @@ optional left/right mirroring, a random yaw, horizontal centring, translation an
 normalisation, and (``Normalisation.canonical_heading``) its heading turned to zero. With
 ``mix_upper``, some windows take their upper body's joint rotations from another window of the
 batch (sampled at the same normalised times), so that joint-angle combinations the clips never
-show together appear in training.
+show together appear in training. With ``jitter_deg``, each window's joints (all but the root) are
+turned by a constant random rotation, a change of style (posture, carriage) the clips do not show.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 
 from primocap.data.motion import nearest_times
-from primocap.geometry.rotations import rotation_z, rotmat_to_6d, sixd_to_rotmat
+from primocap.geometry.rotations import axis_angle_to_rotmat, rotation_z, rotmat_to_6d, sixd_to_rotmat
 from primocap.model.config import Normalisation
 
 
@@ -89,6 +90,7 @@ class WindowSampler:
         still: float = 0.0,
         mix_upper: float = 0.0,
         upper: list[int] | None = None,
+        jitter_deg: float = 0.0,
     ):
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
@@ -113,6 +115,10 @@ class WindowSampler:
                 raise PrimocapError("mix_upper needs the upper body's joints (upper=...)")
             mod = list(modelled)
             self.upper_mod = torch.as_tensor([mod.index(j) for j in upper if j in mod])
+        self.jitter = float(np.deg2rad(jitter_deg))
+        """Joint-offset scale (radians): each window draws s uniformly in [0, jitter], then for every
+        non-root joint an axis-angle offset with components N(0, s^2), applied (in the joint's frame) to
+        all its frames."""
         frames = np.array([cache.clips[c]["frames"] for c in self.clips], dtype=np.float64)
         self.p = frames / frames.sum()
         names = cache.meta["joint_names"]
@@ -128,7 +134,16 @@ class WindowSampler:
         b = Batch(*(torch.stack(x) for x in zip(*out)))
         if self.mix_upper > 0 and batch_size > 1:
             self._mix_upper(b, np.random.default_rng([self.seed, step, 1]))
+        if self.jitter > 0:
+            self._jitter(b, np.random.default_rng([self.seed, step, 2]))
         return b
+
+    def _jitter(self, b: Batch, rng) -> None:
+        """In place: every joint but the root of each window turned by its own constant offset."""
+        B, _, J, _ = b.pose6d.shape
+        s = rng.uniform(0.0, self.jitter, size=(B, 1, 1))
+        off = axis_angle_to_rotmat(torch.from_numpy((rng.standard_normal((B, J - 1, 3)) * s).astype(np.float32)))
+        b.pose6d[:, :, 1:] = rotmat_to_6d(sixd_to_rotmat(b.pose6d[:, :, 1:]) @ off[:, None])
 
     def _mix_upper(self, b: Batch, rng) -> None:
         """In place: each chosen window's upper-body rotations become those of another window

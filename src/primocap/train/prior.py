@@ -64,6 +64,9 @@ class TrainPriorConfig(RunConfig):
     mix_upper: float = 0.0
     """Probability that a training window takes its upper body's joint rotations (the spine up,
     arms and head) from another window of the batch (:class:`~primocap.train.data.WindowSampler`)."""
+    jitter_deg: float = 0.0
+    """Joint-offset augmentation: each training window turns every joint but the root by a constant
+    random rotation, per axis normal with a standard deviation drawn uniformly in [0, this] degrees."""
     speed: tuple[float, float] = (0.7, 1.6)
     """Time-scaling augmentation: each training window plays its clip at a speed drawn
     log-uniformly in this range."""
@@ -145,6 +148,8 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     for name in ("still", "mix_upper"):
         if not 0.0 <= getattr(cfg, name) <= 1.0:
             raise PrimocapError(f"--{name.replace('_', '-')} is a probability in [0, 1], got {getattr(cfg, name)}")
+    if not 0.0 <= cfg.jitter_deg <= 90.0:
+        raise PrimocapError(f"--jitter-deg is an angle in [0, 90] degrees, got {cfg.jitter_deg}")
     from primocap.train import distributed as D
 
     info = D.setup_distributed()
@@ -190,6 +195,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         still=cfg.still,
         mix_upper=cfg.mix_upper,
         upper=upper_body_joints(body.joint_names, body.parents) if cfg.mix_upper > 0 else None,
+        jitter_deg=cfg.jitter_deg,
     )
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
