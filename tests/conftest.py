@@ -1,4 +1,5 @@
-"""Shared fixtures: Anny bodies (built once per session), the shared data folder, Bandai BVH files.
+"""Shared fixtures: Anny bodies (built once per session), the shipped test clips, the shared data
+folder, Bandai BVH files.
 
 Anny's model data is cached (``$ANNY_CACHE_DIR`` or ``~/.cache/primocap/anny``); the first
 construction on a fresh machine builds it (about a minute), later ones load it in seconds.
@@ -6,6 +7,8 @@ construction on a fresh machine builds it (about a minute), later ones load it i
 
 from __future__ import annotations
 
+import lzma
+import shutil
 import tarfile
 from pathlib import Path
 
@@ -14,6 +17,7 @@ import torch
 
 torch.set_num_threads(1)
 
+TEST_DATA = Path(__file__).resolve().parent / "data"
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BANDAI_TAR = "bandai-namco/bandai-namco-bvh.tar.xz"
 
@@ -40,12 +44,16 @@ def shared_data() -> Path:
 
 
 @pytest.fixture(scope="session")
-def cmu_dev(shared_data) -> Path:
-    """Folder with the development BVH clips 01_01.bvh, 01_03.bvh and Boxing_Toes.bvh."""
-    path = shared_data / "cmu-dev"
-    if not path.is_dir():
-        pytest.skip(f"cmu-dev clips not found: {path}")
-    return path
+def cmu_dev(tmp_path_factory) -> Path:
+    """Folder with the development BVH clips 01_01.bvh, 01_03.bvh and Boxing_Toes.bvh (the copies
+    this repository ships: ``tests/data/cmu-dev/*.bvh.xz`` and the sample clip)."""
+    from primocap.model.shipped import ASSETS
+
+    out = tmp_path_factory.mktemp("cmu-dev")
+    for xz in sorted(TEST_DATA.glob("cmu-dev/*.bvh.xz")):
+        (out / xz.stem).write_bytes(lzma.decompress(xz.read_bytes()))
+    shutil.copyfile(ASSETS / "samples" / "01_03.bvh", out / "01_03.bvh")
+    return out
 
 
 @pytest.fixture(scope="session")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,11 +12,6 @@ from hypothesis import strategies as st
 
 from primocap.data.bvh import Bvh, parse_bvh_text, read_bvh
 from primocap.errors import PrimocapError
-
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-CMU_01_01 = DATA / "cmu-dev" / "01_01.bvh"
-BOXING = DATA / "cmu-dev" / "Boxing_Toes.bvh"
-BANDAI = Path("/tmp/bn/Bandai-Namco-Research-Motiondataset-1/data/dataset-1_bow_active_001.bvh")
 
 # Line numbers matter for the error tests: HIERARCHY is line 1, MOTION line 21, data 24-25.
 BASE = """HIERARCHY
@@ -397,9 +391,8 @@ def _bone_lengths_preserved(b: Bvh, frames=slice(None, None, 97)):
         np.testing.assert_allclose(d, np.linalg.norm(t[frames, j], axis=-1), atol=1e-6)
 
 
-@pytest.mark.skipif(not CMU_01_01.exists(), reason="CMU dev data not available")
-def test_real_cmu_01_01():
-    b = read_bvh(CMU_01_01)
+def test_real_cmu_01_01(cmu_dev):
+    b = read_bvh(cmu_dev / "01_01.bvh")
     assert b.num_frames == 2752
     assert b.frame_time == pytest.approx(1 / 120, rel=1e-4)
     assert b.num_joints == 31
@@ -413,11 +406,10 @@ def test_real_cmu_01_01():
     _bone_lengths_preserved(b)
 
 
-@pytest.mark.skipif(not BOXING.exists(), reason="CMU dev data not available")
-def test_real_boxing_toes():
+def test_real_boxing_toes(cmu_dev):
     # The file says 'Frames: 3069' but holds 3070 complete frame lines.
     with pytest.warns(UserWarning, match="3069"):
-        b = read_bvh(BOXING)
+        b = read_bvh(cmu_dev / "Boxing_Toes.bvh")
     assert b.num_frames == 3070
     assert b.frame_time == pytest.approx(0.01)
     assert b.names == [
@@ -447,10 +439,9 @@ def test_real_boxing_toes():
     _bone_lengths_preserved(b)
 
 
-@pytest.mark.skipif(not BANDAI.exists(), reason="Bandai Namco file not extracted under /tmp/bn")
-def test_real_bandai():
-    b = read_bvh(BANDAI)
-    assert b.num_frames == 128
+def test_real_bandai(bandai_files):
+    b = read_bvh(bandai_files["dataset-1_walk_happy_001.bvh"])
+    assert b.num_frames == 213
     assert b.frame_time == pytest.approx(1 / 30, rel=1e-4)
     assert b.num_joints == 22 and b.names[:3] == ["joint_Root", "Hips", "Spine"]
     assert all(len(c) == 6 for c in b.channels)

@@ -291,7 +291,11 @@ def test_bad_train_arguments(cache, tmp_path):
         train_prior(_tiny_prior_cfg(cache, tmp_path / "b", frames=1))
     with pytest.raises(PrimocapError):
         train_prior(_tiny_prior_cfg(tmp_path / "no-cache", tmp_path / "c"))
-    for bad, match in (({"still": 1.5}, "--still"), ({"mix_upper": -0.1}, "--mix-upper"), ({"jitter_deg": 120.0}, "--jitter-deg")):
+    for bad, match in (
+        ({"still": 1.5}, "--still"),
+        ({"mix_upper": -0.1}, "--mix-upper"),
+        ({"jitter_deg": 120.0}, "--jitter-deg"),
+    ):
         with pytest.raises(PrimocapError, match=match):
             train_prior(_tiny_prior_cfg(cache, tmp_path / "d", **bad))
 
