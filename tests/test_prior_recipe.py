@@ -318,3 +318,21 @@ def test_joint_jitter_turns_each_joint_by_one_constant_rotation(sample_cache, an
     deg = torch.rad2deg(rotation_angle(Rp[:, 0], Rj[:, 0]))  # (B, J-1)
     assert (deg.amax(-1) > 0.5).all() and deg.max() < 60.0  # every window turned, none wildly
     assert deg.std(-1).gt(0).all()  # one offset per joint, not one for all
+
+
+def test_clip_groups_and_balanced_weights():
+    from primocap.train.data import clip_group, clip_weights
+
+    clips = [
+        {"name": "dataset-2_walk_normal_001.bvh", "frames": 300},
+        {"name": "dataset-2_walk_happy_002.bvh", "frames": 500},
+        {"name": "dataset-1_kick_proud_001.bvh", "frames": 100},
+        {"name": "01_03.bvh", "source": "cmu/subject01/01_03.bvh", "frames": 100},
+    ]
+    assert [clip_group(c) for c in clips] == ["dataset-2_walk", "dataset-2_walk", "dataset-1_kick", "cmu/subject01"]
+    np.testing.assert_allclose(clip_weights(clips), [0.3, 0.5, 0.1, 0.1])  # by frames, as before
+    share = lambda p: [p[0] + p[1], p[2], p[3]]  # noqa: E731
+    np.testing.assert_allclose(share(clip_weights(clips, 1.0)), [1 / 3] * 3)  # every group as often
+    np.testing.assert_allclose(clip_weights(clips, 1.0)[:2] / clip_weights(clips, 1.0)[:2].sum(), [0.375, 0.625])
+    half = np.array(share(clip_weights(clips, 0.5)))
+    np.testing.assert_allclose(half / half.sum(), np.sqrt([800, 100, 100]) / np.sqrt([800, 100, 100]).sum())

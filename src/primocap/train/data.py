@@ -6,7 +6,8 @@ optional left/right mirroring, a random yaw, horizontal centring, translation an
 normalisation, and (``Normalisation.canonical_heading``) its heading turned to zero. With
 ``mix_upper``, some windows take their upper body's joint rotations from another window of the
 batch (sampled at the same normalised times), so that joint-angle combinations the clips never
-show together appear in training. With ``jitter_deg``, each window's joints (all but the root) are
+show together appear in training. With ``balance``, clips of rare content (groups of
+:func:`clip_group`) are drawn more often than their share of the frames. With ``jitter_deg``, each window's joints (all but the root) are
 turned by a constant random rotation, a change of style (posture, carriage) the clips do not show.
 """
 
@@ -55,6 +56,29 @@ def upper_body_joints(joint_names: list[str], parents: list[int]) -> list[int]:
     return sorted(upper)
 
 
+def clip_group(clip: dict) -> str:
+    """The group a clip is balanced in: ``DATASET_CONTENT`` for names of the form
+    ``DATASET_CONTENT_STYLE_NNN`` (Bandai Namco's), else the folder of its ``source``."""
+    stem = clip["name"].rsplit(".", 1)[0]
+    parts = stem.split("_")
+    if len(parts) >= 4:
+        return "_".join(parts[:2])
+    return clip.get("source", clip["name"]).replace("\\", "/").rpartition("/")[0]
+
+
+def clip_weights(clips: list[dict], balance: float = 0.0) -> np.ndarray:
+    """Probability of drawing each clip: its frames times its group's frames to the power
+    ``-balance``, so that each group (:func:`clip_group`) is drawn in proportion to its frames
+    to the power ``1 - balance`` (0: every frame equally likely; 1: every group equally often)."""
+    frames = np.array([c["frames"] for c in clips], dtype=np.float64)
+    groups = [clip_group(c) for c in clips]
+    total: dict[str, float] = {}
+    for g, f in zip(groups, frames):
+        total[g] = total.get(g, 0.0) + f
+    w = frames * np.array([total[g] for g in groups]) ** -balance
+    return w / w.sum()
+
+
 def mirror_permutation(joint_names: list[str]) -> list[int]:
     """Index of each joint's left/right twin (itself for central joints)."""
     out = []
@@ -91,6 +115,7 @@ class WindowSampler:
         mix_upper: float = 0.0,
         upper: list[int] | None = None,
         jitter_deg: float = 0.0,
+        balance: float = 0.0,
     ):
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
@@ -119,8 +144,8 @@ class WindowSampler:
         """Joint-offset scale (radians): each window draws s uniformly in [0, jitter], then for every
         non-root joint an axis-angle offset with components N(0, s^2), applied (in the joint's frame) to
         all its frames."""
-        frames = np.array([cache.clips[c]["frames"] for c in self.clips], dtype=np.float64)
-        self.p = frames / frames.sum()
+        self.p = clip_weights([cache.clips[c] for c in self.clips], balance)
+        """Probability of each clip (:func:`clip_weights`)."""
         names = cache.meta["joint_names"]
         perm = mirror_permutation(names)
         self.mirror_perm = torch.as_tensor(perm)[self.modelled]

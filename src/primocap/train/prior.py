@@ -64,6 +64,10 @@ class TrainPriorConfig(RunConfig):
     mix_upper: float = 0.0
     """Probability that a training window takes its upper body's joint rotations (the spine up,
     arms and head) from another window of the batch (:class:`~primocap.train.data.WindowSampler`)."""
+    balance: float = 0.0
+    """Content balancing: each group of training clips (``DATASET_CONTENT`` of Bandai Namco-style
+    names, else the clip's folder) is drawn in proportion to its frames to the power 1 - this
+    (0: every frame equally likely; 1: every group equally often)."""
     jitter_deg: float = 0.0
     """Joint-offset augmentation: each training window turns every joint but the root by a constant
     random rotation, per axis normal with a standard deviation drawn uniformly in [0, this] degrees."""
@@ -145,9 +149,9 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.frames < 2:
         raise PrimocapError("--steps and --batch-size must be >= 1 and --frames >= 2")
-    for name in ("still", "mix_upper"):
+    for name in ("still", "mix_upper", "balance"):
         if not 0.0 <= getattr(cfg, name) <= 1.0:
-            raise PrimocapError(f"--{name.replace('_', '-')} is a probability in [0, 1], got {getattr(cfg, name)}")
+            raise PrimocapError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(cfg, name)}")
     if not 0.0 <= cfg.jitter_deg <= 90.0:
         raise PrimocapError(f"--jitter-deg is an angle in [0, 90] degrees, got {cfg.jitter_deg}")
     from primocap.train import distributed as D
@@ -196,6 +200,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         mix_upper=cfg.mix_upper,
         upper=upper_body_joints(body.joint_names, body.parents) if cfg.mix_upper > 0 else None,
         jitter_deg=cfg.jitter_deg,
+        balance=cfg.balance,
     )
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
