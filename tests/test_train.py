@@ -485,6 +485,13 @@ def test_train_mapping_smoke(prior_run, cache_val, tmp_path, body):
     assert _steps(out) == [1, 2, 3]
 
 
+def test_train_mapping_bad_balance(prior_run, cache_val, tmp_path):
+    from primocap.train.mapping import train_mapping
+
+    with pytest.raises(PrimocapError, match="--balance"):
+        train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, tmp_path / "m", balance=1.5))
+
+
 def test_train_mapping_refuses_other_body_prior(prior_run, cache, tmp_path):
     from primocap.train.mapping import train_mapping
 

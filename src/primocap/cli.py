@@ -17,6 +17,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from primocap.body.registry import BodyArgs
 from primocap.capture.settings import CaptureSettings
 from primocap.data.load import load_motion_any
 from primocap.data.synth import SynthSettings
@@ -25,24 +26,11 @@ from primocap.errors import PrimocapError
 Pos = tyro.conf.Positional
 
 
-@dataclass
-class BodyArgs:
-    body: Literal["anny", "smpl", "smplh", "smplx", "synthetic"] = "anny"
-    """Body model: Anny (embedded default) or an SMPL-family model file you supply."""
-    body_path: Path | None = None
-    """Model file for --body smpl/smplh/smplx (.npz preferred, .pkl accepted)."""
-
-    def load(self, resolution: str):
-        from primocap.body.registry import load_body
-
-        return load_body(self.body, resolution=resolution, path=self.body_path)
-
-
 def _load_source(path: Path, body_args: BodyArgs, resolution: str, joint_map, units, up):
     """(body, motion): check the file first (a body model can take a minute to build), then load both."""
     if not Path(path).exists():
         raise PrimocapError("file not found", path)
-    body = body_args.load(resolution)
+    body = body_args.load_body(resolution)
     return body, load_motion_any(path, body, joint_map, units, up)
 
 
@@ -89,11 +77,12 @@ class EvaluateCmd:
     """ground_truth.npz written by `primocap synth`."""
     json: bool = False
     """Print the metrics as one JSON object."""
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
 
     def run(self):
-        from primocap.evaluate.evaluate import evaluate
+        from primocap.evaluate.evaluate import body_for_id, evaluate, load_result_motion
 
-        out = evaluate(self.result, self.gt)
+        out = evaluate(self.result, self.gt, body_for_id(load_result_motion(self.result).body_id, "full", self.body))
         if self.json:
             print(json.dumps(out))
         else:
@@ -118,14 +107,16 @@ class EvaluatePriorCmd:
     json: bool = False
     plot: Path | None = None
     """Write the MPJPE-vs-duration curve to this PNG."""
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
 
     def run(self):
-        from primocap.body.registry import load_body
         from primocap.evaluate.prior_eval import evaluate_prior, plot_curve
         from primocap.model.checkpoint import load_prior
         from primocap.model.shipped import shipped_prior_path
 
-        body = load_body("anny", resolution="decimated")
+        if self.checkpoint is None and self.body.body != "anny":
+            raise PrimocapError(f"the shipped prior is on Anny; pass --checkpoint, a prior trained on {self.body.body}")
+        body = self.body.load_body("decimated")
         ckpt = self.checkpoint or shipped_prior_path()
         model, meta = load_prior(ckpt, body)
         try:
@@ -182,6 +173,7 @@ class CaptureCmd:
     json: bool = False
     """Print a JSON summary."""
     settings: Annotated[CaptureSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=CaptureSettings)
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
     force: bool = False
 
     def run(self):
@@ -223,7 +215,7 @@ class CaptureCmd:
         t_out = output_timestamps(seq, self.fps, t_file)
         from primocap.evaluate.models import load_models
 
-        models = load_models(self.checkpoint, self.encoder)
+        models = load_models(self.checkpoint, self.encoder, body=self.body)
         from primocap.capture.capture import in_input_frame
 
         body_full = models.body_full
@@ -312,6 +304,7 @@ class BenchmarkCmd:
     settings: Annotated[CaptureSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=CaptureSettings)
     """primocap's capture settings; every optimising method gets iters + refine_iters steps, and the
     seed draws the inputs too."""
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
     force: bool = False
 
     def run(self):
@@ -339,6 +332,7 @@ class BenchmarkCmd:
             self.encoder,
             pose_vae=self.pose_vae if "perframe-slerp" in methods else False,
             single_code=self.single_code if "single-code" in methods else False,
+            body=self.body,
         )
         body_full = models.body_full
         motions = _motions(self.motions, self.data, body_full)
@@ -423,15 +417,14 @@ class DemoCmd:
         run_demo(self.out, self.points, self.fps, self.views, self.duration, self.settings, self.force)
 
 
-def _result_vertices(path: Path):
+def _result_vertices(path: Path, body_args: BodyArgs):
     """(motion, decimated body, (T, V, 3) vertices) of a result file, for display."""
     import torch
 
-    from primocap.body.registry import load_body
-    from primocap.evaluate.evaluate import load_result_motion
+    from primocap.evaluate.evaluate import body_for_id, load_result_motion
 
     m = load_result_motion(path)
-    body = load_body("anny", "decimated")
+    body = body_for_id(m.body_id, "decimated", body_args)
     R, T, sh = m.torch()
     with torch.no_grad():
         V = body(sh[None], R, T).vertices.numpy()
@@ -455,6 +448,7 @@ class ViewCmd:
     """Initial playback rate (adjustable in the viewer)."""
     max_seconds: float | None = None
     """Live viewer: stop after this many seconds (default: until Ctrl-C)."""
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
     force: bool = False
 
     def run(self):
@@ -467,7 +461,7 @@ class ViewCmd:
             raise PrimocapError(f"--port must be in 1..65535, got {self.port}")
         if self.fps <= 0:
             raise PrimocapError(f"--fps must be positive, got {self.fps}")
-        m, body, V = _result_vertices(self.result)
+        m, body, V = _result_vertices(self.result, self.body)
         seq = read_sequence(self.points) if self.points else None
         if self.html is not None:
             from primocap.viz.html import write_viewer
@@ -513,10 +507,10 @@ class RenderCmd:
     """Output .mp4 (needs imageio-ffmpeg) or .gif; the PNG frames go to a folder beside it."""
     points: Path | None = None
     fps: float = 30.0
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
     force: bool = False
 
     def run(self):
-
         from primocap.io.atomic import check_output_path
         from primocap.io.pointclouds import read_sequence
         from primocap.viz.render import render_frames, write_video
@@ -526,7 +520,7 @@ class RenderCmd:
             raise PrimocapError("--out must end in .mp4 or .gif", self.out)
         if self.fps <= 0:
             raise PrimocapError(f"--fps must be positive, got {self.fps}")
-        m, body, V = _result_vertices(self.result)
+        m, body, V = _result_vertices(self.result, self.body)
         pts = None
         if self.points:
             seq = read_sequence(self.points)
@@ -550,6 +544,7 @@ class ExportCmd:
     out: Path
     """Output file (a folder for ply)."""
     format: Literal["glb", "bvh", "npz-amass", "ply"] = "glb"
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
     force: bool = False
 
     def run(self):
@@ -557,13 +552,13 @@ class ExportCmd:
         from primocap.evaluate.evaluate import body_for_id, load_result_motion
 
         m = load_result_motion(self.result)
-        export_motion(m, body_for_id(m.body_id), self.format, self.out, force=self.force)
+        export_motion(m, body_for_id(m.body_id, "full", self.body), self.format, self.out, force=self.force)
         print(f"wrote {self.out}")
 
 
 @dataclass
 class DataPrepareCmd:
-    """Import a motion corpus (BVH, folders, .tar.xz, AMASS npz) into a training cache on Anny.
+    """Import a motion corpus (BVH, folders, .tar.xz, AMASS npz) into a training cache on one body (--body).
 
     BVH files, folders and .tar.xz archives are retargeted; AMASS npz files are transferred from
     the body named by --source-body."""
@@ -572,9 +567,10 @@ class DataPrepareCmd:
     out: Path
     """Cache folder to write."""
     source_body: Literal["smpl", "smplh", "smplx"] | None = None
-    """Body model the AMASS .npz sources were fitted with (their motion is transferred onto Anny)."""
+    """Body model the AMASS .npz sources were fitted with (their motion is transferred onto --body)."""
     source_body_path: Path | None = None
     """Model file of --source-body (.npz preferred)."""
+    body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
     workers: int = 2
     limit: int | None = None
     """Import only the first N files (for quick tests)."""
@@ -589,7 +585,16 @@ class DataPrepareCmd:
                 "--source-body and --source-body-path go together (the SMPL-family model of the AMASS files)"
             )
         src = None if self.source_body is None else (self.source_body, self.source_body_path)
-        prepare_cache(self.sources, self.out, workers=self.workers, force=self.force, limit=self.limit, source_body=src)
+        prepare_cache(
+            self.sources,
+            self.out,
+            body=self.body.body,
+            body_path=self.body.body_path,
+            workers=self.workers,
+            force=self.force,
+            limit=self.limit,
+            source_body=src,
+        )
         c = MotionCache.load(self.out)
         splits = {}
         for clip in c.clips:

@@ -2,12 +2,30 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from primocap.body.base import BodyModel
 from primocap.errors import PrimocapError
 
 BODIES = ("anny", "smpl", "smplh", "smplx", "synthetic")
+BodyName = Literal["anny", "smpl", "smplh", "smplx", "synthetic"]
+
+
+@dataclass
+class BodyArgs:
+    """The body model a command works on (every trained model is tied to one: its checkpoint
+    names it)."""
+
+    body: BodyName = "anny"
+    """Body model: Anny (embedded default), an SMPL-family model file you supply, or the tiny
+    synthetic test body."""
+    body_path: Path | None = None
+    """Model file for --body smpl/smplh/smplx (.npz preferred, .pkl accepted)."""
+
+    def load_body(self, resolution: str = "decimated") -> BodyModel:
+        return load_body(self.body, resolution=resolution, path=self.body_path)
 
 
 def load_body(name: str = "anny", resolution: str = "decimated", path: str | Path | None = None) -> BodyModel:

@@ -162,11 +162,11 @@ class MotionCache:
 
 
 def _retarget_one(args):
-    name, data, body_kind, source = args
+    name, data, target, source = args
     from primocap.data.retarget import retarget_bvh
 
     torch.set_num_threads(1)
-    body = _worker_body(body_kind)
+    body = _worker_body(*target)
     if name.endswith(".npz"):  # an AMASS clip on the SMPL-family source body, transferred onto `body`
         from primocap.data.amass import amass_motion
         from primocap.data.transfer import transfer_motion
@@ -204,12 +204,16 @@ def prepare_cache(
     force: bool = False,
     limit: int | None = None,
     source_body: tuple[str, str | Path] | None = None,
+    body_path: str | Path | None = None,
 ) -> Path:
     """Retarget every BVH in ``sources`` (and, given ``source_body`` = (kind, model file) of an
-    SMPL-family body, every AMASS npz) onto ``body`` and write a :class:`MotionCache` at ``out``."""
+    SMPL-family body, every AMASS npz) onto ``body`` (``body_path``: its model file for the SMPL
+    family) and write a :class:`MotionCache` at ``out``."""
     out = Path(out)
     if out.exists() and not force:
         raise PrimocapError("output exists; pass --force to overwrite it", out)
+    target = (body, None if body_path is None else str(body_path))
+    b = _worker_body(*target)  # fail early (and once) on a bad model file
     if source_body is not None:
         _worker_body(*source_body)  # fail early (and once) on a bad model file
     items = list(iter_sources(sources, npz=source_body is not None))
@@ -219,7 +223,7 @@ def prepare_cache(
         raise PrimocapError("no motion files found in the sources")
     results, errors = [], []
     src = None if source_body is None else (source_body[0], str(source_body[1]))
-    jobs = [(n, d, body, src) for n, d in items]
+    jobs = [(n, d, target, src) for n, d in items]
     bar = tqdm(total=len(jobs), desc="retargeting", unit="clip", disable=None)
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
@@ -242,7 +246,6 @@ def prepare_cache(
         print(f"skipped: {e}")
     if not results:
         raise PrimocapError("no clip could be imported")
-    b = _worker_body(body)
     offsets = np.cumsum([0] + [len(r[1]) for r in results]).astype(np.int64)
     clips = [
         {

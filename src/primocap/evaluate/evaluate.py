@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from primocap.body.registry import BodyArgs, load_body
 from primocap.data.motion import Motion, load_npz
 from primocap.errors import PrimocapError
 from primocap.evaluate.metrics import area_vertex_error_mm, chamfer_mm, mpjpe_mm, vertex_error_mm
@@ -111,14 +112,19 @@ def evaluate(result_path: str | Path, gt_path: str | Path, body=None) -> dict:
     return out
 
 
-def body_for_id(body_id: str, resolution: str = "full"):
-    from primocap.body.registry import load_body
-
+def body_for_id(body_id: str, resolution: str = "full", body: BodyArgs | None = None):
+    """The body model a result names (``body_id``): Anny and the synthetic body by their id, an
+    SMPL-family body from ``body`` (``--body``, ``--body-path``), which must be the one named."""
+    if body is not None and (body.body != "anny" or body.body_path is not None):
+        model = body.load_body(resolution)
+        if model.body_id != body_id:
+            raise PrimocapError(f"the result is on body {body_id!r}, --body gives {model.body_id!r}")
+        return model
     if body_id.startswith("anny"):
         return load_body("anny", resolution=resolution)
     if body_id.startswith("synthetic"):
         return load_body("synthetic")
     raise PrimocapError(
-        f"results on body model {body_id!r} need its model file, which this command cannot load yet",
-        hint="use the Python API: primocap.body.registry.load_body(name, path=...)",
+        f"the result is on body {body_id!r}: name its model file",
+        hint="pass --body smpl|smplh|smplx --body-path FILE",
     )

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from primocap.body.registry import BodyArgs
 from primocap.errors import PrimocapError
 
 
@@ -45,19 +46,27 @@ def load_models(
     encoder: Path | None = None,
     pose_vae: Path | None | bool = False,
     single_code: Path | None | bool = False,
+    body: BodyArgs | None = None,
 ) -> Models:
     """Load the models of a capture: the shipped ones where a path is None.
 
     ``pose_vae`` / ``single_code``: False to skip the baseline's model, None for the shipped one.
     Refuses an encoder trained into another prior's latent space (when its checkpoint names the
-    prior's SHA-256) and a single-code prior normalised differently from the prior.
+    prior's SHA-256) and a single-code prior normalised differently from the prior. ``body``: the
+    body the models were trained on (default Anny, the shipped models' body); every model's
+    checkpoint must name it.
     """
-    from primocap.body.registry import load_body
     from primocap.model.checkpoint import file_sha256, load_encoder, load_prior
     from primocap.model.config import Normalisation
     from primocap.model.shipped import asset_path, shipped_capture_prior_path, shipped_encoder_path
 
-    body, body_full = load_body("anny", "decimated"), load_body("anny", "full")
+    body_args = body or BodyArgs()
+    if body_args.body != "anny" and None in (prior, encoder, pose_vae, single_code):
+        raise PrimocapError(
+            f"the shipped models are on Anny; --body {body_args.body} needs models trained on it",
+            hint="pass --checkpoint and --encoder (and the baselines' models), trained with the same --body",
+        )
+    body, body_full = body_args.load_body("decimated"), body_args.load_body("full")
     prior_path = Path(prior) if prior is not None else shipped_capture_prior_path()
     encoder_path = Path(encoder) if encoder is not None else shipped_encoder_path()
     model, meta = load_prior(prior_path, body)

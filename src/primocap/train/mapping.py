@@ -21,6 +21,7 @@ import torch
 from tqdm import tqdm
 
 from primocap.body.metrics import full_rotations
+from primocap.body.registry import BodyArgs
 from primocap.errors import PrimocapError
 from primocap.geometry.rotations import angle_between, rotation_z, turn_about_z
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
@@ -49,7 +50,7 @@ from primocap.train.runstate import (
 
 
 @dataclass(kw_only=True)
-class TrainMappingConfig(RunConfig):
+class TrainMappingConfig(RunConfig, BodyArgs):
     """Train the point-cloud encoder (stage 2) into a frozen prior's latent space, on synthesized clouds."""
 
     prior: Path
@@ -77,6 +78,8 @@ class TrainMappingConfig(RunConfig):
     by leg length) instead of the motion's own body (Anny bodies only)."""
     static_prob: float = 0.05
     """Probability that a window is replaced by its first frame held still."""
+    balance: float = 0.0
+    """Content balancing of the training clips, as ``train prior --balance``."""
     heading: bool = True
     """Train the encoder to read the window's heading and root centre too (needs a prior in a
     canonical heading): a heading pass on the clouds as given, the codes from the clouds turned
@@ -207,7 +210,6 @@ def train_mapping(cfg: TrainMappingConfig) -> Path:
 
 
 def _train_mapping(cfg: TrainMappingConfig) -> Path:
-    from primocap.body.registry import load_body
     from primocap.data.prepare import MotionCache
     from primocap.model.checkpoint import prior_meta
 
@@ -218,13 +220,15 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         raise PrimocapError("--steps and --batch-size must be >= 1")
     if out.exists() and not (cfg.resume or cfg.force):
         raise PrimocapError("run folder exists; pass --resume to continue it or --force to start afresh", out)
-    body = load_body("anny", resolution="decimated")
+    body = cfg.load_body("decimated")
     prior, pmeta = load_prior(cfg.prior, body)
     prior_sha = file_sha256(cfg.prior)
     for p in prior.parameters():
         p.requires_grad_(False)
     norm = Normalisation(**pmeta["normalisation"])
     cache = MotionCache.load(cfg.data)
+    if cache.meta["body_model"] != body.body_id:
+        raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
     modelled = body.modelled_indices
     faces = body.faces()
     if cfg.heading and not norm.canonical_heading:
@@ -260,7 +264,11 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         elif cfg.init_from_prior:
             init_from_parametric(enc, prior)
         clear_run(out)
-    sampler = WindowSampler(cache, "train", modelled, norm, mirror=True, seed=cfg.seed, still=cfg.static_prob)
+    if not 0.0 <= cfg.balance <= 1.0:
+        raise PrimocapError(f"--balance must lie in [0, 1], got {cfg.balance}")
+    sampler = WindowSampler(
+        cache, "train", modelled, norm, mirror=True, seed=cfg.seed, still=cfg.static_prob, balance=cfg.balance
+    )
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
         if cache.clip_indices("val")

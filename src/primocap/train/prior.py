@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 from primocap.body.metrics import full_rotations, motion_errors, posed_joints
+from primocap.body.registry import BodyArgs
 from primocap.errors import PrimocapError
 from primocap.io.atomic import write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
@@ -41,7 +42,7 @@ from primocap.train.runstate import (
 
 
 @dataclass(kw_only=True)
-class TrainPriorConfig(RunConfig):
+class TrainPriorConfig(RunConfig, BodyArgs):
     """Train the motion prior (stage 1) on a motion cache, with checkpoints, validation and resume."""
 
     data: Path
@@ -141,7 +142,6 @@ def train_prior(cfg: TrainPriorConfig) -> Path:
 
 
 def _train_prior(cfg: TrainPriorConfig) -> Path:
-    from primocap.body.registry import load_body
     from primocap.data.prepare import MotionCache
 
     if cfg.threads:
@@ -161,7 +161,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         raise PrimocapError("run folder exists; pass --resume to continue it or --force to start afresh", out)
     D.barrier(info)  # every rank has checked before rank 0 creates the folder
     cache = MotionCache.load(cfg.data)
-    body = load_body("anny", resolution="decimated")
+    body = cfg.load_body("decimated")
     if cache.meta["body_model"] != body.body_id:
         raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
     modelled = body.modelled_indices
