@@ -65,7 +65,7 @@ class TrainPriorConfig(RunConfig, BodyArgs):
     mix_upper: float = 0.0
     """Probability that a training window takes its upper body's joint rotations (the spine up,
     arms and head) from another window of the batch (:class:`~primocap.train.data.WindowSampler`)."""
-    balance: float = 0.0
+    balance: float = 0.75
     """Content balancing: each group of training clips (``DATASET_CONTENT`` of Bandai Namco-style
     names, else the clip's folder) is drawn in proportion to its frames to the power 1 - this
     (0: every frame equally likely; 1: every group equally often)."""
