@@ -475,12 +475,12 @@ def test_cli_unknown_skeleton_names_the_file(files, tmp_path_factory):
 # ============================================================================ body models
 def test_body_args_messages():
     """The body loader's messages (what the CLI prints once its flags parse)."""
-    from primocap.cli import BodyArgs
+    from primocap.body.registry import BodyArgs
 
     with pytest.raises(PrimocapError, match="--body-path"):
-        BodyArgs(body="smpl").load("decimated")
+        BodyArgs(body="smpl").load_body("decimated")
     with pytest.raises(PrimocapError) as e:
-        BodyArgs(body="smpl", body_path=Path("/nonexistent.npz")).load("decimated")
+        BodyArgs(body="smpl", body_path=Path("/nonexistent.npz")).load_body("decimated")
     assert "/nonexistent.npz" in str(e.value) and "not found" in str(e.value)
 
 
