@@ -80,9 +80,9 @@ class EvaluateCmd:
     body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
 
     def run(self):
-        from primocap.evaluate.evaluate import body_for_id, evaluate, load_result_motion
+        from primocap.evaluate.evaluate import evaluate
 
-        out = evaluate(self.result, self.gt, body_for_id(load_result_motion(self.result).body_id, "full", self.body))
+        out = evaluate(self.result, self.gt, body_args=self.body)
         if self.json:
             print(json.dumps(out))
         else:

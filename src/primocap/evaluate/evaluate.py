@@ -71,15 +71,16 @@ def surface_chamfer_mm(
     return chamfer_mm(pr_s, gt_s, per_frame=per_frame)
 
 
-def evaluate(result_path: str | Path, gt_path: str | Path, body=None) -> dict:
+def evaluate(result_path: str | Path, gt_path: str | Path, body=None, body_args: BodyArgs | None = None) -> dict:
     """Metrics of ``result_path`` against ``gt_path`` (see module doc). ``body``: the result's
-    full-resolution body model (default: built from the result's ``body_model`` id)."""
+    full-resolution body model (default: built from the result's ``body_model`` id, with
+    ``body_args`` for an SMPL-family body: :func:`body_for_id`)."""
     from primocap.data.synth import decode_vertices
 
     gt = load_ground_truth(gt_path)
     res = load_result_motion(result_path)
     if body is None:
-        body = body_for_id(res.body_id)
+        body = body_for_id(res.body_id, "full", body_args)
     if res.joint_names != body.joint_names:
         raise PrimocapError(f"result joints do not match body model {body.body_id}", result_path)
     m = res.interpolate(gt["timestamps"])

@@ -7,8 +7,9 @@ normalisation, and (``Normalisation.canonical_heading``) its heading turned to z
 ``mix_upper``, some windows take their upper body's joint rotations from another window of the
 batch (sampled at the same normalised times), so that joint-angle combinations the clips never
 show together appear in training. With ``balance``, clips of rare content (groups of
-:func:`clip_group`) are drawn more often than their share of the frames. With ``jitter_deg``, each window's joints (all but the root) are
-turned by a constant random rotation, a change of style (posture, carriage) the clips do not show.
+:func:`clip_group`) are drawn more often than their share of the frames. With ``jitter_deg``, each
+window's joints (all but the root) are turned by a constant random rotation, a change of style
+(posture, carriage) the clips do not show.
 """
 
 from __future__ import annotations

@@ -218,6 +218,8 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1:
         raise PrimocapError("--steps and --batch-size must be >= 1")
+    if not 0.0 <= cfg.balance <= 1.0:
+        raise PrimocapError(f"--balance must lie in [0, 1], got {cfg.balance}")
     if out.exists() and not (cfg.resume or cfg.force):
         raise PrimocapError("run folder exists; pass --resume to continue it or --force to start afresh", out)
     body = cfg.load_body("decimated")
@@ -264,8 +266,6 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         elif cfg.init_from_prior:
             init_from_parametric(enc, prior)
         clear_run(out)
-    if not 0.0 <= cfg.balance <= 1.0:
-        raise PrimocapError(f"--balance must lie in [0, 1], got {cfg.balance}")
     sampler = WindowSampler(
         cache, "train", modelled, norm, mirror=True, seed=cfg.seed, still=cfg.static_prob, balance=cfg.balance
     )
