@@ -2,11 +2,14 @@
 on a person standing still, side by side (global and local MPJPE, root position and orientation).
 
     python benchmarks/prior_sources.py --data CACHE [--checkpoint CKPT ...] [--durations 1,4,8]
-        [--bvh ../shared/data/cmu-dev/*.bvh] [--threads 1]
+        [--bvh ../shared/data/cmu-dev/*.bvh] [--height-ref M] [--threads 1]
 
 Rows: the cache's ``test`` and ``val`` splits; each ``--bvh`` clip (any mapped skeleton, read as
 ``primocap evaluate prior`` reads it); ``still``: the first frame of each ``--bvh`` clip (or of
 the shipped sample clip) held for 4.5 s at 30 fps.
+``--height-ref M``: evaluate with the windows' mean root height moved to M metres
+(``Normalisation.height_ref``) whatever the checkpoint was trained with, e.g. to see what the
+move does to a prior trained on absolute heights (``none``: absolute heights).
 Default checkpoint: the shipped prior (compare others, e.g. the first shipped prior,
 ``git show 66b06e4:src/primocap/assets/prior_anny_v1.safetensors``, with ``--checkpoint``).
 """
@@ -39,6 +42,7 @@ def main():
     ap.add_argument("--durations", default="1,4,8")
     ap.add_argument("--bvh", type=Path, nargs="*", default=[])
     ap.add_argument("--max-windows", type=int, default=8)
+    ap.add_argument("--height-ref", default=None, help="metres, or 'none' (default: the checkpoint's)")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -64,6 +68,8 @@ def main():
     print("|---|---|" + "---:|" * len(durations))
     for ck in ckpts:
         model, meta = load_prior(ck, body)
+        if a.height_ref is not None:
+            meta["normalisation"]["height_ref"] = None if a.height_ref.lower() == "none" else float(a.height_ref)
         for name, motions in sets.items():
             r = evaluate_prior(model, meta, motions, body, durations, a.max_windows)
             cells = [

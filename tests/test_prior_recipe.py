@@ -267,6 +267,30 @@ def test_evaluate_prior_window_of_the_whole_clip(anny_decimated):
     assert res["local_mm"][0] <= res["mpjpe_mm"][0] + 1e-3
 
 
+@pytest.mark.parametrize("canonical", [False, True])
+def test_normalisation_height_ref_moves_the_window(canonical):
+    """With height_ref, the window's mean root height becomes height_ref and the move is the
+    centre's third entry (the round trip still holds); without it heights stay absolute."""
+    g = torch.Generator().manual_seed(2)
+    n = 30
+    root = rotation_z(torch.rand(n, generator=g) + 1.0)
+    trans = torch.randn(n, 3, generator=g) * 0.2 + torch.tensor([1.0, 2.0, 1.4])
+    for ref in (None, 0.85):
+        norm = Normalisation(canonical_heading=canonical, height_ref=ref)
+        r2, trn, center, h = norm.window(root, trans)
+        torch.testing.assert_close(trn * norm.trans_scale @ rotation_z(h).T + center, trans, atol=1e-5, rtol=0)
+        mean_z = float(trn[:, 2].mean() * norm.trans_scale)
+        if ref is None:
+            assert float(center[2]) == 0.0 and mean_z == pytest.approx(float(trans[:, 2].mean()), abs=1e-5)
+        else:
+            assert mean_z == pytest.approx(ref, abs=1e-5)
+            assert float(center[2]) == pytest.approx(float(trans[:, 2].mean()) - ref, abs=1e-5)
+        # heights within the window keep their differences
+        torch.testing.assert_close(
+            (trn[:, 2] - trn[0, 2]) * norm.trans_scale, trans[:, 2] - trans[0, 2], atol=1e-5, rtol=0
+        )
+
+
 def test_upper_body_joints_and_mixing(sample_cache, anny_decimated):
     from primocap.data.prepare import MotionCache
     from primocap.errors import PrimocapError
@@ -336,3 +360,36 @@ def test_clip_groups_and_balanced_weights():
     np.testing.assert_allclose(clip_weights(clips, 1.0)[:2] / clip_weights(clips, 1.0)[:2].sum(), [0.375, 0.625])
     half = np.array(share(clip_weights(clips, 0.5)))
     np.testing.assert_allclose(half / half.sum(), np.sqrt([800, 100, 100]) / np.sqrt([800, 100, 100]).sum())
+
+
+def test_evaluate_prior_with_height_ref_ignores_the_root_height(anny_decimated):
+    """Under height_ref a motion lifted by 0.6 m is auto-encoded exactly as the original (the
+    move is outside the code); with absolute heights the lift changes the result."""
+    from dataclasses import replace
+
+    from primocap.data.motion import Motion
+    from primocap.evaluate.prior_eval import evaluate_prior
+    from primocap.model.checkpoint import prior_meta
+    from primocap.model.prior import MotionPrior
+
+    body = anny_decimated
+    cfg = preset("tiny", num_joints=len(body.modelled_indices), shape_dim=body.shape_dim)
+    torch.manual_seed(0)
+    model = MotionPrior(cfg).eval()
+    n = 60
+    g = torch.Generator().manual_seed(3)
+    rot = axis_angle_to_rotmat(torch.randn(n, body.num_joints, 3, generator=g) * 0.2).numpy()
+    trans = np.cumsum(np.full((n, 3), [0.01, 0.0, 0.0], np.float32), 0) + np.float32([0, 0, 0.9])
+    m = Motion(
+        timestamps=np.arange(n) / 30.0,
+        rotations=rot,
+        trans=trans.astype(np.float32),
+        shape=np.zeros(body.shape_dim, np.float32),
+        joint_names=body.joint_names,
+        body_id=body.body_id,
+    )
+    lifted = replace(m, trans=(trans + np.float32([0, 0, 0.6])).astype(np.float32))
+    for ref, same in ((0.85, True), (None, False)):
+        meta = prior_meta(cfg, Normalisation(canonical_heading=True, height_ref=ref), body, "test", 0)
+        a, b = (evaluate_prior(model, meta, [x], body, durations=(1.5,)) for x in (m, lifted))
+        assert (abs(a["mpjpe_mm"][0] - b["mpjpe_mm"][0]) < 1e-3) == same, (ref, a["mpjpe_mm"], b["mpjpe_mm"])

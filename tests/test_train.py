@@ -522,6 +522,81 @@ def test_sample_clouds_shapes(cache, body):
     torch.testing.assert_close(p2, pts)
 
 
+def test_sample_clouds_at_world_height(cache, body):
+    """With a prior's height_ref, clouds are sampled at the motion's world height (as capture
+    sees them) and the centre returned carries the window's vertical move: the same points and
+    centre, in world terms, as with absolute heights."""
+    from dataclasses import replace
+
+    from primocap.data.prepare import MotionCache
+    from primocap.train.mapping import sample_clouds
+
+    c = MotionCache.load(cache)
+    norm = Normalisation(frames=16, canonical_heading=True, height_ref=0.5)
+    sampler = WindowSampler(c, "train", body.modelled_indices, norm, seed=0)
+    from primocap.train.data import Batch
+
+    rng = np.random.default_rng(3)
+    batch = Batch(*(torch.stack(x) for x in zip(*[sampler.window(rng) for _ in range(2)])))
+    assert (batch.center[:, 2].abs() > 0.05).all()  # the sample clip's root is well above 0.5 m
+    s = norm.trans_scale
+    absolute = replace(batch, trans=batch.trans + batch.center[:, None] * torch.tensor([0, 0, 1 / s]))
+    absolute = replace(absolute, center=batch.center * torch.tensor([1.0, 1.0, 0.0]))
+    outs = []
+    for nm, b in ((norm, batch), (replace(norm, height_ref=None), absolute)):
+        gen = torch.Generator().manual_seed(4)
+        pts, mask, centre = sample_clouds(body, body.faces(), b, nm, body.modelled_indices, 32, 0.0, False, gen)
+        outs.append((pts, centre, b.center))
+    (p1, c1, C1), (p2, c2, C2) = outs
+    torch.testing.assert_close(p1, p2, atol=1e-5, rtol=0)  # the same clouds about the same horizontal centre
+    # the root's mean position in world coordinates: the prior's centre + the encoder's target
+    torch.testing.assert_close(C1[:, 2] / s, -c1[:, 2], atol=1e-6, rtol=0)
+    assert torch.allclose(c2[:, 2], torch.zeros(2))
+    torch.testing.assert_close(c1[:, :2], c2[:, :2])
+
+
+def test_init_encoder_adds_the_height_output(tmp_path, body):
+    """An encoder without the height output warm-starts one with it: the same codes and frame
+    outputs, the height output 0; the same architecture loads exactly."""
+    from dataclasses import asdict
+
+    from primocap.model.checkpoint import prior_meta
+    from primocap.model.config import preset
+    from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
+    from primocap.train.mapping import init_encoder
+
+    cfg = preset("tiny", num_joints=len(body.modelled_indices), shape_dim=body.shape_dim)
+    torch.manual_seed(0)
+    old = PointCloudEncoder(cfg, PointEncoderConfig(heading=True)).eval()
+    meta = prior_meta(cfg, Normalisation(canonical_heading=True), body, "test", 0)
+    pc = asdict(old.pcfg)
+    pc.pop("height")  # as encoders saved before the option
+    save_checkpoint(tmp_path / "old.safetensors", old, dict(meta, kind="pointcloud-encoder", pointnet=pc))
+    new = PointCloudEncoder(cfg, PointEncoderConfig(heading=True, height=True)).eval()
+    init_encoder(new, tmp_path / "old.safetensors", body)
+    g = torch.Generator().manual_seed(1)
+    pts, mask, t = torch.randn(2, 5, 20, 3, generator=g), torch.ones(2, 5, 20, dtype=torch.bool), torch.rand(2, 5)
+    with torch.no_grad():
+        mu0, lv0, out0 = old.read(pts, mask, t)
+        mu1, lv1, out1 = new.read(pts, mask, t)
+    torch.testing.assert_close(mu1, mu0)
+    torch.testing.assert_close(out1[:, :6], out0)
+    assert out1.shape == (2, 7) and torch.equal(out1[:, 6], torch.zeros(2))
+    with torch.no_grad():  # the height output is the centre's third entry of both readings
+        new.frame_head.bias[6] = 0.25
+        h, _, _, c = new.hypotheses(pts, mask, t, gen=torch.Generator().manual_seed(0))
+        _, _, _, c0 = old.hypotheses(pts, mask, t, gen=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(c[..., 2], torch.full((2, 2), 0.25))
+    assert torch.equal(c0[..., 2], torch.zeros(2, 2))
+    torch.testing.assert_close(c[..., :2], c0[..., :2])
+    same = PointCloudEncoder(cfg, PointEncoderConfig(heading=True)).eval()
+    init_encoder(same, tmp_path / "old.safetensors", body)
+    for k, v in old.state_dict().items():
+        torch.testing.assert_close(same.state_dict()[k], v)
+    with pytest.raises(PrimocapError, match="architecture"):
+        init_encoder(PointCloudEncoder(cfg, PointEncoderConfig(heading=False)), tmp_path / "old.safetensors", body)
+
+
 # -- data ------------------------------------------------------------------------------------
 
 

@@ -130,6 +130,7 @@ def load_encoder(path, body=None):
         max_points=pc.get("max_points", 256),
         heading=pc.get("heading", False),
         heading_points=pc.get("heading_points", 96),
+        height=pc.get("height", False),
     )
     enc = PointCloudEncoder(config_from_meta(meta, path), pcfg)
     try:

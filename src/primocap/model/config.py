@@ -131,7 +131,10 @@ class Normalisation:
 
     Time: each window is mapped to [0, 1] (``t_norm = (t - t0) / duration``).
     Translation: the window's mean horizontal root position is subtracted, then everything is
-    divided by ``trans_scale`` metres (heights keep their absolute value, scaled).
+    divided by ``trans_scale`` metres. Heights keep their absolute value unless ``height_ref`` is
+    set: then the window is moved up or down so that its mean root height is ``height_ref`` metres,
+    and the move is carried outside the latent code in the centre's third entry, so that a clip
+    from a skeleton whose root sits higher or lower (or a crouch) is in the training range.
     Heading (``canonical_heading``): the window is turned about the vertical so that its mean
     root heading (:func:`primocap.geometry.rotations.window_heading`) is zero; the turn is
     carried outside the latent code, like the horizontal centre.
@@ -142,13 +145,15 @@ class Normalisation:
     window_min_s: float = 3.0
     window_max_s: float = 5.0
     frames: int = 100
+    height_ref: float | None = None
     extra: dict = field(default_factory=dict)
 
     def window(self, root: torch.Tensor, trans: torch.Tensor):
         """Normalise one window: root rotations (n, 3, 3) and translations (n, 3) metres ->
         (root (n, 3, 3), normalised translations (n, 3), centre (3,), heading ()) with
         ``trans = R_z(heading) @ (normalised * trans_scale) + centre`` and the root turned alike."""
-        center = torch.cat([trans[:, :2].mean(0), trans.new_zeros(1)])
+        z = trans.new_zeros(1) if self.height_ref is None else trans[:, 2:].mean(0) - self.height_ref
+        center = torch.cat([trans[:, :2].mean(0), z])
         trn = (trans - center) / self.trans_scale
         h = trans.new_zeros(())
         if self.canonical_heading:

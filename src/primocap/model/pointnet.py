@@ -34,6 +34,9 @@ class PointEncoderConfig:
     """Also predict the window's heading and root centre (for a prior in a canonical heading)."""
     heading_points: int = 96
     """Points per frame read by the heading pass (a random subset)."""
+    height: bool = False
+    """With ``heading``, also predict the root's mean height relative to the prior's reference
+    (for a prior with ``Normalisation.height_ref``)."""
 
 
 class PointNet(nn.Module):
@@ -67,8 +70,8 @@ class PointCloudEncoder(nn.Module):
         self.cfg, self.pcfg = cfg, pcfg
         self.pointnet = PointNet(pcfg.widths)
         self.seq = SequenceToPrimitives(pcfg.widths[-1], cfg)
-        if pcfg.heading:  # cos h, sin h, cos 2h, sin 2h, root centre (x, y) from the pooled tokens
-            self.frame_head = nn.Linear(cfg.d_model, FRAME_OUTPUTS)
+        if pcfg.heading:  # cos h, sin h, cos 2h, sin 2h, root centre (x, y[, z]) from the pooled tokens
+            self.frame_head = nn.Linear(cfg.d_model, FRAME_OUTPUTS + int(pcfg.height))
 
     def forward(self, pts: torch.Tensor, pmask: torch.Tensor, t: torch.Tensor, fmask: torch.Tensor | None = None):
         """
@@ -81,7 +84,8 @@ class PointCloudEncoder(nn.Module):
         return self.read(pts, pmask, t, fmask)[:2]
 
     def read(self, pts: torch.Tensor, pmask: torch.Tensor, t: torch.Tensor, fmask: torch.Tensor | None = None):
-        """As :meth:`forward`, plus the frame outputs (B, 6) (zeros without ``heading``)."""
+        """As :meth:`forward`, plus the frame outputs (B, 6), (B, 7) with ``height`` (zeros
+        without ``heading``)."""
         y = self.seq.tokens(self.pointnet(pts, pmask), t, fmask)
         mu, logvar = self.seq.gaussians(y)
         if not self.pcfg.heading:
@@ -102,7 +106,9 @@ class PointCloudEncoder(nn.Module):
         Returns:
             heading (B, 2) radians (the predicted direction first, then turned by pi); mu, logvar
             (B, 2, m, D) of the clouds turned to each heading; centre (B, 2, 3): the root's mean
-            horizontal position relative to the clouds' centre, in the clouds' frame and units.
+            horizontal position relative to the clouds' centre, in the clouds' frame and units,
+            and with ``height`` the window's vertical move (the centre's third entry in
+            :meth:`Normalisation.window`), else 0.
         """
         if not self.pcfg.heading:
             raise ValueError("this point-cloud encoder does not predict the heading")
@@ -111,7 +117,7 @@ class PointCloudEncoder(nn.Module):
         mus, lvs, cs = [], [], []
         for k in range(2):
             mu, lv, out = self.read(turn_about_z(pts, -h[:, k]), pmask, t, fmask)  # clouds -> canonical frame
-            c = torch.cat([out[:, 4:6], torch.zeros_like(out[:, :1])], -1)
+            c = out[:, 4:7] if self.pcfg.height else torch.cat([out[:, 4:6], torch.zeros_like(out[:, :1])], -1)
             mus.append(mu), lvs.append(lv), cs.append(turn_about_z(c, h[:, k]))
         return h, torch.stack(mus, 1), torch.stack(lvs, 1), torch.stack(cs, 1)
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -114,7 +114,8 @@ def sample_clouds(
     outliers: float = 0.0,
 ):
     """Clouds (B, n, P, 3) normalised like the prior's translations, their mask (B, n, P), and
-    per-window cloud centres (B, 3) (in normalised units, relative to the root-based centre).
+    per-window cloud centres (B, 3) (in normalised units, relative to the root-based centre; its
+    height is minus the window's vertical move, the clouds being at world height).
 
     A window in a canonical heading is turned back by ``batch.heading``: clouds are seen as in
     the world, whatever frame the prior's latent codes use. ``shape``: (beta (B, S), scale (B,))
@@ -125,9 +126,10 @@ def sample_clouds(
     Rh = rotation_z(batch.heading.float())[:, None].expand(B, n, 3, 3).reshape(B * n, 3, 3)
     R[:, 0] = Rh @ R[:, 0]
     beta, scale = (batch.beta, torch.ones(B)) if shape is None else shape
-    T = (Rh @ (batch.trans.reshape(B * n, 3) * norm.trans_scale)[..., None])[..., 0] * scale.repeat_interleave(n)[
-        :, None
-    ]
+    lift = torch.zeros(B, 3)  # the window's vertical move (Normalisation.height_ref): clouds at world height
+    lift[:, 2] = batch.center[:, 2]
+    T = (Rh @ (batch.trans.reshape(B * n, 3) * norm.trans_scale)[..., None])[..., 0] + lift.repeat_interleave(n, 0)
+    T = T * scale.repeat_interleave(n)[:, None]
     beta = beta[:, None].expand(B, n, -1).reshape(B * n, -1)
     with torch.no_grad():
         V = body(beta, R, T).vertices  # (B n, V, 3) metres, centred like the window
@@ -162,7 +164,10 @@ def sample_clouds(
     pts = pts.reshape(B, n, -1, 3)
     mask = mask.reshape(B, n, -1)
     center = cloud_centre(pts, mask)
-    return (pts - center[:, None, None]) / norm.trans_scale, mask, center / norm.trans_scale
+    ref = norm.height_ref or 0.0
+    root = torch.zeros(B, 3)  # the root-based centre the prior decodes around, in these coordinates
+    root[:, 2] = scale * (batch.center[:, 2] + ref) - ref
+    return (pts - center[:, None, None]) / norm.trans_scale, mask, (center - root) / norm.trans_scale
 
 
 def make_batch(sampler, body, faces, norm, modelled, cfg: TrainMappingConfig, step: int):
@@ -237,7 +242,7 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         raise PrimocapError(
             "--heading needs a prior trained in a canonical heading; pass --no-heading for this prior", cfg.prior
         )
-    pcfg = PointEncoderConfig(heading=cfg.heading)
+    pcfg = PointEncoderConfig(heading=cfg.heading, height=cfg.heading and norm.height_ref is not None)
     torch.manual_seed(cfg.seed)
     enc = PointCloudEncoder(prior.cfg, pcfg)
     opt = torch.optim.AdamW(enc.parameters(), lr=cfg.lr)
@@ -259,10 +264,7 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         print(f"resuming {out} at step {step}")
     else:
         if cfg.init is not None:
-            from primocap.train.prior import init_weights
-
-            expect = {"kind": "pointcloud-encoder", "pointnet": json.loads(json.dumps(asdict(pcfg)))}
-            init_weights(enc, cfg.init, asdict(prior.cfg), body, expect, "point-cloud encoder of this architecture")
+            init_encoder(enc, cfg.init, body)
         elif cfg.init_from_prior:
             init_from_parametric(enc, prior)
         clear_run(out)
@@ -343,7 +345,8 @@ def mapping_losses(enc, cfg: TrainMappingConfig, target, batch, pts, mask, centr
     hc = h + torch.randn(h.shape, generator=gen) * cfg.heading_jitter
     mu2, lv2, out2 = enc.read(turn_about_z(pts, -hc), mask, batch.t)
     root = turn_about_z(-centre, -hc)  # root centre from the clouds' centre, turned frame
-    centre_err = (out2.float()[:, 4:6] - root[:, :2]).pow(2).sum(-1).mean()
+    k = 3 if enc.pcfg.height else 2
+    centre_err = (out2.float()[:, 4 : 4 + k] - root[:, :k]).pow(2).sum(-1).mean()
     kl = kl_gaussians(mu, lv, mu2.float(), lv2.float())
     total = kl + cfg.heading_weight * heading + cfg.centre_weight * centre_err
     return {"kl": kl, "heading": heading, "centre": centre_err, "total": total}
@@ -353,7 +356,8 @@ def mapping_losses(enc, cfg: TrainMappingConfig, target, batch, pts, mask, centr
 def validate(enc, prior, batch_pts, norm: Normalisation) -> dict[str, float]:
     """One validation batch read as capture reads it: ``kl`` (eq. 5; with the heading, of the
     better of the two front/back readings), and for a heading encoder the heading error of the
-    predicted direction and of the better reading (degrees) and the root-centre error (mm)."""
+    predicted direction and of the better reading (degrees) and the root-centre error (mm;
+    ``height_mm`` for the vertical move with ``height``)."""
     batch, pts, mask, centre = batch_pts
     m1, l1 = prior.encoder(batch.pose6d, batch.trans, batch.t)
     if not enc.pcfg.heading:
@@ -364,13 +368,38 @@ def validate(enc, prior, batch_pts, norm: Normalisation) -> dict[str, float]:
     best = kl.argmin(1)
     err = torch.rad2deg(angle_between(h, batch.heading[:, None]))  # (B, 2)
     b = torch.arange(len(best))
-    cerr = (c[b, best, :2] - (-centre)[:, :2]).norm(dim=-1) * norm.trans_scale * 1000
-    return {
+    cerr = (c[b, best] - (-centre)).abs() * norm.trans_scale * 1000
+    out = {
         "kl": float(kl[b, best].mean()),
         "heading_deg": float(err[:, 0].mean()),
         "heading_best_deg": float(err[b, best].mean()),
-        "centre_mm": float(cerr.mean()),
+        "centre_mm": float(cerr[:, :2].norm(dim=-1).mean()),
     }
+    if enc.pcfg.height:
+        out["height_mm"] = float(cerr[:, 2].mean())
+    return out
+
+
+def init_encoder(enc: PointCloudEncoder, path: Path, body) -> None:
+    """Start ``enc`` from an encoder checkpoint of the same architecture (strictly); one without
+    the height output (``PointEncoderConfig.height``) gives all but that output, which starts at 0
+    (a warm start into a prior retrained with ``Normalisation.height_ref``)."""
+    from primocap.model.checkpoint import read_checkpoint
+    from primocap.train.prior import init_weights
+
+    stored = dict(read_checkpoint(path)[0].get("pointnet") or {})
+    with_height = stored.get("height", False)
+    src = enc if with_height or not enc.pcfg.height else PointCloudEncoder(enc.cfg, replace(enc.pcfg, height=False))
+    want = json.loads(json.dumps(asdict(src.pcfg)))
+    if "height" not in stored:  # encoders saved before the option
+        want.pop("height")
+    expect = {"kind": "pointcloud-encoder", "pointnet": want}
+    init_weights(src, path, asdict(enc.cfg), body, expect, "point-cloud encoder of this architecture")
+    if src is not enc:
+        state = src.state_dict()
+        for k in ("frame_head.weight", "frame_head.bias"):
+            state[k] = torch.cat([state[k], torch.zeros_like(state[k][:1])])
+        enc.load_state_dict(state, strict=True)
 
 
 def init_from_parametric(enc: PointCloudEncoder, prior) -> None:

@@ -60,6 +60,11 @@ class TrainPriorConfig(RunConfig, BodyArgs):
     canonical_heading: bool = True
     """Turn each window to a zero mean heading (carried outside the latent, like its centre);
     off: a random yaw per window, learned by the latent."""
+    height_ref: float | None = 0.85
+    """Move each window up or down so that its mean root height is this many metres (carried
+    outside the latent, like its centre: clips whose root sits higher or lower than the training
+    data's, or a crouch, are then in range; 0.85 is the mean of Bandai Namco's retargeted to
+    Anny). None: absolute heights, as priors trained before this option."""
     still: float = 0.0
     """Probability that a training window is its first frame held still (a person standing still)."""
     mix_upper: float = 0.0
@@ -166,7 +171,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
     modelled = body.modelled_indices
     mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim)
-    norm = Normalisation(frames=cfg.frames, canonical_heading=cfg.canonical_heading)
+    norm = Normalisation(frames=cfg.frames, canonical_heading=cfg.canonical_heading, height_ref=cfg.height_ref)
     licence = "; ".join(cache.meta["licence"])
     torch.manual_seed(cfg.seed)
     model = MotionPrior(mcfg)
