@@ -376,6 +376,11 @@ def test_resume_with_other_preset_refused(cache, tmp_path):
     train_prior(_tiny_prior_cfg(cache, out, steps=1, vertex_frames=0))
     with pytest.raises(PrimocapError, match="preset"):
         train_prior(_tiny_prior_cfg(cache, out, steps=2, vertex_frames=0, preset="ablation-m4", resume=True))
+    # nor with another normalisation (a run begun on absolute heights stays on them)
+    with pytest.raises(PrimocapError, match="normalisation"):
+        train_prior(_tiny_prior_cfg(cache, out, steps=2, vertex_frames=0, height_ref=None, resume=True))
+    train_prior(_tiny_prior_cfg(cache, out, steps=2, vertex_frames=0, resume=True))
+    assert _steps(out) == [1, 2]
 
 
 def test_force_starts_afresh(cache, tmp_path):

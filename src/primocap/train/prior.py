@@ -182,6 +182,12 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         meta, _ = read_checkpoint(out / "ckpt" / "last.safetensors")
         if meta["config"] != asdict(mcfg):
             raise PrimocapError("the run was started with another model config; use the same --preset", out)
+        if Normalisation(**meta["normalisation"]) != norm:
+            raise PrimocapError(
+                f"the run was started with another normalisation ({meta['normalisation']})",
+                out,
+                hint="resume with its --frames, --canonical-heading and --height-ref (None before that option)",
+            )
         step, best, _ = load_run_state(out, model, opt)
         truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
