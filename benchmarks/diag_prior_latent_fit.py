@@ -1,0 +1,76 @@
+"""Is a prior's error in its encoder or in its decoder? The amortisation gap, per split.
+
+    python benchmarks/diag_prior_latent_fit.py CHECKPOINT CACHE [--splits train,val,test] [--batch 32]
+        [--steps 0,50,200] [--lr 0.03]
+
+Draws ``--batch`` random 3-5 s windows of each split (the training sampler without mirroring or
+time scaling, seed 1), starts from the encoder's posterior means and fits the latent codes
+alone (Adam, the decoder and shape frozen) to the window's joint positions (the squared error
+of every joint on every frame, as the prior's joint loss). Prints global / local MPJPE (mm) at
+each of ``--steps``: what the encoder gives (step 0) against the best the decoder can do from
+there. A small gap on held-out styles with a large error says the decoder cannot represent
+them (capacity, data); a large gap says the encoder maps them badly (amortisation).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from primocap.body.metrics import posed_joints
+from primocap.body.registry import load_body
+from primocap.data.prepare import MotionCache
+from primocap.model.checkpoint import load_prior
+from primocap.model.config import Normalisation
+from primocap.train.data import WindowSampler
+from primocap.train.prior import batch_errors
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("checkpoint")
+    ap.add_argument("cache")
+    ap.add_argument("--splits", default="train,val,test")
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--steps", default="0,50,200")
+    ap.add_argument("--lr", type=float, default=0.03)
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    report = sorted({int(x) for x in a.steps.split(",")})
+    b = load_body("anny", "decimated")
+    c = MotionCache.load(a.cache)
+    m, meta = load_prior(a.checkpoint, b)
+    for p in m.parameters():
+        p.requires_grad_(False)
+    norm = Normalisation(**meta["normalisation"])
+    s = norm.trans_scale
+    print("global / local MPJPE (mm) after k steps of latent fitting from the encoder's means\n")
+    print("| split | " + " | ".join(f"k = {k}" for k in report) + " |")
+    print("|---|" + "---:|" * len(report))
+    for split in a.splits.split(","):
+        bt = WindowSampler(c, split, b.modelled_indices, norm, mirror=False, seed=1).batch(10_000_000, a.batch)
+        with torch.no_grad():
+            mu, _ = m.encoder(bt.pose6d, bt.trans, bt.t)
+            gt = posed_joints(b, bt.pose6d, bt.trans * s, bt.beta)
+        z = mu.clone().requires_grad_(True)
+        opt = torch.optim.Adam([z], lr=a.lr)
+        cells = []
+        for k in range(report[-1] + 1):
+            if k in report:
+                with torch.no_grad():
+                    e = batch_errors(b, m.decoder(z, bt.beta, bt.t), bt, norm)
+                cells.append(f"{e['mpjpe_mm']:.1f} / {e['local_mm']:.1f}")
+            if k == report[-1]:
+                break
+            dec = m.decoder(z, bt.beta, bt.t)
+            loss = (posed_joints(b, dec.pose6d, dec.trans * s, bt.beta) - gt).pow(2).sum(-1).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        print(f"| {split} | " + " | ".join(cells) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
