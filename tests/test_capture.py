@@ -954,3 +954,18 @@ def test_floor_weight_keeps_the_body_above_the_floor(models, seq, _dec, _full):
     assert depth_below(lifted) < 0.5 * depth_below(plain), (depth_below(lifted), depth_below(plain))
     with pytest.raises(PrimocapError, match="--floor-weight must be >= 0"):
         capture(seq, prior, enc, norm, _dec, _full, replace(s, floor_weight=-1.0), t, progress=False, floor=floor)
+
+
+def test_models_capture_uses_each_priors_normalisation(monkeypatch):
+    """The single-code baseline decodes with its own prior's normalisation, the method with the
+    prior's (priors normalised differently may be compared side by side)."""
+    import primocap.capture.capture as cap
+    from primocap.evaluate.models import Models
+
+    seen = []
+    monkeypatch.setattr(cap, "capture", lambda seq, prior, enc, norm, *a, **k: seen.append((prior, enc, norm)))
+    own, other = Normalisation(), Normalisation(height_ref=0.85)
+    models = Models("prior", "encoder", own, None, "body", "body_full", single_code="m1", single_norm=other)
+    models.capture(None, None, None)
+    models.capture(None, None, None, single_code=True)
+    assert seen == [("prior", "encoder", own), ("m1", None, other)]

@@ -24,6 +24,8 @@ class Models:
     """The m = 1 prior of the single-code baseline (None: that method is unavailable)."""
     licence: str = ""
     """The prior's licence note (written into results)."""
+    single_norm: object | None = None
+    """The single-code prior's own normalisation (None: the prior's)."""
 
     def capture(self, seq, settings, t_out, progress: bool = True, single_code: bool = False, floor=None):
         """:func:`primocap.capture.capture.capture` of ``seq`` with these models (``single_code``:
@@ -36,8 +38,9 @@ class Models:
             if self.single_code is None:
                 raise PrimocapError("single-code needs an m = 1 prior (--single-code CKPT)")
             prior, encoder = self.single_code, None
+        norm = self.single_norm if single_code and self.single_norm is not None else self.norm
         return capture(
-            seq, prior, encoder, self.norm, self.body, self.body_full, settings, t_out, progress=progress, floor=floor
+            seq, prior, encoder, norm, self.body, self.body_full, settings, t_out, progress=progress, floor=floor
         )
 
 
@@ -52,7 +55,7 @@ def load_models(
 
     ``pose_vae`` / ``single_code``: False to skip the baseline's model, None for the shipped one.
     Refuses an encoder trained into another prior's latent space (when its checkpoint names the
-    prior's SHA-256) and a single-code prior normalised differently from the prior. ``body``: the
+    prior's SHA-256); each prior keeps its own normalisation. ``body``: the
     body the models were trained on (default Anny, the shipped models' body); every model's
     checkpoint must name it.
     """
@@ -83,12 +86,19 @@ def load_models(
         from primocap.train.pose_vae import load_pose_vae
 
         pv, _ = load_pose_vae(pose_vae or asset_path("pose_vae_anny.safetensors"), body)
-    single = None
+    single, single_norm = None, None
     if single_code is not False:
         path = single_code or asset_path("prior_single_code_anny.safetensors")
         single, smeta = load_prior(path, body)
-        if smeta["normalisation"] != meta["normalisation"]:
-            raise PrimocapError("the single-code prior was trained with another normalisation than the prior", path)
+        single_norm = Normalisation(**smeta["normalisation"])
     return Models(
-        model, enc, Normalisation(**meta["normalisation"]), pv, body, body_full, single, meta.get("licence", "")
+        model,
+        enc,
+        Normalisation(**meta["normalisation"]),
+        pv,
+        body,
+        body_full,
+        single,
+        meta.get("licence", ""),
+        single_norm,
     )
