@@ -6,7 +6,8 @@ also reads the window's frame (``PointEncoderConfig.heading``): a first pass ove
 given predicts the heading, as a direction (cos h, sin h) and as an axis (cos 2h, sin 2h) whose
 front/back ambiguity the capture resolves; a second pass over the clouds turned to that heading
 predicts the latent codes and where the root's mean horizontal position lies from the clouds'
-centre. Front and back thus come from the data, and the latent codes from clouds in the same
+centre (with ``height``, for a prior with ``Normalisation.height_ref``, also the window's vertical
+move). Front and back thus come from the data, and the latent codes from clouds in the same
 canonical frame as the prior's."""
 
 from __future__ import annotations
