@@ -75,7 +75,10 @@ def models(tmp_path_factory, _dec):
     root = tmp_path_factory.mktemp("capture-models")
     cache = prepare_cache([SAMPLE], root / "cache", workers=1)
     common = dict(steps=2, batch_size=2, log_every=1, ckpt_every=2, warmup_steps=2, bf16=False, threads=1)
-    train_prior(TrainPriorConfig(data=cache, out=root / "prior", preset="tiny", frames=16, vertex_frames=8, **common))
+    # absolute heights: these 2-step models are the ones the tests below were calibrated on (a prior
+    # with height_ref is captured end to end in tests/test_other_body.py)
+    tiny = dict(preset="tiny", frames=16, vertex_frames=8, height_ref=None)
+    train_prior(TrainPriorConfig(data=cache, out=root / "prior", **tiny, **common))
     train_mapping(
         TrainMappingConfig(
             prior=root / "prior" / "last.safetensors",

@@ -586,7 +586,8 @@ def test_init_encoder_adds_the_height_output(tmp_path, body):
         mu1, lv1, out1 = new.read(pts, mask, t)
     torch.testing.assert_close(mu1, mu0)
     torch.testing.assert_close(out1[:, :6], out0)
-    assert torch.equal(out0[:, 4:], torch.zeros(2, 2))  # untrained: the root at the clouds' centre
+    fresh = PointCloudEncoder(cfg, PointEncoderConfig(heading=True, height=True))
+    assert torch.equal(fresh.read(pts, mask, t)[2][:, 6], torch.zeros(2))  # untrained: the reference height
     assert out1.shape == (2, 7) and torch.equal(out1[:, 6], torch.zeros(2))
     with torch.no_grad():  # the height output is the centre's third entry of both readings
         new.frame_head.bias[6] = 0.25

@@ -73,9 +73,10 @@ class PointCloudEncoder(nn.Module):
         self.seq = SequenceToPrimitives(pcfg.widths[-1], cfg)
         if pcfg.heading:  # cos h, sin h, cos 2h, sin 2h, root centre (x, y[, z]) from the pooled tokens
             self.frame_head = nn.Linear(cfg.d_model, FRAME_OUTPUTS + int(pcfg.height))
-            with torch.no_grad():  # untrained, it puts the root at the clouds' centre and reference height
-                self.frame_head.weight[4:].zero_()
-                self.frame_head.bias[4:].zero_()
+            if pcfg.height:
+                with torch.no_grad():  # untrained, it puts the root at the reference height
+                    self.frame_head.weight[6:].zero_()
+                    self.frame_head.bias[6:].zero_()
 
     def forward(self, pts: torch.Tensor, pmask: torch.Tensor, t: torch.Tensor, fmask: torch.Tensor | None = None):
         """
