@@ -1,4 +1,5 @@
-"""Set-up shared by the capture benchmarks: the shipped models and a long sample motion."""
+"""Set-up shared by the benchmark scripts: the shipped models, a long sample motion, and the
+prior diagnostics' arguments and windows."""
 
 from __future__ import annotations
 
@@ -44,3 +45,35 @@ def looped_sample(body, seconds: float):
         [np.arange(motion.num_frames) if k % 2 == 0 else np.arange(motion.num_frames)[::-1] for k in range(reps)]
     )
     return replace(motion, timestamps=t, rotations=motion.rotations[idx], trans=motion.trans[idx])
+
+
+def prior_diag_arguments(ap, batch: int) -> None:
+    """The prior diagnostics' arguments: CHECKPOINT CACHE [--splits train,val,test] [--batch N]."""
+    ap.add_argument("checkpoint")
+    ap.add_argument("cache")
+    ap.add_argument("--splits", default="train,val,test")
+    ap.add_argument("--batch", type=int, default=batch)
+
+
+def prior_split_windows(a):
+    """-> (decimated Anny body, prior, normalisation, iterator of (split, batch)): the prior of
+    ``a.checkpoint`` and, for each of ``a.splits``, ``a.batch`` random 3-5 s windows of
+    ``a.cache`` (the training sampler without mirroring or time scaling, seed 1)."""
+    from primocap.body.registry import load_body
+    from primocap.data.prepare import MotionCache
+    from primocap.model.checkpoint import load_prior
+    from primocap.model.config import Normalisation
+    from primocap.train.data import WindowSampler
+
+    body = load_body("anny")
+    cache = MotionCache.load(a.cache)
+    model, meta = load_prior(a.checkpoint, body)
+    norm = Normalisation(**meta["normalisation"])
+    windows = (
+        (
+            split,
+            WindowSampler(cache, split, body.modelled_indices, norm, mirror=False, seed=1).batch(10_000_000, a.batch),
+        )
+        for split in a.splits.split(",")
+    )
+    return body, model, norm, windows

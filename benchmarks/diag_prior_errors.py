@@ -15,32 +15,22 @@ import argparse
 import torch
 
 from primocap.body.metrics import posed_joints
-from primocap.body.registry import load_body
-from primocap.data.prepare import MotionCache
-from primocap.model.checkpoint import load_prior
-from primocap.model.config import Normalisation
-from primocap.train.data import WindowSampler
 from primocap.train.prior import batch_errors
 
 
 def main():
+    from _shipped import prior_diag_arguments, prior_split_windows
+
     ap = argparse.ArgumentParser()
-    ap.add_argument("checkpoint")
-    ap.add_argument("cache")
-    ap.add_argument("--splits", default="train,val,test")
-    ap.add_argument("--batch", type=int, default=64)
+    prior_diag_arguments(ap, batch=64)
     ap.add_argument("--joints", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    b = load_body("anny")
-    c = MotionCache.load(a.cache)
-    m, meta = load_prior(a.checkpoint, b)
-    norm = Normalisation(**meta["normalisation"])
+    b, m, norm, windows = prior_split_windows(a)
     print("| split | MPJPE (mm) | local (mm) | root position (mm) | root orientation (deg) |")
     print("|---|---:|---:|---:|---:|")
     per_joint = {}
-    for split in a.splits.split(","):
-        bt = WindowSampler(c, split, b.modelled_indices, norm, mirror=False, seed=1).batch(10_000_000, a.batch)
+    for split, bt in windows:
         with torch.no_grad():
             dec, _, _ = m(bt.pose6d, bt.trans, bt.t, bt.beta, sample=False)
             e = batch_errors(b, dec, bt, norm)

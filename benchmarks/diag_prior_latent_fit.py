@@ -19,38 +19,28 @@ import argparse
 import torch
 
 from primocap.body.metrics import posed_joints
-from primocap.body.registry import load_body
-from primocap.data.prepare import MotionCache
-from primocap.model.checkpoint import load_prior
-from primocap.model.config import Normalisation
-from primocap.train.data import WindowSampler
 from primocap.train.prior import batch_errors
 
 
 def main():
+    from _shipped import prior_diag_arguments, prior_split_windows
+
     ap = argparse.ArgumentParser()
-    ap.add_argument("checkpoint")
-    ap.add_argument("cache")
-    ap.add_argument("--splits", default="train,val,test")
-    ap.add_argument("--batch", type=int, default=32)
+    prior_diag_arguments(ap, batch=32)
     ap.add_argument("--steps", default="0,50,200")
     ap.add_argument("--lr", type=float, default=0.03)
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     report = sorted({int(x) for x in a.steps.split(",")})
-    b = load_body("anny", "decimated")
-    c = MotionCache.load(a.cache)
-    m, meta = load_prior(a.checkpoint, b)
+    b, m, norm, windows = prior_split_windows(a)
     for p in m.parameters():
         p.requires_grad_(False)
-    norm = Normalisation(**meta["normalisation"])
     s = norm.trans_scale
     print("global / local MPJPE (mm) after k steps of latent fitting from the encoder's means\n")
     print("| split | " + " | ".join(f"k = {k}" for k in report) + " |")
     print("|---|" + "---:|" * len(report))
-    for split in a.splits.split(","):
-        bt = WindowSampler(c, split, b.modelled_indices, norm, mirror=False, seed=1).batch(10_000_000, a.batch)
+    for split, bt in windows:
         with torch.no_grad():
             mu, _ = m.encoder(bt.pose6d, bt.trans, bt.t)
             gt = posed_joints(b, bt.pose6d, bt.trans * s, bt.beta)
@@ -58,13 +48,13 @@ def main():
         opt = torch.optim.Adam([z], lr=a.lr)
         cells = []
         for k in range(report[-1] + 1):
+            dec = m.decoder(z, bt.beta, bt.t)
             if k in report:
                 with torch.no_grad():
-                    e = batch_errors(b, m.decoder(z, bt.beta, bt.t), bt, norm)
+                    e = batch_errors(b, dec, bt, norm)
                 cells.append(f"{e['mpjpe_mm']:.1f} / {e['local_mm']:.1f}")
             if k == report[-1]:
                 break
-            dec = m.decoder(z, bt.beta, bt.t)
             loss = (posed_joints(b, dec.pose6d, dec.trans * s, bt.beta) - gt).pow(2).sum(-1).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()

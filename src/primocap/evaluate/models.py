@@ -33,12 +33,12 @@ class Models:
         see ``capture``) -> CaptureResult."""
         from primocap.capture.capture import capture
 
-        prior, encoder = self.prior, self.encoder
+        prior, encoder, norm = self.prior, self.encoder, self.norm
         if single_code:
             if self.single_code is None:
                 raise PrimocapError("single-code needs an m = 1 prior (--single-code CKPT)")
             prior, encoder = self.single_code, None
-        norm = self.single_norm if single_code and self.single_norm is not None else self.norm
+            norm = self.norm if self.single_norm is None else self.single_norm
         return capture(
             seq, prior, encoder, norm, self.body, self.body_full, settings, t_out, progress=progress, floor=floor
         )

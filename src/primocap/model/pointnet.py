@@ -75,8 +75,8 @@ class PointCloudEncoder(nn.Module):
             self.frame_head = nn.Linear(cfg.d_model, FRAME_OUTPUTS + int(pcfg.height))
             if pcfg.height:
                 with torch.no_grad():  # untrained, it puts the root at the reference height
-                    self.frame_head.weight[6:].zero_()
-                    self.frame_head.bias[6:].zero_()
+                    self.frame_head.weight[FRAME_OUTPUTS:].zero_()
+                    self.frame_head.bias[FRAME_OUTPUTS:].zero_()
 
     def forward(self, pts: torch.Tensor, pmask: torch.Tensor, t: torch.Tensor, fmask: torch.Tensor | None = None):
         """
