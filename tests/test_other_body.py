@@ -66,7 +66,7 @@ def test_training_refuses_a_cache_of_another_body(trained, sample_cache, tmp_pat
     _refused(argv, capsys, "cache is for body")
 
 
-def test_evaluate_prior_on_the_synthetic_body(trained, capsys):
+def test_evaluate_prior_on_the_synthetic_body(trained, tmp_path, capsys):
     _, _, prior, _ = trained
     argv = [
         "evaluate",
@@ -86,6 +86,12 @@ def test_evaluate_prior_on_the_synthetic_body(trained, capsys):
     assert np.isfinite(res["mpjpe_mm"]).all()
     _refused(argv, capsys, "synthetic-tiny")  # the prior is not on Anny
     _refused(["evaluate", "prior", "--motions", str(SAMPLE), "--body", "synthetic"], capsys, "shipped prior is on Anny")
+    png = tmp_path / "fig4.png"
+    png.write_bytes(b"mine")
+    _refused([*argv, "--body", "synthetic", "--plot", str(png)], capsys, "--force")
+    assert png.read_bytes() == b"mine"
+    assert main([*argv, "--body", "synthetic", "--plot", str(png), "--force"]) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG"
 
 
 def test_capture_evaluate_export_on_the_synthetic_body(trained, tmp_path, capsys):

@@ -108,9 +108,15 @@ class EvaluatePriorCmd:
     plot: Path | None = None
     """Write the MPJPE-vs-duration curve to this PNG."""
     body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
+    force: bool = False
+    """Overwrite --plot if it exists."""
 
     def run(self):
         from primocap.evaluate.prior_eval import evaluate_prior, plot_curve
+        from primocap.io.atomic import check_output_path
+
+        if self.plot:
+            check_output_path(self.plot, self.force)
         from primocap.model.checkpoint import load_prior
         from primocap.model.shipped import shipped_prior_path
 
@@ -128,7 +134,7 @@ class EvaluatePriorCmd:
         motions = _motions(self.motions, self.data, body)
         res = evaluate_prior(model, meta, motions, body, durations, self.max_windows)
         if self.plot:
-            plot_curve(res, self.plot)
+            plot_curve(res, self.plot, force=self.force)
         if self.json:
             print(json.dumps(res))
         else:

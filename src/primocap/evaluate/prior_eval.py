@@ -74,7 +74,7 @@ def evaluate_prior(
     return res
 
 
-def plot_curve(res: dict, png, title: str = "prior auto-encoding error") -> None:
+def plot_curve(res: dict, png, title: str = "prior auto-encoding error", force: bool = True) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -92,6 +92,6 @@ def plot_curve(res: dict, png, title: str = "prior auto-encoding error") -> None
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    with atomic_path(png) as tmp:
+    with atomic_path(png, force=force) as tmp:
         fig.savefig(tmp, format="png", dpi=90)
     plt.close(fig)
