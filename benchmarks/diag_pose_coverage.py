@@ -44,12 +44,12 @@ def nearest(q: torch.Tensor, qid: torch.Tensor, ref: torch.Tensor, rid: torch.Te
     R = ref.reshape(len(ref), -1)
     rn = R.pow(2).sum(-1)
     out = []
-    for s in range(0, len(q), 256):
-        Q = q[s : s + 256].reshape(-1, R.shape[1])
+    for qs, ids in zip(q.split(256), qid.split(256)):
+        Q = qs.reshape(len(qs), -1)
         d2 = torch.addmm(rn, Q, R.T, beta=1.0, alpha=-2.0) + Q.pow(2).sum(-1, keepdim=True)
-        d2.masked_fill_(qid[s : s + 256, None] == rid[None], float("inf"))
+        d2.masked_fill_(ids[:, None] == rid[None], float("inf"))
         d2k, cand = d2.topk(k, largest=False)  # (b, k)
-        e = (q[s : s + 256, None] - ref[cand]).norm(dim=-1).mean(-1)  # (b, k)
+        e = (qs[:, None] - ref[cand]).norm(dim=-1).mean(-1)  # (b, k)
         e[d2k.isinf()] = float("inf")
         out.append(e.min(-1).values)
     return torch.cat(out)

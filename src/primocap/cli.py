@@ -114,12 +114,11 @@ class EvaluatePriorCmd:
     def run(self):
         from primocap.evaluate.prior_eval import evaluate_prior, plot_curve
         from primocap.io.atomic import check_output_path
-
-        if self.plot:
-            check_output_path(self.plot, self.force)
         from primocap.model.checkpoint import load_prior
         from primocap.model.shipped import shipped_prior_path
 
+        if self.plot:  # refused before the evaluation, not after it
+            check_output_path(self.plot, self.force)
         if self.checkpoint is None and self.body.body != "anny":
             raise PrimocapError(f"the shipped prior is on Anny; pass --checkpoint, a prior trained on {self.body.body}")
         body = self.body.load_body("decimated")
