@@ -323,6 +323,45 @@ def test_upper_body_joints_and_mixing(sample_cache, anny_decimated):
             assert hits, (i, k)
 
 
+def test_limb_parts_of_a_tree():
+    from primocap.train.data import limb_parts
+
+    # root 0 with two legs (1-2, 3) and a spine 4 -> chest 5 with two arms (6, 7-8) and a head 9
+    parents = [-1, 0, 1, 0, 0, 4, 5, 5, 7, 5]
+    assert limb_parts(parents) == [[0, 4, 5], [1, 2], [3], [6], [7, 8], [9]]
+    assert limb_parts([-1, 0, 1]) == [[0, 1, 2]]  # a chain has no limbs
+
+
+def test_limb_mixing_takes_each_limb_from_another_window(sample_cache, anny_decimated):
+    from primocap.data.prepare import MotionCache
+    from primocap.errors import PrimocapError
+    from primocap.train.data import WindowSampler, limb_parts
+
+    cache, body = MotionCache.load(sample_cache), anny_decimated
+    mod = list(body.modelled_indices)
+    parts = [[mod.index(j) for j in p if j in mod] for p in limb_parts(body.parents)]
+    assert {body.joint_names[mod[j]] for j in parts[0]} == {"Hips", "LowerBack", "Spine", "Spine1"}
+    assert len(parts) == 6 and sorted(j for p in parts for j in p) == list(range(len(mod)))
+    norm = Normalisation(frames=16, canonical_heading=True)
+    with pytest.raises(PrimocapError, match="parents"):
+        WindowSampler(cache, "train", mod, norm, seed=0, mix_limbs=0.5)
+    plain = WindowSampler(cache, "train", mod, norm, seed=0).batch(2, 8)
+    mixed = WindowSampler(cache, "train", mod, norm, seed=0, mix_limbs=1.0, parents=body.parents).batch(2, 8)
+    # the trunk, root and trajectory stay
+    assert torch.equal(plain.pose6d[:, :, parts[0]], mixed.pose6d[:, :, parts[0]])
+    assert torch.equal(plain.trans, mixed.trans) and torch.equal(plain.t, mixed.t)
+    changed = 0
+    for i in range(8):
+        for limb in parts[1:]:
+            if torch.equal(plain.pose6d[i][:, limb], mixed.pose6d[i][:, limb]):
+                continue
+            changed += 1
+            for k in range(16):  # a changed limb is another window's, frame for frame
+                row = mixed.pose6d[i, k, limb]
+                assert any(d != i and (plain.pose6d[d][:, limb] == row).all(-1).all(-1).any() for d in range(8))
+    assert 10 <= changed <= 30  # about half of the 40 limbs
+
+
 def test_joint_jitter_turns_each_joint_by_one_constant_rotation(sample_cache, anny_decimated):
     from primocap.data.prepare import MotionCache
     from primocap.geometry.rotations import rotation_angle, sixd_to_rotmat

@@ -294,6 +294,7 @@ def test_bad_train_arguments(cache, tmp_path):
     for bad, match in (
         ({"still": 1.5}, "--still"),
         ({"mix_upper": -0.1}, "--mix-upper"),
+        ({"mix_limbs": 1.5}, "--mix-limbs"),
         ({"jitter_deg": 120.0}, "--jitter-deg"),
     ):
         with pytest.raises(PrimocapError, match=match):

@@ -6,7 +6,8 @@ optional left/right mirroring, a random yaw, horizontal centring, translation an
 normalisation, and (``Normalisation.canonical_heading``) its heading turned to zero. With
 ``mix_upper``, some windows take their upper body's joint rotations from another window of the
 batch (sampled at the same normalised times), so that joint-angle combinations the clips never
-show together appear in training. With ``balance``, clips of rare content (groups of
+show together appear in training; with ``mix_limbs``, some windows take each limb
+(:func:`limb_parts`) with even odds from its own other window. With ``balance``, clips of rare content (groups of
 :func:`clip_group`) are drawn more often than their share of the frames. With ``jitter_deg``, each
 window's joints (all but the root) are turned by a constant random rotation, a change of style
 (posture, carriage) the clips do not show.
@@ -55,6 +56,32 @@ def upper_body_joints(joint_names: list[str], parents: list[int]) -> list[int]:
         if p in upper:
             upper.add(i)
     return sorted(upper)
+
+
+def limb_parts(parents: list[int]) -> list[list[int]]:
+    """The body split into a trunk and its limbs, from the tree alone: a limb is the subtree of a
+    child of a joint with three or more children (the pelvis: two legs and the spine; the chest:
+    two arms and the neck) that has no such joint inside it. Returns ``[trunk, limb, ...]``, each
+    a sorted list of joint indices (joints are ordered parents first); the trunk holds the root
+    and every joint in no limb.
+    """
+    children: list[list[int]] = [[] for _ in parents]
+    for i, p in enumerate(parents):
+        if p >= 0:
+            children[p].append(i)
+
+    def subtree(j: int) -> list[int]:
+        out, todo = [], [j]
+        while todo:
+            k = todo.pop()
+            out.append(k)
+            todo.extend(children[k])
+        return sorted(out)
+
+    hubs = {j for j, c in enumerate(children) if len(c) >= 3}
+    limbs = [subtree(c) for j in sorted(hubs) for c in children[j] if not hubs & set(subtree(c))]
+    inside = {j for limb in limbs for j in limb}
+    return [[j for j in range(len(parents)) if j not in inside], *limbs]
 
 
 def clip_group(clip: dict) -> str:
@@ -117,6 +144,8 @@ class WindowSampler:
         upper: list[int] | None = None,
         jitter_deg: float = 0.0,
         balance: float = 0.0,
+        mix_limbs: float = 0.0,
+        parents: list[int] | None = None,
     ):
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
@@ -141,6 +170,17 @@ class WindowSampler:
                 raise PrimocapError("mix_upper needs the upper body's joints (upper=...)")
             mod = list(modelled)
             self.upper_mod = torch.as_tensor([mod.index(j) for j in upper if j in mod])
+        self.mix_limbs = mix_limbs
+        """Probability that a window takes each of its limbs, with even odds, from its own other
+        window of the batch (limbs of the tree ``parents``: :func:`limb_parts`)."""
+        if mix_limbs > 0:
+            if parents is None:
+                from primocap.errors import PrimocapError
+
+                raise PrimocapError("mix_limbs needs the skeleton's tree (parents=...)")
+            mod = list(modelled)
+            self.limbs_mod = [torch.as_tensor([mod.index(j) for j in p if j in mod]) for p in limb_parts(parents)[1:]]
+            self.limbs_mod = [p for p in self.limbs_mod if len(p)]
         self.jitter = float(np.deg2rad(jitter_deg))
         """Joint-offset scale (radians): each window draws s uniformly in [0, jitter], then for every
         non-root joint an axis-angle offset with components N(0, s^2), applied (in the joint's frame) to
@@ -160,6 +200,8 @@ class WindowSampler:
         b = Batch(*(torch.stack(x) for x in zip(*out)))
         if self.mix_upper > 0 and batch_size > 1:
             self._mix_upper(b, np.random.default_rng([self.seed, step, 1]))
+        if self.mix_limbs > 0 and batch_size > 1:
+            self._mix_limbs(b, np.random.default_rng([self.seed, step, 3]))
         if self.jitter > 0:
             self._jitter(b, np.random.default_rng([self.seed, step, 2]))
         return b
@@ -182,6 +224,18 @@ class WindowSampler:
             d = int(donor[i])
             j = torch.from_numpy(nearest_times(b.t[d].numpy(), b.t[i].numpy()))
             b.pose6d[i][:, self.upper_mod] = src[d][j][:, self.upper_mod]
+
+    def _mix_limbs(self, b: Batch, rng) -> None:
+        """In place: each limb of each chosen window, with even odds, becomes that of another
+        window drawn for it alone, taken at the nearest frame in normalised time."""
+        B = b.t.shape[0]
+        src = b.pose6d.clone()
+        for i in np.nonzero(rng.random(B) < self.mix_limbs)[0]:
+            for limb in self.limbs_mod:
+                if rng.random() < 0.5:
+                    d = int((i + rng.integers(1, B)) % B)
+                    j = torch.from_numpy(nearest_times(b.t[d].numpy(), b.t[i].numpy()))
+                    b.pose6d[i][:, limb] = src[d][j][:, limb]
 
     def window(self, rng, duration: float | None = None, clip: int | None = None, frames: int | None = None):
         norm = self.norm

@@ -70,6 +70,9 @@ class TrainPriorConfig(RunConfig, BodyArgs):
     mix_upper: float = 0.0
     """Probability that a training window takes its upper body's joint rotations (the spine up,
     arms and head) from another window of the batch (:class:`~primocap.train.data.WindowSampler`)."""
+    mix_limbs: float = 0.0
+    """Probability that a training window takes each limb (legs, arms, neck and head:
+    :func:`~primocap.train.data.limb_parts`), with even odds, from its own other window of the batch."""
     balance: float = 0.75
     """Content balancing: each group of training clips (``DATASET_CONTENT`` of Bandai Namco-style
     names, else the clip's folder) is drawn in proportion to its frames to the power 1 - this
@@ -154,7 +157,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.frames < 2:
         raise PrimocapError("--steps and --batch-size must be >= 1 and --frames >= 2")
-    for name in ("still", "mix_upper", "balance"):
+    for name in ("still", "mix_upper", "mix_limbs", "balance"):
         if not 0.0 <= getattr(cfg, name) <= 1.0:
             raise PrimocapError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(cfg, name)}")
     if not 0.0 <= cfg.jitter_deg <= 90.0:
@@ -212,6 +215,8 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         upper=upper_body_joints(body.joint_names, body.parents) if cfg.mix_upper > 0 else None,
         jitter_deg=cfg.jitter_deg,
         balance=cfg.balance,
+        mix_limbs=cfg.mix_limbs,
+        parents=body.parents,
     )
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
