@@ -142,7 +142,9 @@ def main():
         if not a.no_mirror:
             ref6, rid = torch.cat([ref6, mirrored(body, ref6)]), torch.cat([rid, rid])
         print(f"{len(ref6)} reference poses (training split{'' if a.no_mirror else ' and its mirror images'})\n")
-        print("| split | composed of | query frames | nearest training pose, local MPJPE mean (mm) | median | 90th percentile |")
+        print(
+            "| split | composed of | query frames | nearest training pose, local MPJPE mean (mm) | median | 90th percentile |"
+        )
         print("|---|---|---:|---:|---:|---:|")
         for split in a.splits.split(","):
             q6, qid = root_frame_poses(body, cache, cache.clip_indices(split), a.query_stride)

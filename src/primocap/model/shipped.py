@@ -11,10 +11,12 @@ PRIOR = "prior_anny.safetensors"
 """The motion prior (``cpu-m16``: 16 primitives, canonical heading, time-anchored primitives):
 ``evaluate prior``, ``train --init``."""
 ENCODER = "pointcloud_encoder_anny.safetensors"
-CAPTURE_PRIOR = "prior_anny_m8.safetensors"
-"""The prior whose latent space the shipped point-cloud encoder was trained into (stage 2; the
-``cpu`` preset, m = 8): capture, the benchmark and the demo decode the encoder's codes with it,
-until an encoder is trained into :data:`PRIOR`."""
+"""The point-cloud encoder (stage 2), trained into :data:`CAPTURE_PRIOR`'s latent space; it also
+reads each window's heading, horizontal centre and root height."""
+CAPTURE_PRIOR = "prior_anny_capture.safetensors"
+"""The prior whose latent space the shipped encoder maps into (``cpu-m16``, the run before
+:data:`PRIOR`): capture, the benchmark and the demo decode the encoder's codes with it, until an
+encoder is trained into :data:`PRIOR`."""
 
 
 def asset_path(name: str) -> Path:
