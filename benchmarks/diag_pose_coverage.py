@@ -90,16 +90,13 @@ def composed(body, parts: list[list[int]], q6, qid, ref6, rid) -> torch.Tensor:
     frames (``parts``: lists of modelled-joint indices covering them all, the first with the root),
     each part's frame the nearest by the joints it moves, the other parts at identity."""
     from primocap.geometry.rotations import rotmat_to_6d
+    from primocap.train.data import descendants
 
     mod = body.modelled_indices
     eye = rotmat_to_6d(torch.eye(3))
     out = torch.empty_like(q6)
     for part in parts:
-        moved = {mod[j] for j in part}
-        for j, p in enumerate(body.parents):  # parents first: a joint moves if an ancestor does
-            if p in moved:
-                moved.add(j)
-        moved = sorted(moved)
+        moved = descendants(body.parents, [mod[j] for j in part])
         others = [j for j in range(len(mod)) if j not in part]
         qp, rp = q6.clone(), ref6.clone()
         qp[:, others], rp[:, others] = eye, eye

@@ -51,11 +51,16 @@ def upper_body_joints(joint_names: list[str], parents: list[int]) -> list[int]:
         from primocap.errors import PrimocapError
 
         raise PrimocapError(f"no joint named like 'spine' among {joint_names}: cannot tell the upper body")
-    upper = {first}
+    return descendants(parents, [first])
+
+
+def descendants(parents: list[int], roots) -> list[int]:
+    """Sorted indices of ``roots`` and all their descendants (joints are ordered parents first)."""
+    out = set(roots)
     for i, p in enumerate(parents):
-        if p in upper:
-            upper.add(i)
-    return sorted(upper)
+        if p in out:
+            out.add(i)
+    return sorted(out)
 
 
 def limb_parts(parents: list[int]) -> list[list[int]]:
@@ -69,17 +74,9 @@ def limb_parts(parents: list[int]) -> list[list[int]]:
     for i, p in enumerate(parents):
         if p >= 0:
             children[p].append(i)
-
-    def subtree(j: int) -> list[int]:
-        out, todo = [], [j]
-        while todo:
-            k = todo.pop()
-            out.append(k)
-            todo.extend(children[k])
-        return sorted(out)
-
     hubs = {j for j, c in enumerate(children) if len(c) >= 3}
-    limbs = [subtree(c) for j in sorted(hubs) for c in children[j] if not hubs & set(subtree(c))]
+    subtrees = [descendants(parents, [c]) for j in sorted(hubs) for c in children[j]]
+    limbs = [t for t in subtrees if not hubs & set(t)]
     inside = {j for limb in limbs for j in limb}
     return [[j for j in range(len(parents)) if j not in inside], *limbs]
 
@@ -179,8 +176,8 @@ class WindowSampler:
 
                 raise PrimocapError("mix_limbs needs the skeleton's tree (parents=...)")
             mod = list(modelled)
-            self.limbs_mod = [torch.as_tensor([mod.index(j) for j in p if j in mod]) for p in limb_parts(parents)[1:]]
-            self.limbs_mod = [p for p in self.limbs_mod if len(p)]
+            limbs = [[mod.index(j) for j in p if j in mod] for p in limb_parts(parents)[1:]]
+            self.limbs_mod = [torch.as_tensor(p) for p in limbs if p]
         self.jitter = float(np.deg2rad(jitter_deg))
         """Joint-offset scale (radians): each window draws s uniformly in [0, jitter], then for every
         non-root joint an axis-angle offset with components N(0, s^2), applied (in the joint's frame) to
