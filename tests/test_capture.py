@@ -248,11 +248,12 @@ def test_window_loss_weights_the_two_chamfer_directions(models, seq, _dec):
             float(seq.timestamps[-1]),
             CaptureSettings(points_weight=w, surface_samples=300),
         )
-        cd, _ = f.loss(torch.Generator().manual_seed(3))
+        cd, _, _ = f.loss(torch.Generator().manual_seed(3))
         with torch.no_grad():
             S = f.surface(_dec, f.t_in, torch.Generator().manual_seed(3), 300)
         one_way = [
-            float(chamfer_distance(f.fit_pts, S, directions=d)) for d in ("points_to_surface", "surface_to_points")
+            float(chamfer_distance(f.fit_pad, S, lengths=f.fit_len, directions=d))
+            for d in ("points_to_surface", "surface_to_points")
         ]
         return float(cd), one_way
 
@@ -260,6 +261,72 @@ def test_window_loss_weights_the_two_chamfer_directions(models, seq, _dec):
         cd, (a, b) = fit_and_loss(w)
         assert a != pytest.approx(b, rel=1e-3)  # the two directions differ, so the test can tell w apart
         assert cd == pytest.approx(w * a + (1 - w) * b, rel=1e-5)
+
+
+def _window(models, seq, body, **kw):
+    from primocap.capture.capture import WindowFit
+
+    prior, enc, norm, _ = models
+    t = seq.timestamps
+    return WindowFit(
+        prior, enc, body, norm, seq, np.arange(seq.num_frames), float(t[0]), float(t[-1]), CaptureSettings(**kw)
+    )
+
+
+def test_reverse_samples_fit_the_body_to_points_direction_on_a_subset(models, seq, _dec):
+    """reverse_samples k: the body-to-points mean runs over the first k samples only; all of
+    them (the default) is the plain weighted Chamfer."""
+    from primocap.evaluate.metrics import chamfer_distance
+
+    for k in (None, 300, 40):
+        f = _window(models, seq, _dec, surface_samples=300, reverse_samples=k)
+        cd, _, _ = f.loss(torch.Generator().manual_seed(3))
+        with torch.no_grad():
+            S = f.surface(_dec, f.t_in, torch.Generator().manual_seed(3), 300)
+        kw = {"lengths": f.fit_len}
+        a = float(chamfer_distance(f.fit_pad, S, directions="points_to_surface", **kw))
+        b = float(chamfer_distance(f.fit_pad, S[:, : k or 300], directions="surface_to_points", **kw))
+        assert float(cd) == pytest.approx(0.85 * a + 0.15 * b, rel=1e-5)
+
+
+def test_match_every_keeps_the_samples_and_pairs_between_searches(models, seq, _dec, monkeypatch):
+    """match_every k: one neighbour search per k optimiser steps, the same surface samples in
+    between; the kept pairs give an upper bound of the Chamfer on the moved body."""
+    import primocap.capture.capture as cap
+
+    calls = []
+    real = cap.nearest_pairs
+    monkeypatch.setattr(cap, "nearest_pairs", lambda *a, **k: calls.append(1) or real(*a, **k))
+    for k, searches in ((1, 7), (3, 3), (7, 1)):
+        calls.clear()
+        f = _window(models, seq, _dec, surface_samples=200, match_every=k)
+        opt = torch.optim.Adam([f.z], lr=0.05)
+        f._run(opt, 7, torch.Generator().manual_seed(0), None)
+        assert len(calls) == 2 * searches  # one search per direction
+    f = _window(models, seq, _dec, surface_samples=200)
+    cd0, _, match = f.loss(torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        f.z.add_(0.3 * torch.randn_like(f.z))
+    kept, _, again = f.loss(None, match)
+    assert again is match
+    fresh = f._chamfer(
+        cap.interpolate_barycentric(f.body(f.beta[None], *f.decode(f.t_in)).vertices, _dec.faces(), *match[0]), "mean"
+    )
+    assert float(kept) >= float(fresh) - 1e-9 and float(kept) != float(cd0)
+
+
+@pytest.mark.parametrize(
+    ("kw", "msg"),
+    [
+        ({"match_every": 0}, "match-every"),
+        ({"reverse_samples": 0}, "reverse-samples"),
+        ({"reverse_samples": 3000}, "reverse-samples"),
+    ],
+)
+def test_matching_settings_refused(models, seq, _dec, _full, kw, msg):
+    prior, enc, norm, _ = models
+    with pytest.raises(PrimocapError, match=msg):
+        capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(**kw), seq.timestamps, progress=False)
 
 
 def test_cli_commands_take_the_capture_settings():
@@ -437,7 +504,7 @@ def test_flip_probe_turns_a_body_seen_from_behind(_dec):
     prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
     motion = _static_motion(_dec, 0.0)
     seq0, _ = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
-    norm, none = Normalisation(), CaptureSettings(iters=0, refine_iters=0, headings=1)
+    norm, none = Normalisation(), CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0)
     start = capture(seq0, prior, None, norm, _dec, _dec, none, motion.timestamps, progress=False)
     R = start.rotations.copy()
     R[:, 0] = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, np.pi])).numpy() @ R[:, 0]
@@ -491,7 +558,7 @@ def _encoder_reading(prior, heading: float, centre_xy: tuple[float, float]):
 
 
 def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
-    """With iters 0 the result is the encoder's first reading decoded: the prior's motion turned
+    """With iters 0 and no front/back probe the result is the encoder's first reading decoded: the prior's motion turned
     by the predicted heading about the clouds' centre, moved by the predicted root centre."""
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.geometry.rotations import heading, rotation_z, sixd_to_rotmat
@@ -506,7 +573,7 @@ def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
     h0, c = 2.0, (0.05, -0.1)
     enc = _encoder_reading(prior, h0, c)
     norm = Normalisation()
-    s = CaptureSettings(iters=0, refine_iters=0, headings=1)
+    s = CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0)
     res = capture(seq, prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
     cents = np.stack([p.mean(0) for p in seq.points])
     centre = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
@@ -549,7 +616,7 @@ def test_flip_probe_tries_the_encoders_other_reading(_dec):
         norm,
         _dec,
         _dec,
-        CaptureSettings(iters=0, refine_iters=0, headings=1),
+        CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0),
         seq0.timestamps,
         progress=False,
     )
@@ -584,6 +651,19 @@ def test_flip_probe_tries_the_encoders_other_reading(_dec):
     assert _root_yaw_error_deg(plain, gt) > 120
     assert _root_yaw_error_deg(probed, gt) < 30
     assert probed.orientation_margin[0] > 0.05
+    # the encoder alone (no steps) compares its readings as they are, and keeps the front too
+    alone = capture(
+        seq,
+        prior,
+        backwards,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(**{**base, "iters": 0}),
+        gt["timestamps"],
+        progress=False,
+    )
+    assert _root_yaw_error_deg(alone, gt) < 30 and alone.orientation_margin[0] > 0.05
 
 
 def test_capture_of_a_streamed_file_equals_in_memory(models, _dec, tmp_path):

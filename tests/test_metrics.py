@@ -20,6 +20,7 @@ from primocap.evaluate.metrics import (
     vertex_error,
     vertex_error_mm,
 )
+from primocap.geometry.chamfer import nearest_pairs
 
 DIRECTIONS = ("both", "points_to_surface", "surface_to_points")
 
@@ -272,6 +273,59 @@ def test_auto_uses_kdtree_on_cpu(monkeypatch):
     monkeypatch.setattr(chamfer, "_nn_dense", boom)
     X = torch.randn(2, 10, 3, dtype=torch.float64)
     chamfer_distance(X, X + 0.1)
+
+
+@pytest.mark.parametrize("directions", DIRECTIONS)
+def test_kept_pairs(directions):
+    """Pairs found on the same inputs give the searched value exactly; kept while the inputs
+    move, they give an upper bound (the distance on a stale pair is never below the nearest)
+    and their gradient is that of the naive reference on those pairs."""
+    rng = np.random.default_rng(3)
+    P, Q = ragged(rng, 3, 5, 30), ragged(rng, 3, 8, 40)
+    pairs = nearest_pairs(P, Q, directions=directions)
+    assert (pairs[0] is None) == (directions == "surface_to_points")
+    assert (pairs[1] is None) == (directions == "points_to_surface")
+    for method in ("kdtree", "dense"):
+        torch.testing.assert_close(
+            chamfer_distance(P, Q, directions=directions, pairs=pairs, reduction="none"),
+            chamfer_distance(P, Q, directions=directions, method=method, reduction="none"),
+            rtol=0,
+            atol=1e-12,
+        )
+    moved = [q + 0.05 * torch.from_numpy(rng.normal(size=q.shape)) for q in Q]
+    kept = chamfer_distance(P, moved, directions=directions, pairs=pairs, reduction="none")
+    fresh = chamfer_distance(P, moved, directions=directions, reduction="none")
+    assert bool((kept >= fresh - 1e-12).all()) and bool((kept > fresh).any())
+    # naive reference of the kept-pair value and its gradient
+    Qg = [q.clone().requires_grad_(True) for q in moved]
+    chamfer_distance(P, Qg, directions=directions, pairs=pairs).backward()
+    Qr = [q.clone().requires_grad_(True) for q in moved]
+    per = []
+    for t, (p, q) in enumerate(zip(P, Qr)):
+        terms = []
+        if pairs[0] is not None:
+            terms.append((p - q[pairs[0][t, : len(p)]]).norm(dim=-1).mean())
+        if pairs[1] is not None:
+            terms.append((q - p[pairs[1][t, : len(q)]]).norm(dim=-1).mean())
+        per.append(sum(terms) / len(terms))
+    torch.stack(per).mean().backward()
+    for a, b in zip(Qg, Qr):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-10, atol=1e-12)
+
+
+def test_kept_pairs_errors():
+    P, Q = torch.randn(2, 6, 3, dtype=torch.float64), torch.randn(2, 9, 3, dtype=torch.float64)
+    pairs = nearest_pairs(P, Q)
+    with pytest.raises(PrimocapError, match="idx_pq must be a \\(2, 5\\) index tensor"):
+        chamfer_distance(P[:, :5], Q, pairs=pairs)
+    with pytest.raises(PrimocapError, match="outside"):
+        chamfer_distance(P, Q[:, :4], pairs=(pairs[0], torch.zeros(2, 4, dtype=torch.long)))
+    with pytest.raises(PrimocapError, match="idx_qp"):
+        chamfer_distance(P, Q, pairs=nearest_pairs(P, Q, directions="points_to_surface"))
+    with pytest.raises(PrimocapError, match="directions"):
+        nearest_pairs(P, Q, directions="up")
+    with pytest.raises(PrimocapError, match="tuple"):
+        chamfer_distance(P, Q, pairs=pairs[0])
 
 
 # ---------------------------------------------------------------------------- gradients

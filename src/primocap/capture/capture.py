@@ -30,7 +30,7 @@ from tqdm import tqdm
 from primocap.body.metrics import full_rotations
 from primocap.capture.settings import CaptureSettings
 from primocap.errors import PrimocapError
-from primocap.geometry.chamfer import chamfer_distance
+from primocap.geometry.chamfer import chamfer_distance, nearest_pairs
 from primocap.geometry.rotations import (
     axis_angle_to_rotmat,
     rotation_z,
@@ -38,7 +38,7 @@ from primocap.geometry.rotations import (
     rotmat_to_axis_angle,
     sixd_to_rotmat,
 )
-from primocap.geometry.sampling import sample_surface_padded
+from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric, sample_surface_padded
 from primocap.geometry.scene import Plane
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
@@ -183,7 +183,9 @@ class WindowFit:
         self.dtrans = torch.zeros(k, 3, requires_grad=True)
         self.use_residual = False
         self.orientation_margin = float("nan")
-        self.fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
+        fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
+        self.fit_pad = torch.nn.utils.rnn.pad_sequence(fit_pts, batch_first=True)  # (n, N, 3), zero-padded
+        self.fit_len = [len(p) for p in fit_pts]
         self.all_pts = [torch.as_tensor(p) for p in _subsample(pts, s.report_points, rng)]
 
     @torch.no_grad()
@@ -197,7 +199,7 @@ class WindowFit:
 
     def release(self) -> None:
         """Drop the window's points (the fitted variables stay, for decoding)."""
-        self.fit_pts, self.all_pts = [], []
+        self.fit_pad, self.fit_len, self.all_pts = None, None, []
 
     def decode(self, t_norm: torch.Tensor, beta: torch.Tensor | None = None):
         """Rotations (T, J, 3, 3) of all joints and translations (T, 3) metres at normalised times."""
@@ -232,20 +234,44 @@ class WindowFit:
         normal = torch.as_tensor(self.floor.normal, dtype=S.dtype)
         return torch.relu(self.floor.offset - S @ normal).mean()
 
-    def _chamfer(self, S: torch.Tensor, reduction: str) -> torch.Tensor:
-        robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust)
-        return chamfer_distance(
-            self.fit_pts,
-            S,
-            robust=robust,
-            workers=torch.get_num_threads(),
-            points_weight=self.s.points_weight,
-            reduction=reduction,
+    def _pairs(self, S: torch.Tensor):
+        """Nearest-neighbour pairs of the fitted Chamfer: each point's nearest surface sample, and
+        each of the first ``reverse_samples`` samples' nearest point."""
+        k, w = self.s.reverse_samples or S.shape[1], torch.get_num_threads()
+        pts = {"lengths": self.fit_len, "workers": w}
+        return (
+            nearest_pairs(self.fit_pad, S, directions="points_to_surface", **pts)[0],
+            nearest_pairs(self.fit_pad, S[:, :k], directions="surface_to_points", **pts)[1],
         )
 
-    def loss(self, gen):
-        S = self.surface(self.body, self.t_in, gen, self.s.surface_samples)
-        cd = self._chamfer(S, reduction="mean")
+    def _chamfer(self, S: torch.Tensor, reduction: str, pairs=None) -> torch.Tensor:
+        """The fitted Chamfer: ``points_weight`` x points-to-body + the rest x body-to-points (on
+        the first ``reverse_samples`` samples), robust where asked; ``pairs`` from :meth:`_pairs`."""
+        robust = {"trim": {"kind": "trim", "keep": 0.9}, "huber": {"kind": "huber", "delta": 0.02}}.get(self.s.robust)
+        pairs = self._pairs(S) if pairs is None else pairs
+        k, w = self.s.reverse_samples or S.shape[1], self.s.points_weight
+        common = {"lengths": self.fit_len, "robust": robust, "reduction": reduction}
+        to_body = chamfer_distance(self.fit_pad, S, directions="points_to_surface", pairs=(pairs[0], None), **common)
+        to_pts = chamfer_distance(
+            self.fit_pad, S[:, :k], directions="surface_to_points", pairs=(None, pairs[1]), **common
+        )
+        return w * to_body + (1 - w) * to_pts
+
+    def loss(self, gen, match=None):
+        """-> (fitted Chamfer, total loss, match). ``match`` (surface samples as face indices and
+        barycentric weights, and their nearest-neighbour pairs with the points) is returned for
+        the next steps to reuse (``match_every``); ``None``: fresh samples and pairs."""
+        R, T = self.decode(self.t_in)
+        V = self.body(self.beta[None], R, T).vertices
+        faces = self.body.faces()
+        if match is None:
+            face_idx, bary = sample_surface_barycentric(V, faces, self.s.surface_samples, gen)
+            samples = (torch.stack(face_idx), torch.stack(bary))
+            S = interpolate_barycentric(V, faces, *samples)
+            match = (samples, self._pairs(S))
+        else:
+            S = interpolate_barycentric(V, faces, *match[0])
+        cd = self._chamfer(S, reduction="mean", pairs=match[1])
         reg = self.s.latent_weight * (self.z - self.z0).pow(2).mean()
         if self.s.floor_weight > 0:
             reg = reg + self.s.floor_weight * self.below_floor(S)
@@ -255,7 +281,7 @@ class WindowFit:
                 d2 = self.dpose[2:] - 2 * self.dpose[1:-1] + self.dpose[:-2]
                 t2 = self.dtrans[2:] - 2 * self.dtrans[1:-1] + self.dtrans[:-2]
                 reg = reg + self.s.smooth_weight * (d2.pow(2).mean() + t2.pow(2).mean())
-        return cd, cd + reg
+        return cd, cd + reg, match
 
     @torch.no_grad()
     def chamfer_mm(self, body_full, gen) -> float:
@@ -263,19 +289,19 @@ class WindowFit:
         return float(chamfer_distance(self.all_pts, S, workers=torch.get_num_threads())) * 1000
 
     @torch.no_grad()
-    def pick_heading(self, candidates: int, gen) -> None:
+    def pick_heading(self, candidates: int, gen) -> float:
         """Start from the best by Chamfer of ``candidates`` global turns evenly spaced from the
-        current one (guards against front/back flips and a heading read far off)."""
-        if candidates <= 1:
-            return
-        start = float(self.yaw)
+        current one (guards against front/back flips and a heading read far off) -> its fitted
+        Chamfer (metres)."""
+        start, n = float(self.yaw), max(candidates, 1)
         best, best_yaw = None, start
-        for k in range(candidates):
-            self.yaw.fill_(start + 2 * math.pi * k / candidates)
-            cd, _ = self.loss(gen)
+        for k in range(n):
+            self.yaw.fill_(start + 2 * math.pi * k / n)
+            cd, _, _ = self.loss(gen)
             if best is None or cd < best:
-                best, best_yaw = float(cd), start + 2 * math.pi * k / candidates
+                best, best_yaw = float(cd), start + 2 * math.pi * k / n
         self.yaw.fill_(best_yaw)
+        return best
 
     def optimise(self, bar=None) -> list[float]:
         """Run the fitting stages (:data:`STAGES`) on this window -> the fitted Chamfer (mm) of every step."""
@@ -348,10 +374,10 @@ class WindowFit:
         best, scores, facing = None, [], []
         for k in range(len(self.starts)):
             self.start(k)
-            self.pick_heading(self.s.headings, gen)
+            cd = self.pick_heading(self.s.headings, gen)
             opt = torch.optim.Adam(groups)
             h = self._run(opt, iters, gen, bar)
-            score = float(np.mean(h[-3:]))
+            score = float(np.mean(h[-3:])) if h else cd * 1000
             scores.append(score)
             facing.append(float(self.yaw.detach()) + self.flip)
             if best is None or score < best[0]:
@@ -364,9 +390,9 @@ class WindowFit:
         return h, opt
 
     def _run(self, opt, iters: int, gen, bar) -> list[float]:
-        hist = []
-        for _ in range(iters):
-            cd, total = self.loss(gen)
+        hist, match = [], None
+        for i in range(iters):  # the samples and their pairs are kept for match_every steps
+            cd, total, match = self.loss(gen, match if i % self.s.match_every else None)
             opt.zero_grad(set_to_none=True)
             total.backward()
             opt.step()
@@ -392,10 +418,11 @@ class FitState:
 
 def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
     """Stage 1: from each front/back starting hypothesis, ``flip_probe_iters`` latent steps (the
-    best heading of ``headings`` first); the lowest Chamfer goes on (without the probe: the best
-    heading of the first start)."""
+    best heading of ``headings`` first, and no steps when ``iters`` is 0: the starts are then
+    compared as they are); the lowest Chamfer goes on (without the probe: the best heading of the
+    first start)."""
     probe = min(f.s.flip_probe_iters, f.s.iters)
-    if probe > 0:
+    if f.s.flip_probe_iters > 0:  # with iters = 0 the starts are compared as they are (no steps)
         st.history, st.opt = f._probe_flips(st.groups, probe, st.gen, bar)
     else:
         f.pick_heading(f.s.headings, st.gen)
@@ -498,6 +525,12 @@ def capture(
         raise PrimocapError(f"--floor-weight must be >= 0, got {s.floor_weight}")
     if not 0.0 < s.points_weight < 1.0:
         raise PrimocapError(f"points_weight must be in (0, 1), got {s.points_weight}")
+    if s.reverse_samples is not None and not 1 <= s.reverse_samples <= s.surface_samples:
+        raise PrimocapError(
+            f"--reverse-samples must be in [1, --surface-samples = {s.surface_samples}], got {s.reverse_samples}"
+        )
+    if s.match_every < 1:
+        raise PrimocapError(f"--match-every must be >= 1 step, got {s.match_every}")
     if s.unfold_probe_iters < 0:
         raise PrimocapError(f"unfold_probe_iters must be >= 0, got {s.unfold_probe_iters}")
     if not s.unfold_group_s > 0:

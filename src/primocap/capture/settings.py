@@ -28,7 +28,8 @@ class CaptureSettings:
     the body as decoded and turned half-way round about its own vertical axis (its trajectory
     kept), for this many iterations each; the lowest Chamfer goes on. Guards against front/back
     flips, e.g. a person walking backwards that the encoder reads as walking forwards (0: the
-    encoder's first reading, or the body as decoded)."""
+    encoder's first reading, or the body as decoded). With ``iters`` 0 (the encoder alone) the
+    hypotheses are compared by Chamfer as they start, without steps."""
     flip_first_reading: bool = True
     """With an encoder that reads the heading, also start from its first reading with the body
     turned half-way round about its root and the trajectory kept (a person walking backwards,
@@ -47,6 +48,14 @@ class CaptureSettings:
     """Points per frame used in the Chamfer fit (random subset of larger clouds)."""
     surface_samples: int = 2000
     """Area-uniform samples on the decimated body per frame."""
+    reverse_samples: int | None = None
+    """How many of the surface samples (the first, a random subset) enter the body-to-points
+    direction of the fitted Chamfer, each a nearest-point query (None: all of them)."""
+    match_every: int = 1
+    """Each optimiser step draws fresh surface samples and finds their nearest-neighbour pairs
+    with the points (most of a step's cost on CPU); with k > 1, the samples and pairs are kept
+    for k steps (the samples move with the body, their distances are recomputed), as ICP keeps
+    its correspondences. 1: every step (the exact Chamfer)."""
     report_points: int = 5000
     """Points per frame (random subset of larger clouds) and samples on the full body per frame
     behind the reported Chamfer before and after the fit (``chamfer_mm_init``, ``chamfer_mm``)."""

@@ -45,7 +45,7 @@ from scipy.spatial import cKDTree
 
 from primocap.errors import PrimocapError
 
-__all__ = ["nearest_neighbors_kdtree", "chamfer_distance", "chamfer_mm", "safe_norm", "to_tensor"]
+__all__ = ["nearest_neighbors_kdtree", "nearest_pairs", "chamfer_distance", "chamfer_mm", "safe_norm", "to_tensor"]
 
 # distance-matrix entries per chunk of frames in the dense path (CPU prefers cache-sized chunks)
 _DENSE_MAX_ELEMENTS = {"cuda": 2**26, "cpu": 2**22}
@@ -338,6 +338,7 @@ def chamfer_distance(
     workers: int = 1,
     dense_chunk_frames: int | None = None,
     points_weight: float = 0.5,
+    pairs: tuple[torch.Tensor | None, torch.Tensor | None] | None = None,
 ) -> torch.Tensor:
     """Chamfer distance between point clouds and surface samples (definition: module docstring).
 
@@ -368,6 +369,10 @@ def chamfer_distance(
         points_weight: with ``directions="both"``, the weight ``w`` of the points-to-surface
             mean, the surface-to-points mean getting ``1 - w``; in (0, 1). The default 0.5 is
             the symmetric CD (the halved sum).
+        pairs: ``(idx_pq, idx_qp)`` from :func:`nearest_pairs` on earlier positions of the same
+            points and samples: the neighbour search is skipped and the distances are taken on
+            these pairs (an upper bound of the Chamfer that tends to it as the positions
+            converge, as in ICP with correspondences kept for a few steps). ``None``: search.
 
     Returns:
         Scalar ``()`` or ``(T,)`` tensor in metres (not squared; square metres for huber), in
@@ -380,14 +385,7 @@ def chamfer_distance(
     """
     if reduction not in ("mean", "none"):
         raise PrimocapError(f"reduction must be 'mean' or 'none', got {reduction!r}")
-    if directions not in ("both", "points_to_surface", "surface_to_points"):
-        raise PrimocapError(
-            f"directions must be 'both', 'points_to_surface' or 'surface_to_points', got {directions!r}"
-        )
-    if method not in ("auto", "kdtree", "dense"):
-        raise PrimocapError(f"method must be 'auto', 'kdtree' or 'dense', got {method!r}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or not (workers >= 1 or workers == -1):
-        raise PrimocapError(f"workers must be a positive int or -1 (all cores), got {workers!r}")
+    _check_search(directions, method, workers)
     if not 0.0 < points_weight < 1.0:
         raise PrimocapError(f"points_weight must be in (0, 1), got {points_weight}")
     kind, param = _parse_robust(robust)
@@ -404,14 +402,12 @@ def chamfer_distance(
     dtype = torch.promote_types(P.dtype, Q.dtype)
     P, Q = P.to(dtype), Q.to(dtype)
 
-    if method == "auto":
-        method = "dense" if P.device.type == "cuda" else "kdtree"
     need_pq = directions in ("both", "points_to_surface")
     need_qp = directions in ("both", "surface_to_points")
-    if method == "kdtree":
-        idx_pq, idx_qp = _nn_kdtree(P, lp, Q, lq, need_pq, need_qp, workers)
+    if pairs is None:
+        idx_pq, idx_qp = _search(P, lp, Q, lq, need_pq, need_qp, method, workers, dense_chunk_frames)
     else:
-        idx_pq, idx_qp = _nn_dense(P, lp, Q, lq, need_pq, need_qp, dense_chunk_frames)
+        idx_pq, idx_qp = _check_pairs(pairs, P, Q, need_pq, need_qp)
 
     terms = []
     if need_pq:
@@ -422,6 +418,72 @@ def chamfer_distance(
         terms.append(_reduce_direction(d_q, lq, kind, param))
     per_frame = terms[0] if len(terms) == 1 else points_weight * terms[0] + (1 - points_weight) * terms[1]
     return per_frame.mean() if reduction == "mean" else per_frame
+
+
+def _check_search(directions: str, method: str, workers: int) -> None:
+    if directions not in ("both", "points_to_surface", "surface_to_points"):
+        raise PrimocapError(
+            f"directions must be 'both', 'points_to_surface' or 'surface_to_points', got {directions!r}"
+        )
+    if method not in ("auto", "kdtree", "dense"):
+        raise PrimocapError(f"method must be 'auto', 'kdtree' or 'dense', got {method!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or not (workers >= 1 or workers == -1):
+        raise PrimocapError(f"workers must be a positive int or -1 (all cores), got {workers!r}")
+
+
+def _search(P, lp, Q, lq, need_pq, need_qp, method, workers, dense_chunk_frames):
+    if method == "auto":
+        method = "dense" if P.device.type == "cuda" else "kdtree"
+    if method == "kdtree":
+        return _nn_kdtree(P, lp, Q, lq, need_pq, need_qp, workers)
+    return _nn_dense(P, lp, Q, lq, need_pq, need_qp, dense_chunk_frames)
+
+
+def _check_pairs(pairs, P: torch.Tensor, Q: torch.Tensor, need_pq: bool, need_qp: bool):
+    if not isinstance(pairs, (tuple, list)) or len(pairs) != 2:
+        raise PrimocapError("pairs must be the (idx_pq, idx_qp) tuple returned by nearest_pairs")
+    for name, idx, need, src, dst in (("idx_pq", pairs[0], need_pq, P, Q), ("idx_qp", pairs[1], need_qp, Q, P)):
+        if not need:
+            continue
+        if not isinstance(idx, torch.Tensor) or tuple(idx.shape) != tuple(src.shape[:2]):
+            got = tuple(idx.shape) if isinstance(idx, torch.Tensor) else type(idx).__name__
+            raise PrimocapError(
+                f"pairs: {name} must be a {tuple(src.shape[:2])} index tensor for these inputs, got {got} "
+                "(were the pairs found for other points, samples or directions?)"
+            )
+        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= dst.shape[1]):
+            raise PrimocapError(f"pairs: {name} has indices outside [0, {dst.shape[1]})")
+    return (pairs[0] if need_pq else None), (pairs[1] if need_qp else None)
+
+
+def nearest_pairs(
+    points: Sequence[torch.Tensor] | torch.Tensor,
+    surface: Sequence[torch.Tensor] | torch.Tensor,
+    *,
+    lengths: Sequence[int] | torch.Tensor | None = None,
+    surface_lengths: Sequence[int] | torch.Tensor | None = None,
+    method: str = "auto",
+    directions: str = "both",
+    workers: int = 1,
+    dense_chunk_frames: int | None = None,
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """The nearest-neighbour pairs behind :func:`chamfer_distance` (same arguments), to be
+    passed back to it as ``pairs`` while the points and samples move little.
+
+    Returns:
+        ``(idx_pq, idx_qp)``: ``idx_pq`` ``(T, N)`` index into the padded surface of each
+        point's nearest sample, ``idx_qp`` ``(T, M)`` index into the padded points of each
+        sample's nearest point (long, no gradient; ``None`` for a direction not asked for;
+        padding entries arbitrary).
+    """
+    _check_search(directions, method, workers)
+    P, lp = _as_padded(points, lengths, "points")
+    Q, lq = _as_padded(surface, surface_lengths, "surface")
+    if P.shape[0] != Q.shape[0]:
+        raise PrimocapError(f"points has {P.shape[0]} frames but surface has {Q.shape[0]}")
+    need_pq = directions in ("both", "points_to_surface")
+    need_qp = directions in ("both", "surface_to_points")
+    return _search(P, lp, Q, lq, need_pq, need_qp, method, workers, dense_chunk_frames)
 
 
 def chamfer_mm(
