@@ -315,9 +315,26 @@ def test_match_every_keeps_the_samples_and_pairs_between_searches(models, seq, _
     assert float(kept) >= float(fresh) - 1e-9 and float(kept) != float(cd0)
 
 
+def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
+    f = _window(models, seq, _dec, surface_samples=300, fit_points=200, probe_points=50)
+    full = (f.fit_pad.clone(), list(f.fit_len), f.samples)
+    assert full[0].shape[1] == 200 and full[2] == 300
+    with f.coarse():
+        assert f.fit_pad.shape[1] == 50 and f.fit_len == [50] * seq.num_frames and f.samples == 75
+        kept = {tuple(x) for x in f.fit_pad[0].tolist()}
+        assert kept <= {tuple(x) for x in full[0][0].tolist()}  # a subset of the fitted points
+        cd, _, match = f.loss(torch.Generator().manual_seed(0))
+        assert match[0][0].shape == (seq.num_frames, 75)
+    assert torch.equal(f.fit_pad, full[0]) and f.fit_len == full[1] and f.samples == 300
+    same = _window(models, seq, _dec, surface_samples=300, fit_points=200)
+    with same.coarse():  # without probe_points: the fit itself
+        assert same.fit_pad.shape[1] == 200 and same.samples == 300
+
+
 @pytest.mark.parametrize(
     ("kw", "msg"),
     [
+        ({"probe_points": 0}, "probe-points"),
         ({"match_every": 0}, "match-every"),
         ({"reverse_samples": 0}, "reverse-samples"),
         ({"reverse_samples": 3000}, "reverse-samples"),
@@ -539,6 +556,19 @@ def test_flip_probe_turns_a_body_seen_from_behind(_dec):
     assert _root_yaw_error_deg(plain, gt) > 120
     assert _root_yaw_error_deg(probed, gt) < 30
     assert probed.chamfer_mm < 0.5 * plain.chamfer_mm
+    # the probe on a subset of the points (and samples in proportion) still turns it round
+    cheap = capture(
+        seq,
+        prior,
+        None,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(flip_probe_iters=10, probe_points=40, **base),
+        gt["timestamps"],
+        progress=False,
+    )
+    assert _root_yaw_error_deg(cheap, gt) < 30
     with pytest.raises(PrimocapError, match="flip_probe_iters must be >= 0"):
         capture(
             seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=-1), seq.timestamps, progress=False

@@ -14,6 +14,7 @@ whose results are cross-faded, so the cost is linear in the length):
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import functools
@@ -186,7 +187,23 @@ class WindowFit:
         fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
         self.fit_pad = torch.nn.utils.rnn.pad_sequence(fit_pts, batch_first=True)  # (n, N, 3), zero-padded
         self.fit_len = [len(p) for p in fit_pts]
+        self.samples = s.surface_samples  # surface samples per frame of the fitted Chamfer
         self.all_pts = [torch.as_tensor(p) for p in _subsample(pts, s.report_points, rng)]
+        # the probes' subset: probe_points of each frame's fitted points, and samples in proportion
+        probe = [p[rng.permutation(len(p))[: s.probe_points]] for p in fit_pts] if s.probe_points else fit_pts
+        self.probe = (torch.nn.utils.rnn.pad_sequence(probe, batch_first=True), [len(p) for p in probe])
+        self.probe_samples = max(1, round(s.surface_samples * max(self.probe[1]) / max(self.fit_len)))
+
+    @contextlib.contextmanager
+    def coarse(self):
+        """Within: the fitted Chamfer on the probes' subset of points and samples (``probe_points``)."""
+        full = (self.fit_pad, self.fit_len, self.samples)
+        self.fit_pad, self.fit_len = self.probe
+        self.samples = self.probe_samples
+        try:
+            yield
+        finally:
+            self.fit_pad, self.fit_len, self.samples = full
 
     @torch.no_grad()
     def start(self, k: int) -> None:
@@ -225,7 +242,7 @@ class WindowFit:
 
     def chamfer_per_frame(self, gen, reduction: str = "none") -> torch.Tensor:
         """The fitted (weighted, optionally robust) Chamfer of each input frame (n,), metres."""
-        return self._chamfer(self.surface(self.body, self.t_in, gen, self.s.surface_samples), reduction)
+        return self._chamfer(self.surface(self.body, self.t_in, gen, self.samples), reduction)
 
     def below_floor(self, S: torch.Tensor) -> torch.Tensor:
         """Mean depth (metres) of the surface samples S (n, K, 3) below the floor (0 without one)."""
@@ -265,7 +282,7 @@ class WindowFit:
         V = self.body(self.beta[None], R, T).vertices
         faces = self.body.faces()
         if match is None:
-            face_idx, bary = sample_surface_barycentric(V, faces, self.s.surface_samples, gen)
+            face_idx, bary = sample_surface_barycentric(V, faces, self.samples, gen)
             samples = (torch.stack(face_idx), torch.stack(bary))
             S = interpolate_barycentric(V, faces, *samples)
             match = (samples, self._pairs(S))
@@ -342,9 +359,10 @@ class WindowFit:
                         self.dpose[:, j] = straight[:, b]
             # only the residual moves, so the combinations share everything else and can be merged
             opt = torch.optim.Adam([{"params": [self.dpose, self.dtrans], "lr": self.s.lr_residual}])
-            h = self._run(opt, iters, torch.Generator().manual_seed(seed), bar)
-            with torch.no_grad():  # the same surface samples for every combination
-                per_frame = self.chamfer_per_frame(torch.Generator().manual_seed(seed))
+            with self.coarse():
+                h = self._run(opt, iters, torch.Generator().manual_seed(seed), bar)
+                with torch.no_grad():  # the same surface samples for every combination
+                    per_frame = self.chamfer_per_frame(torch.Generator().manual_seed(seed))
             tried.append((per_frame, self.dpose.detach().clone(), self.dtrans.detach().clone(), h))
         cost = torch.stack([t[0] for t in tried])  # (C, n)
         K = len(self.dpose)
@@ -374,9 +392,10 @@ class WindowFit:
         best, scores, facing = None, [], []
         for k in range(len(self.starts)):
             self.start(k)
-            cd = self.pick_heading(self.s.headings, gen)
-            opt = torch.optim.Adam(groups)
-            h = self._run(opt, iters, gen, bar)
+            with self.coarse():
+                cd = self.pick_heading(self.s.headings, gen)
+                opt = torch.optim.Adam(groups)
+                h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:])) if h else cd * 1000
             scores.append(score)
             facing.append(float(self.yaw.detach()) + self.flip)
@@ -529,6 +548,8 @@ def capture(
         raise PrimocapError(
             f"--reverse-samples must be in [1, --surface-samples = {s.surface_samples}], got {s.reverse_samples}"
         )
+    if s.probe_points is not None and s.probe_points < 1:
+        raise PrimocapError(f"--probe-points must be >= 1 per frame, got {s.probe_points}")
     if s.match_every < 1:
         raise PrimocapError(f"--match-every must be >= 1 step, got {s.match_every}")
     if s.unfold_probe_iters < 0:

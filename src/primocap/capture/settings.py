@@ -51,6 +51,10 @@ class CaptureSettings:
     reverse_samples: int | None = None
     """How many of the surface samples (the first, a random subset) enter the body-to-points
     direction of the fitted Chamfer, each a nearest-point query (None: all of them)."""
+    probe_points: int | None = None
+    """The front/back and unfold probes compare their hypotheses on this many of each frame's
+    fitted points (a random subset) and surface samples in proportion: a cheaper ranking
+    (None: the fit's points and samples)."""
     match_every: int = 1
     """Each optimiser step draws fresh surface samples and finds their nearest-neighbour pairs
     with the points (most of a step's cost on CPU); with k > 1, the samples and pairs are kept
