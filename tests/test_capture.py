@@ -275,10 +275,10 @@ def _window(models, seq, body, **kw):
 
 def test_reverse_samples_fit_the_body_to_points_direction_on_a_subset(models, seq, _dec):
     """reverse_samples k: the body-to-points mean runs over the first k samples only; all of
-    them (the default) is the plain weighted Chamfer."""
+    of them (None, or more than there are) is the plain weighted Chamfer."""
     from primocap.evaluate.metrics import chamfer_distance
 
-    for k in (None, 300, 40):
+    for k in (None, 300, 40, 5000):
         f = _window(models, seq, _dec, surface_samples=300, reverse_samples=k)
         cd, _, _ = f.loss(torch.Generator().manual_seed(3))
         with torch.no_grad():
@@ -337,7 +337,6 @@ def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
         ({"probe_points": 0}, "probe-points"),
         ({"match_every": 0}, "match-every"),
         ({"reverse_samples": 0}, "reverse-samples"),
-        ({"reverse_samples": 3000}, "reverse-samples"),
     ],
 )
 def test_matching_settings_refused(models, seq, _dec, _full, kw, msg):

@@ -544,10 +544,8 @@ def capture(
         raise PrimocapError(f"--floor-weight must be >= 0, got {s.floor_weight}")
     if not 0.0 < s.points_weight < 1.0:
         raise PrimocapError(f"points_weight must be in (0, 1), got {s.points_weight}")
-    if s.reverse_samples is not None and not 1 <= s.reverse_samples <= s.surface_samples:
-        raise PrimocapError(
-            f"--reverse-samples must be in [1, --surface-samples = {s.surface_samples}], got {s.reverse_samples}"
-        )
+    if s.reverse_samples is not None and s.reverse_samples < 1:
+        raise PrimocapError(f"--reverse-samples must be >= 1 (or None: all samples), got {s.reverse_samples}")
     if s.probe_points is not None and s.probe_points < 1:
         raise PrimocapError(f"--probe-points must be >= 1 per frame, got {s.probe_points}")
     if s.match_every < 1:
