@@ -527,47 +527,23 @@ def test_flip_probe_turns_a_body_seen_from_behind(_dec):
     turned = replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32))
     seq, gt = synthesize(turned, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))
     base = dict(surface_samples=600, fit_points=300, headings=1, iters=30, refine_iters=0)
-    plain = capture(
-        seq,
-        prior,
-        None,
-        norm,
-        _dec,
-        _dec,
-        CaptureSettings(flip_probe_iters=0, **base),
-        gt["timestamps"],
-        progress=False,
-    )
-    probed = capture(
-        seq,
-        prior,
-        None,
-        norm,
-        _dec,
-        _dec,
-        CaptureSettings(flip_probe_iters=10, **base),
-        gt["timestamps"],
-        progress=False,
-    )
+    kinds = {  # without the probe, with it, and with it on a subset of the points (samples in proportion)
+        "plain": {"flip_probe_iters": 0},
+        "probed": {"flip_probe_iters": 10},
+        "cheap": {"flip_probe_iters": 10, "probe_points": 40},
+    }
+    fit = {
+        k: capture(seq, prior, None, norm, _dec, _dec, CaptureSettings(**kw, **base), gt["timestamps"], progress=False)
+        for k, kw in kinds.items()
+    }
+    plain, probed = fit["plain"], fit["probed"]
     print(
         f"root error without probe {_root_yaw_error_deg(plain, gt):.0f} deg, with {_root_yaw_error_deg(probed, gt):.0f} deg"
     )
     assert _root_yaw_error_deg(plain, gt) > 120
     assert _root_yaw_error_deg(probed, gt) < 30
     assert probed.chamfer_mm < 0.5 * plain.chamfer_mm
-    # the probe on a subset of the points (and samples in proportion) still turns it round
-    cheap = capture(
-        seq,
-        prior,
-        None,
-        norm,
-        _dec,
-        _dec,
-        CaptureSettings(flip_probe_iters=10, probe_points=40, **base),
-        gt["timestamps"],
-        progress=False,
-    )
-    assert _root_yaw_error_deg(cheap, gt) < 30
+    assert _root_yaw_error_deg(fit["cheap"], gt) < 30
     with pytest.raises(PrimocapError, match="flip_probe_iters must be >= 0"):
         capture(
             seq, prior, None, norm, _dec, _dec, CaptureSettings(flip_probe_iters=-1), seq.timestamps, progress=False
@@ -655,44 +631,20 @@ def test_flip_probe_tries_the_encoders_other_reading(_dec):
     seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))
     backwards = _encoder_reading(prior, math.pi, (0.0, 0.0))
     base = dict(surface_samples=600, fit_points=300, iters=30, refine_iters=0, headings=1)
-    plain = capture(
-        seq,
-        prior,
-        backwards,
-        norm,
-        _dec,
-        _dec,
-        CaptureSettings(flip_probe_iters=0, **base),
-        gt["timestamps"],
-        progress=False,
-    )
-    probed = capture(
-        seq,
-        prior,
-        backwards,
-        norm,
-        _dec,
-        _dec,
-        CaptureSettings(flip_probe_iters=10, **base),
-        gt["timestamps"],
-        progress=False,
-    )
-    assert _root_yaw_error_deg(plain, gt) > 120
-    assert _root_yaw_error_deg(probed, gt) < 30
-    assert probed.orientation_margin[0] > 0.05
-    # the encoder alone (no steps) compares its readings as they are, and keeps the front too
-    alone = capture(
-        seq,
-        prior,
-        backwards,
-        norm,
-        _dec,
-        _dec,
-        CaptureSettings(**{**base, "iters": 0}),
-        gt["timestamps"],
-        progress=False,
-    )
-    assert _root_yaw_error_deg(alone, gt) < 30 and alone.orientation_margin[0] > 0.05
+    kinds = {  # without the probe, with it, and the encoder alone (no steps: its readings compared as they are)
+        "plain": {"flip_probe_iters": 0},
+        "probed": {"flip_probe_iters": 10},
+        "alone": {"flip_probe_iters": 10, "iters": 0},
+    }
+    fit = {
+        k: capture(
+            seq, prior, backwards, norm, _dec, _dec, CaptureSettings(**{**base, **kw}), gt["timestamps"], progress=False
+        )
+        for k, kw in kinds.items()
+    }
+    assert _root_yaw_error_deg(fit["plain"], gt) > 120
+    for k in ("probed", "alone"):
+        assert _root_yaw_error_deg(fit[k], gt) < 30 and fit[k].orientation_margin[0] > 0.05
 
 
 def test_capture_of_a_streamed_file_equals_in_memory(models, _dec, tmp_path):
