@@ -329,6 +329,8 @@ def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
     same = _window(models, seq, _dec, surface_samples=300, fit_points=200)
     with same.coarse():  # without probe_points: the fit itself
         assert same.fit_pad.shape[1] == 200 and same.samples == 300
+    f.release()  # the window's points go, the probe's subset with them
+    assert f.fit_pad is None and f.probe is None and f.all_pts == []
 
 
 @pytest.mark.parametrize(

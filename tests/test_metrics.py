@@ -324,6 +324,10 @@ def test_kept_pairs_errors():
         chamfer_distance(P, Q, pairs=nearest_pairs(P, Q, directions="points_to_surface"))
     with pytest.raises(PrimocapError, match="directions"):
         nearest_pairs(P, Q, directions="up")
+    with pytest.raises(PrimocapError, match="points has 2 frames"):
+        nearest_pairs(P, Q[:1])
+    mixed = nearest_pairs(P.float(), Q, method="dense")  # promoted to one dtype, as chamfer_distance does
+    assert all(torch.equal(a, b) for a, b in zip(mixed, nearest_pairs(P.float().double(), Q, method="dense")))
     with pytest.raises(PrimocapError, match="tuple"):
         chamfer_distance(P, Q, pairs=pairs[0])
 

@@ -190,8 +190,11 @@ class WindowFit:
         self.samples = s.surface_samples  # surface samples per frame of the fitted Chamfer
         self.all_pts = [torch.as_tensor(p) for p in _subsample(pts, s.report_points, rng)]
         # the probes' subset: probe_points of each frame's fitted points, and samples in proportion
-        probe = [p[rng.permutation(len(p))[: s.probe_points]] for p in fit_pts] if s.probe_points else fit_pts
-        self.probe = (torch.nn.utils.rnn.pad_sequence(probe, batch_first=True), [len(p) for p in probe])
+        if s.probe_points:
+            probe = [p[rng.permutation(len(p))[: s.probe_points]] for p in fit_pts]
+            self.probe = (torch.nn.utils.rnn.pad_sequence(probe, batch_first=True), [len(p) for p in probe])
+        else:
+            self.probe = (self.fit_pad, self.fit_len)
         self.probe_samples = max(1, round(s.surface_samples * max(self.probe[1]) / max(self.fit_len)))
 
     @contextlib.contextmanager
@@ -216,7 +219,7 @@ class WindowFit:
 
     def release(self) -> None:
         """Drop the window's points (the fitted variables stay, for decoding)."""
-        self.fit_pad, self.fit_len, self.all_pts = None, None, []
+        self.fit_pad, self.fit_len, self.probe, self.all_pts = None, None, None, []
 
     def decode(self, t_norm: torch.Tensor, beta: torch.Tensor | None = None):
         """Rotations (T, J, 3, 3) of all joints and translations (T, 3) metres at normalised times."""

@@ -390,20 +390,8 @@ def chamfer_distance(
         raise PrimocapError(f"points_weight must be in (0, 1), got {points_weight}")
     kind, param = _parse_robust(robust)
 
-    P, lp = _as_padded(points, lengths, "points")
-    Q, lq = _as_padded(surface, surface_lengths, "surface")
-    if P.shape[0] != Q.shape[0]:
-        raise PrimocapError(
-            f"points has {P.shape[0]} frames (shape {tuple(P.shape)}) but surface has "
-            f"{Q.shape[0]} (shape {tuple(Q.shape)})"
-        )
-    if P.device != Q.device:
-        raise PrimocapError(f"points are on {P.device} but surface is on {Q.device}")
-    dtype = torch.promote_types(P.dtype, Q.dtype)
-    P, Q = P.to(dtype), Q.to(dtype)
-
-    need_pq = directions in ("both", "points_to_surface")
-    need_qp = directions in ("both", "surface_to_points")
+    P, lp, Q, lq = _as_padded_pair(points, lengths, surface, surface_lengths)
+    need_pq, need_qp = _needs(directions)
     if pairs is None:
         idx_pq, idx_qp = _search(P, lp, Q, lq, need_pq, need_qp, method, workers, dense_chunk_frames)
     else:
@@ -418,6 +406,27 @@ def chamfer_distance(
         terms.append(_reduce_direction(d_q, lq, kind, param))
     per_frame = terms[0] if len(terms) == 1 else points_weight * terms[0] + (1 - points_weight) * terms[1]
     return per_frame.mean() if reduction == "mean" else per_frame
+
+
+def _as_padded_pair(points, lengths, surface, surface_lengths):
+    """Both inputs padded (:func:`_as_padded`), checked to match in frames and device, in their
+    promoted dtype -> ``(P, lp, Q, lq)``."""
+    P, lp = _as_padded(points, lengths, "points")
+    Q, lq = _as_padded(surface, surface_lengths, "surface")
+    if P.shape[0] != Q.shape[0]:
+        raise PrimocapError(
+            f"points has {P.shape[0]} frames (shape {tuple(P.shape)}) but surface has "
+            f"{Q.shape[0]} (shape {tuple(Q.shape)})"
+        )
+    if P.device != Q.device:
+        raise PrimocapError(f"points are on {P.device} but surface is on {Q.device}")
+    dtype = torch.promote_types(P.dtype, Q.dtype)
+    return P.to(dtype), lp, Q.to(dtype), lq
+
+
+def _needs(directions: str) -> tuple[bool, bool]:
+    """Whether ``directions`` needs the points-to-surface and the surface-to-points pairs."""
+    return directions in ("both", "points_to_surface"), directions in ("both", "surface_to_points")
 
 
 def _check_search(directions: str, method: str, workers: int) -> None:
@@ -477,13 +486,8 @@ def nearest_pairs(
         padding entries arbitrary).
     """
     _check_search(directions, method, workers)
-    P, lp = _as_padded(points, lengths, "points")
-    Q, lq = _as_padded(surface, surface_lengths, "surface")
-    if P.shape[0] != Q.shape[0]:
-        raise PrimocapError(f"points has {P.shape[0]} frames but surface has {Q.shape[0]}")
-    need_pq = directions in ("both", "points_to_surface")
-    need_qp = directions in ("both", "surface_to_points")
-    return _search(P, lp, Q, lq, need_pq, need_qp, method, workers, dense_chunk_frames)
+    P, lp, Q, lq = _as_padded_pair(points, lengths, surface, surface_lengths)
+    return _search(P, lp, Q, lq, *_needs(directions), method, workers, dense_chunk_frames)
 
 
 def chamfer_mm(
