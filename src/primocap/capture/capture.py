@@ -31,7 +31,7 @@ from tqdm import tqdm
 from primocap.body.metrics import full_rotations
 from primocap.capture.settings import CaptureSettings
 from primocap.errors import PrimocapError
-from primocap.geometry.chamfer import chamfer_distance, nearest_pairs
+from primocap.geometry.chamfer import PointTrees, chamfer_distance, nearest_pairs
 from primocap.geometry.rotations import (
     axis_angle_to_rotmat,
     rotation_z,
@@ -187,26 +187,28 @@ class WindowFit:
         fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
         self.fit_pad = torch.nn.utils.rnn.pad_sequence(fit_pts, batch_first=True)  # (n, N, 3), zero-padded
         self.fit_len = [len(p) for p in fit_pts]
+        self.fit_trees = PointTrees(self.fit_pad, self.fit_len)  # the points stay: their trees are built once
         self.samples = s.surface_samples  # surface samples per frame of the fitted Chamfer
         self.all_pts = [torch.as_tensor(p) for p in _subsample(pts, s.report_points, rng)]
         # the probes' subset: probe_points of each frame's fitted points, and samples in proportion
         if s.probe_points:
             probe = [p[rng.permutation(len(p))[: s.probe_points]] for p in fit_pts]
-            self.probe = (torch.nn.utils.rnn.pad_sequence(probe, batch_first=True), [len(p) for p in probe])
+            probe_pad, probe_len = torch.nn.utils.rnn.pad_sequence(probe, batch_first=True), [len(p) for p in probe]
+            self.probe = (probe_pad, probe_len, PointTrees(probe_pad, probe_len))
         else:
-            self.probe = (self.fit_pad, self.fit_len)
+            self.probe = (self.fit_pad, self.fit_len, self.fit_trees)
         self.probe_samples = max(1, round(s.surface_samples * max(self.probe[1]) / max(self.fit_len)))
 
     @contextlib.contextmanager
     def coarse(self):
         """Within: the fitted Chamfer on the probes' subset of points and samples (``probe_points``)."""
-        full = (self.fit_pad, self.fit_len, self.samples)
-        self.fit_pad, self.fit_len = self.probe
+        full = (self.fit_pad, self.fit_len, self.fit_trees, self.samples)
+        self.fit_pad, self.fit_len, self.fit_trees = self.probe
         self.samples = self.probe_samples
         try:
             yield
         finally:
-            self.fit_pad, self.fit_len, self.samples = full
+            self.fit_pad, self.fit_len, self.fit_trees, self.samples = full
 
     @torch.no_grad()
     def start(self, k: int) -> None:
@@ -219,7 +221,7 @@ class WindowFit:
 
     def release(self) -> None:
         """Drop the window's points (the fitted variables stay, for decoding)."""
-        self.fit_pad, self.fit_len, self.probe, self.all_pts = None, None, None, []
+        self.fit_pad, self.fit_len, self.fit_trees, self.probe, self.all_pts = None, None, None, None, []
 
     def decode(self, t_norm: torch.Tensor, beta: torch.Tensor | None = None):
         """Rotations (T, J, 3, 3) of all joints and translations (T, 3) metres at normalised times."""
@@ -258,10 +260,12 @@ class WindowFit:
         """Nearest-neighbour pairs of the fitted Chamfer: each point's nearest surface sample, and
         each of the first ``reverse_samples`` samples' nearest point."""
         k, w = self.s.reverse_samples or S.shape[1], torch.get_num_threads()
-        pts = {"lengths": self.fit_len, "workers": w}
+        c = self.s.match_candidates if self.s.match_every > 1 else 1
         return (
-            nearest_pairs(self.fit_pad, S, directions="points_to_surface", **pts)[0],
-            nearest_pairs(self.fit_pad, S[:, :k], directions="surface_to_points", **pts)[1],
+            nearest_pairs(
+                self.fit_pad, S, lengths=self.fit_len, directions="points_to_surface", workers=w, candidates=c
+            )[0],
+            self.fit_trees.nearest(S[:, :k], workers=w, candidates=c),
         )
 
     def _chamfer(self, S: torch.Tensor, reduction: str, pairs=None) -> torch.Tensor:
@@ -553,6 +557,8 @@ def capture(
         raise PrimocapError(f"--probe-points must be >= 1 per frame, got {s.probe_points}")
     if s.match_every < 1:
         raise PrimocapError(f"--match-every must be >= 1 step, got {s.match_every}")
+    if s.match_candidates < 1:
+        raise PrimocapError(f"--match-candidates must be >= 1, got {s.match_candidates}")
     if s.unfold_probe_iters < 0:
         raise PrimocapError(f"unfold_probe_iters must be >= 0, got {s.unfold_probe_iters}")
     if not s.unfold_group_s > 0:
