@@ -314,16 +314,6 @@ def test_match_every_keeps_the_samples_and_pairs_between_searches(models, seq, _
         cap.interpolate_barycentric(f.body(f.beta[None], *f.decode(f.t_in)).vertices, _dec.faces(), *match[0]), "mean"
     )
     assert float(kept) >= float(fresh) - 1e-9 and float(kept) != float(cd0)
-    # with candidates, the pairs follow the moved body: between the fresh search and the kept pairs
-    f = _window(models, seq, _dec, surface_samples=200, match_every=3, match_candidates=6)
-    _, _, match = f.loss(torch.Generator().manual_seed(1))
-    assert match[1][0].shape[-1] == 6 and match[1][1].shape[-1] == 6
-    with torch.no_grad():
-        f.z.add_(0.3 * torch.randn_like(f.z))
-    near, _, _ = f.loss(None, match)
-    S = cap.interpolate_barycentric(f.body(f.beta[None], *f.decode(f.t_in)).vertices, _dec.faces(), *match[0])
-    single = f._chamfer(S, "mean", pairs=tuple(c[..., 0] for c in match[1]))  # the nearest candidate: the pair
-    assert float(f._chamfer(S, "mean")) - 1e-9 <= float(near) < float(single)
 
 
 def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
@@ -349,7 +339,6 @@ def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
     [
         ({"probe_points": 0}, "probe-points"),
         ({"match_every": 0}, "match-every"),
-        ({"match_candidates": 0}, "match-candidates"),
         ({"reverse_samples": 0}, "reverse-samples"),
     ],
 )

@@ -332,51 +332,6 @@ def test_kept_pairs_errors():
         chamfer_distance(P, Q, pairs=pairs[0])
 
 
-@pytest.mark.parametrize("method", ["kdtree", "dense"])
-def test_candidate_pairs(method):
-    """K candidate neighbours: the K nearest, nearest first (a frame holding fewer repeats its
-    nearest), as a naive sort; on the inputs they were found on, the searched Chamfer exactly;
-    on moved inputs, between the fresh search and single kept pairs, with the naive gradient
-    of the nearest candidate."""
-    rng = np.random.default_rng(5)
-    P, Q = ragged(rng, 3, 3, 20), ragged(rng, 3, 4, 30)
-    K = 5  # more than some frames' points (3 or 4)
-    cand = nearest_pairs(P, Q, candidates=K, method=method)
-    for t, (p, q) in enumerate(zip(P, Q)):
-        for x, y, idx in ((p, q, cand[0][t, : len(p)]), (q, p, cand[1][t, : len(q)])):
-            order = torch.cdist(x, y).argsort(1)[:, :K]
-            want = torch.cat([order, order[:, :1].expand(-1, K - order.shape[1])], 1)
-            assert torch.equal(idx, want)
-    torch.testing.assert_close(
-        chamfer_distance(P, Q, pairs=cand, reduction="none"),
-        chamfer_distance(P, Q, reduction="none"),
-        rtol=0,
-        atol=1e-12,
-    )
-    moved = [q + 0.05 * torch.from_numpy(rng.normal(size=q.shape)) for q in Q]
-    fresh = chamfer_distance(P, moved, reduction="none")
-    kept = chamfer_distance(P, moved, pairs=nearest_pairs(P, Q), reduction="none")
-    got = chamfer_distance(P, moved, pairs=cand, reduction="none")
-    assert bool((got >= fresh - 1e-12).all()) and bool((got <= kept + 1e-12).all()) and bool((got < kept).any())
-    Qg = [q.clone().requires_grad_(True) for q in moved]
-    chamfer_distance(P, Qg, pairs=cand).backward()
-    Qr = [q.clone().requires_grad_(True) for q in moved]
-    per = []
-    for t, (p, q) in enumerate(zip(P, Qr)):
-        a = (p[:, None] - q[cand[0][t, : len(p)]]).norm(dim=-1).min(1).values.mean()
-        b = (q[:, None] - p[cand[1][t, : len(q)]]).norm(dim=-1).min(1).values.mean()
-        per.append((a + b) / 2)
-    torch.stack(per).mean().backward()
-    for a, b in zip(Qg, Qr):
-        torch.testing.assert_close(a.grad, b.grad, rtol=1e-10, atol=1e-12)
-    trees = PointTrees(P).nearest(Q, candidates=K)
-    assert torch.equal(trees, cand[1]) if method == "kdtree" else trees.shape == cand[1].shape
-    with pytest.raises(PrimocapError, match="candidates must be an int >= 1"):
-        nearest_pairs(P, Q, candidates=0)
-    with pytest.raises(PrimocapError, match="no candidates"):
-        chamfer_distance(P, Q, pairs=(cand[0][..., :0], cand[1]))
-
-
 def test_point_trees():
     """Trees built once on the points pair each sample with its nearest point, as the search,
     for ragged clouds and ragged samples, on one thread or several; bad inputs are refused."""

@@ -260,12 +260,9 @@ class WindowFit:
         """Nearest-neighbour pairs of the fitted Chamfer: each point's nearest surface sample, and
         each of the first ``reverse_samples`` samples' nearest point."""
         k, w = self.s.reverse_samples or S.shape[1], torch.get_num_threads()
-        c = self.s.match_candidates if self.s.match_every > 1 else 1
         return (
-            nearest_pairs(
-                self.fit_pad, S, lengths=self.fit_len, directions="points_to_surface", workers=w, candidates=c
-            )[0],
-            self.fit_trees.nearest(S[:, :k], workers=w, candidates=c),
+            nearest_pairs(self.fit_pad, S, lengths=self.fit_len, directions="points_to_surface", workers=w)[0],
+            self.fit_trees.nearest(S[:, :k], workers=w),
         )
 
     def _chamfer(self, S: torch.Tensor, reduction: str, pairs=None) -> torch.Tensor:
@@ -557,8 +554,6 @@ def capture(
         raise PrimocapError(f"--probe-points must be >= 1 per frame, got {s.probe_points}")
     if s.match_every < 1:
         raise PrimocapError(f"--match-every must be >= 1 step, got {s.match_every}")
-    if s.match_candidates < 1:
-        raise PrimocapError(f"--match-candidates must be >= 1, got {s.match_candidates}")
     if s.unfold_probe_iters < 0:
         raise PrimocapError(f"unfold_probe_iters must be >= 0, got {s.unfold_probe_iters}")
     if not s.unfold_group_s > 0:

@@ -62,10 +62,6 @@ class CaptureSettings:
     with the points (most of a step's cost on CPU); with k > 1, the samples and pairs are kept
     for k steps (the samples move with the body, their distances are recomputed), as ICP keeps
     its correspondences. 1: every step (the exact Chamfer)."""
-    match_candidates: int = 1
-    """With ``match_every`` k > 1: each point (and sample) keeps its this many nearest samples
-    (points) between searches, and each step takes the nearest of them on the moved body, so
-    the pairs follow the motion (1: the pair found, kept as it was)."""
     report_points: int = 5000
     """Points per frame (random subset of larger clouds) and samples on the full body per frame
     behind the reported Chamfer before and after the fit (``chamfer_mm_init``, ``chamfer_mm``)."""

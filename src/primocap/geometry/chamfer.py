@@ -255,16 +255,6 @@ def _gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(x, 1, idx.unsqueeze(-1).expand(-1, -1, 3))
 
 
-def _pair_distance(x: torch.Tensor, y: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """Distance of each row of x ``(T, N, 3)`` to its partner in y ``(T, M, 3)``: idx ``(T, N)``,
-    or to the nearest of its candidates, idx ``(T, N, K)`` -> ``(T, N)``."""
-    if idx.ndim == 2:
-        return safe_norm(x - _gather_points(y, idx))
-    T, N, K = idx.shape
-    cand = _gather_points(y, idx.reshape(T, N * K)).reshape(T, N, K, 3)
-    return safe_norm(x[:, :, None] - cand).min(dim=-1).values
-
-
 def _nn_kdtree(
     P: torch.Tensor,
     lp: list[int],
@@ -273,38 +263,26 @@ def _nn_kdtree(
     need_pq: bool,
     need_qp: bool,
     workers: int,
-    candidates: int = 1,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     P_np = P.detach().cpu().numpy()
     Q_np = Q.detach().cpu().numpy()
-    T, k = P_np.shape[0], candidates
-    idx_pq = np.zeros(P_np.shape[:2] + (k,), np.int64) if need_pq else None
-    idx_qp = np.zeros(Q_np.shape[:2] + (k,), np.int64) if need_qp else None
+    T = P_np.shape[0]
+    idx_pq = np.zeros(P_np.shape[:2], np.int64) if need_pq else None
+    idx_qp = np.zeros(Q_np.shape[:2], np.int64) if need_qp else None
 
     def frame(t: int) -> None:  # each frame writes its own rows; cKDTree releases the GIL
         p, q = P_np[t, : lp[t]], Q_np[t, : lq[t]]
         if need_pq:
-            idx_pq[t, : lp[t]] = _query(cKDTree(q), p, k)
+            idx_pq[t, : lp[t]] = cKDTree(q).query(p, k=1)[1]
         if need_qp:
-            idx_qp[t, : lq[t]] = _query(cKDTree(p), q, k)
+            idx_qp[t, : lq[t]] = cKDTree(p).query(q, k=1)[1]
 
     _per_frame(frame, T, workers)
-    return tuple(None if i is None else _candidates_out(i, k, P.device) for i in (idx_pq, idx_qp))
-
-
-def _query(tree: cKDTree, x: np.ndarray, k: int) -> np.ndarray:
-    """The ``k`` nearest of ``tree``'s points to each row of ``x``, nearest first -> (len(x), k);
-    where the tree holds fewer, the nearest repeats (a repeated candidate changes no minimum)."""
-    if k == 1:
-        return tree.query(x, k=1)[1][:, None]
-    idx = tree.query(x, k=min(k, tree.n))[1].reshape(len(x), -1)
-    return np.concatenate([idx, np.repeat(idx[:, :1], k - idx.shape[1], axis=1)], axis=1)
-
-
-def _candidates_out(idx: np.ndarray | torch.Tensor, k: int, device) -> torch.Tensor:
-    """(T, N, k) candidate indices -> a tensor on ``device``, (T, N) when ``k`` is 1."""
-    idx = torch.as_tensor(idx).to(device)
-    return idx[..., 0] if k == 1 else idx
+    dev = P.device
+    return (
+        None if idx_pq is None else torch.from_numpy(idx_pq).to(dev),
+        None if idx_qp is None else torch.from_numpy(idx_qp).to(dev),
+    )
 
 
 def _per_frame(frame, T: int, workers: int) -> None:
@@ -326,7 +304,6 @@ def _nn_dense(
     need_pq: bool,
     need_qp: bool,
     chunk_frames: int | None,
-    candidates: int = 1,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     T, N, _ = P.shape
     M = Q.shape[1]
@@ -350,27 +327,11 @@ def _nn_dense(
             if ragged_q:
                 D.masked_fill_(~mq[s:e, None, :], float("inf"))
             if need_pq:
-                out_pq.append(_dense_nearest(D, 2, candidates, lq[s:e]))
+                out_pq.append(D.min(dim=2).indices)  # min is faster than argmin on CPU
             if need_qp:
-                out_qp.append(_dense_nearest(D, 1, candidates, lp[s:e]))
+                out_qp.append(D.min(dim=1).indices)
             del D
-    return tuple(
-        _candidates_out(torch.cat(o), candidates, dev) if need else None
-        for o, need in ((out_pq, need_pq), (out_qp, need_qp))
-    )
-
-
-def _dense_nearest(D: torch.Tensor, dim: int, k: int, lengths: list[int]) -> torch.Tensor:
-    """The ``k`` nearest along ``dim`` of a distance block (c, N, M), nearest first -> (c, ., k);
-    where a frame holds fewer than ``k`` valid entries (``lengths``), its nearest repeats."""
-    if k == 1:
-        return D.min(dim=dim).indices[..., None]  # min is faster than argmin on CPU
-    kk = min(k, D.shape[dim])
-    idx = D.topk(kk, dim=dim, largest=False).indices.movedim(dim, -1)  # (c, ., kk)
-    n = torch.tensor(lengths, device=D.device).view(-1, *([1] * (idx.ndim - 1)))
-    ar = torch.arange(kk, device=D.device)
-    idx = torch.where(ar < n, idx, idx[..., :1])  # entries past a frame's valid ones: its nearest
-    return torch.cat([idx, idx[..., :1].expand(*idx.shape[:-1], k - kk)], -1)
+    return (torch.cat(out_pq) if need_pq else None, torch.cat(out_qp) if need_qp else None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -424,9 +385,7 @@ def chamfer_distance(
         pairs: ``(idx_pq, idx_qp)`` from :func:`nearest_pairs` on earlier positions of the same
             points and samples: the neighbour search is skipped and the distances are taken on
             these pairs (an upper bound of the Chamfer that tends to it as the positions
-            converge, as in ICP with correspondences kept for a few steps); with candidates
-            (``nearest_pairs(..., candidates=K)``), the distance to the nearest of each row's
-            K candidates. ``None``: search.
+            converge, as in ICP with correspondences kept for a few steps). ``None``: search.
 
     Returns:
         Scalar ``()`` or ``(T,)`` tensor in metres (not squared; square metres for huber), in
@@ -453,10 +412,10 @@ def chamfer_distance(
 
     terms = []
     if need_pq:
-        d_p = _pair_distance(P, Q, idx_pq)  # (T, N)
+        d_p = safe_norm(P - _gather_points(Q, idx_pq))  # (T, N)
         terms.append(_reduce_direction(d_p, lp, kind, param))
     if need_qp:
-        d_q = _pair_distance(Q, P, idx_qp)  # (T, M)
+        d_q = safe_norm(Q - _gather_points(P, idx_qp))  # (T, M)
         terms.append(_reduce_direction(d_q, lq, kind, param))
     per_frame = terms[0] if len(terms) == 1 else points_weight * terms[0] + (1 - points_weight) * terms[1]
     return per_frame.mean() if reduction == "mean" else per_frame
@@ -494,12 +453,12 @@ def _check_search(directions: str, method: str, workers: int) -> None:
         raise PrimocapError(f"workers must be a positive int or -1 (all cores), got {workers!r}")
 
 
-def _search(P, lp, Q, lq, need_pq, need_qp, method, workers, dense_chunk_frames, candidates=1):
+def _search(P, lp, Q, lq, need_pq, need_qp, method, workers, dense_chunk_frames):
     if method == "auto":
         method = "dense" if P.device.type == "cuda" else "kdtree"
     if method == "kdtree":
-        return _nn_kdtree(P, lp, Q, lq, need_pq, need_qp, workers, candidates)
-    return _nn_dense(P, lp, Q, lq, need_pq, need_qp, dense_chunk_frames, candidates)
+        return _nn_kdtree(P, lp, Q, lq, need_pq, need_qp, workers)
+    return _nn_dense(P, lp, Q, lq, need_pq, need_qp, dense_chunk_frames)
 
 
 def _check_pairs(pairs, P: torch.Tensor, Q: torch.Tensor, need_pq: bool, need_qp: bool):
@@ -508,14 +467,12 @@ def _check_pairs(pairs, P: torch.Tensor, Q: torch.Tensor, need_pq: bool, need_qp
     for name, idx, need, src, dst in (("idx_pq", pairs[0], need_pq, P, Q), ("idx_qp", pairs[1], need_qp, Q, P)):
         if not need:
             continue
-        if not isinstance(idx, torch.Tensor) or tuple(idx.shape[:2]) != tuple(src.shape[:2]) or idx.ndim not in (2, 3):
+        if not isinstance(idx, torch.Tensor) or tuple(idx.shape) != tuple(src.shape[:2]):
             got = tuple(idx.shape) if isinstance(idx, torch.Tensor) else type(idx).__name__
             raise PrimocapError(
-                f"pairs: {name} must be a {tuple(src.shape[:2])} index tensor (or {tuple(src.shape[:2])} + (K,) "
-                f"candidates) for these inputs, got {got} (were the pairs found for other points, samples or directions?)"
+                f"pairs: {name} must be a {tuple(src.shape[:2])} index tensor for these inputs, got {got} "
+                "(were the pairs found for other points, samples or directions?)"
             )
-        if idx.ndim == 3 and idx.shape[2] < 1:
-            raise PrimocapError(f"pairs: {name} has no candidates (shape {tuple(idx.shape)})")
         if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= dst.shape[1]):
             raise PrimocapError(f"pairs: {name} has indices outside [0, {dst.shape[1]})")
     return (pairs[0] if need_pq else None), (pairs[1] if need_qp else None)
@@ -531,32 +488,19 @@ def nearest_pairs(
     directions: str = "both",
     workers: int = 1,
     dense_chunk_frames: int | None = None,
-    candidates: int = 1,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """The nearest-neighbour pairs behind :func:`chamfer_distance` (same arguments), to be
     passed back to it as ``pairs`` while the points and samples move little.
-
-    ``candidates`` K > 1: each point (sample) keeps its K nearest samples (points), and
-    :func:`chamfer_distance` then takes, at each call, the distance to the nearest of them on
-    the moved positions: the pairs follow the motion (exact while each true neighbour stays
-    among the K).
 
     Returns:
         ``(idx_pq, idx_qp)``: ``idx_pq`` ``(T, N)`` index into the padded surface of each
         point's nearest sample, ``idx_qp`` ``(T, M)`` index into the padded points of each
         sample's nearest point (long, no gradient; ``None`` for a direction not asked for;
-        padding entries arbitrary); ``(T, N, K)`` and ``(T, M, K)``, nearest first, with
-        ``candidates`` K > 1 (a frame with fewer than K repeats its nearest).
+        padding entries arbitrary).
     """
     _check_search(directions, method, workers)
-    _check_candidates(candidates)
     P, lp, Q, lq = _as_padded_pair(points, lengths, surface, surface_lengths)
-    return _search(P, lp, Q, lq, *_needs(directions), method, workers, dense_chunk_frames, candidates)
-
-
-def _check_candidates(k) -> None:
-    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-        raise PrimocapError(f"candidates must be an int >= 1, got {k!r}")
+    return _search(P, lp, Q, lq, *_needs(directions), method, workers, dense_chunk_frames)
 
 
 class PointTrees:
@@ -572,7 +516,7 @@ class PointTrees:
     def __init__(self, points: Sequence[torch.Tensor] | torch.Tensor, lengths: Sequence[int] | None = None):
         P, lp = _as_padded(points, lengths, "points")
         P_np = P.detach().cpu().numpy().astype(np.float64)
-        self.shape, self.device = tuple(P.shape), P.device
+        self.device = P.device
         self.trees = [cKDTree(P_np[t, : lp[t]]) for t in range(P.shape[0])]
 
     def nearest(
@@ -580,24 +524,21 @@ class PointTrees:
         surface: Sequence[torch.Tensor] | torch.Tensor,
         surface_lengths: Sequence[int] | None = None,
         workers: int = 1,
-        candidates: int = 1,
     ) -> torch.Tensor:
         """-> ``(T, M)`` long: index into the padded points of each surface sample's nearest
-        point (padding entries 0), as ``nearest_pairs(points, surface)[1]``; ``(T, M, K)``, the
-        K nearest, with ``candidates`` K > 1."""
+        point (padding entries 0), as ``nearest_pairs(points, surface)[1]``."""
         _check_search("surface_to_points", "kdtree", workers)
-        _check_candidates(candidates)
         Q, lq = _as_padded(surface, surface_lengths, "surface")
         if Q.shape[0] != len(self.trees):
             raise PrimocapError(f"surface has {Q.shape[0]} frames but the trees hold {len(self.trees)}")
         Q_np = Q.detach().cpu().numpy().astype(np.float64)
-        idx = np.zeros(Q_np.shape[:2] + (candidates,), np.int64)
+        idx = np.zeros(Q_np.shape[:2], np.int64)
 
         def frame(t: int) -> None:  # each frame writes its own row; cKDTree releases the GIL
-            idx[t, : lq[t]] = _query(self.trees[t], Q_np[t, : lq[t]], candidates)
+            idx[t, : lq[t]] = self.trees[t].query(Q_np[t, : lq[t]], k=1)[1]
 
         _per_frame(frame, len(self.trees), workers)
-        return _candidates_out(idx, candidates, self.device)
+        return torch.from_numpy(idx).to(self.device)
 
 
 def chamfer_mm(
