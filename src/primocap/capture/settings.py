@@ -87,8 +87,9 @@ class CaptureSettings:
     """Adam learning rate of the residual (radians, and metres / 10 for the offset)."""
     residual_weight: float = 1e-4
     """Weight of the mean squared residual rotation (rad^2)."""
-    smooth_weight: float = 1e-3
-    """Weight of the mean squared second difference of the residual between knots."""
+    smooth_weight: float = 1e-2
+    """Weight of the mean squared second difference of the residual between knots (chosen on
+    validation clips, docs/experiments.md)."""
     unfold: bool = True
     """Beyond the paper: at the start of the refinement, each of the ``unfold_joints`` is tried
     both as fitted and straightened (its rotation set to the rest pose at every knot, through the
