@@ -701,7 +701,7 @@ def test_init_fine_tunes_from_a_checkpoint(prior_run, cache_val, tmp_path, body)
     assert _steps(out) == [1]
     with pytest.raises(PrimocapError, match="another model config"):
         train_prior(_tiny_prior_cfg(cache_val, tmp_path / "ft2", preset="ablation-m4", init=src))
-    # a field that changes decoding only (DECODING_FIELDS) may differ; a size may not
+    # a field that changes decoding or training only (DECODING_FIELDS, TRAINING_FIELDS) may differ; a size may not
     from primocap.model.config import PriorConfig
     from primocap.model.prior import MotionPrior
     from primocap.train.prior import init_weights
@@ -711,8 +711,14 @@ def test_init_fine_tunes_from_a_checkpoint(prior_run, cache_val, tmp_path, body)
     model = MotionPrior(PriorConfig(**top))
     init_weights(model, src, top, body)
     torch.testing.assert_close(model.state_dict()["decoder.segment.0.weight"], w0["decoder.segment.0.weight"])
+    init_weights(model, src, {**top, "dropout": 0.3}, body)
     with pytest.raises(PrimocapError, match="another model config"):
-        init_weights(model, src, {**top, "dropout": 0.3}, body)
+        init_weights(model, src, {**top, "latent_dim": top["latent_dim"] + 1}, body)
+    drop = tmp_path / "drop"
+    train_prior(_tiny_prior_cfg(cache_val, drop, steps=1, lr=0.0, warmup_steps=1, init=src, dropout=0.3))
+    assert read_checkpoint(drop / "last.safetensors")[0]["config"]["dropout"] == 0.3
+    with pytest.raises(PrimocapError, match="--dropout must lie in"):
+        train_prior(_tiny_prior_cfg(cache_val, tmp_path / "drop2", dropout=1.0))
     # the encoder: init from an encoder of the same prior; a prior checkpoint is not an encoder
     enc_run = tmp_path / "map"
     train_mapping(_tiny_mapping_cfg(src, cache_val, enc_run))

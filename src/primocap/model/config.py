@@ -65,6 +65,9 @@ class PriorConfig:
 DECODING_FIELDS = ("blend_top_k",)
 """PriorConfig fields that change how a prior decodes but not its weights (``train prior --init``
 may change them)."""
+TRAINING_FIELDS = ("dropout",)
+"""PriorConfig fields that change training only, not the weights (``train prior --init`` may
+change them)."""
 
 # primitives anchored in time (the recipe of the trained presets; all off reproduces the first prior)
 ANCHORED = dict(

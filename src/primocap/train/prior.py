@@ -24,7 +24,7 @@ from primocap.body.registry import BodyArgs
 from primocap.errors import PrimocapError
 from primocap.io.atomic import write_text_atomic
 from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
-from primocap.model.config import DECODING_FIELDS, Normalisation, preset
+from primocap.model.config import DECODING_FIELDS, TRAINING_FIELDS, Normalisation, preset
 from primocap.model.prior import MotionPrior
 from primocap.runtime import denormals_flushed, native_bf16
 from primocap.train.data import Batch, WindowSampler, upper_body_joints
@@ -51,6 +51,9 @@ class TrainPriorConfig(RunConfig, BodyArgs):
     """Run folder (checkpoints, metrics.jsonl, loss.png)."""
     preset: str = "cpu"
     """Model preset: paper, cpu, cpu-m16, tiny, ablation-m1, ablation-m4, ablation-m4-fixed."""
+    dropout: float | None = None
+    """Dropout of the prior's layers (None: the preset's). The weights do not depend on it, so a
+    run started with --init may change it (a regulariser for a warm restart)."""
     frames: int = 64
     """n: frames drawn per training window (the paper uses 100)."""
     weight_decay: float = 0.0
@@ -131,7 +134,7 @@ def init_weights(
         raise PrimocapError(f"--init is not a {what}", path)
 
     def weights_of(c):
-        return {k: v for k, v in c.items() if k not in DECODING_FIELDS}
+        return {k: v for k, v in c.items() if k not in DECODING_FIELDS + TRAINING_FIELDS}
 
     if weights_of(meta.get("config") or {}) != weights_of(config):
         raise PrimocapError("--init checkpoint has another model config than this run (check --preset)", path)
@@ -160,6 +163,8 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     for name in ("still", "mix_upper", "mix_limbs", "balance"):
         if not 0.0 <= getattr(cfg, name) <= 1.0:
             raise PrimocapError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(cfg, name)}")
+    if cfg.dropout is not None and not 0.0 <= cfg.dropout < 1.0:
+        raise PrimocapError(f"--dropout must lie in [0, 1), got {cfg.dropout}")
     if not 0.0 <= cfg.jitter_deg <= 90.0:
         raise PrimocapError(f"--jitter-deg is an angle in [0, 90] degrees, got {cfg.jitter_deg}")
     from primocap.train import distributed as D
@@ -173,7 +178,8 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     if cache.meta["body_model"] != body.body_id:
         raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
     modelled = body.modelled_indices
-    mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim)
+    drop = {} if cfg.dropout is None else {"dropout": cfg.dropout}
+    mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim, **drop)
     norm = Normalisation(frames=cfg.frames, canonical_heading=cfg.canonical_heading, height_ref=cfg.height_ref)
     licence = "; ".join(cache.meta["licence"])
     torch.manual_seed(cfg.seed)
