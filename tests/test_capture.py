@@ -274,7 +274,7 @@ def _window(models, seq, body, **kw):
 
 
 def test_reverse_samples_fit_the_body_to_points_direction_on_a_subset(models, seq, _dec):
-    """reverse_samples k: the body-to-points mean runs over the first k samples only; all of
+    """reverse_samples k: the body-to-points mean runs over the first k samples only; all
     of them (None, or more than there are) is the plain weighted Chamfer."""
     from primocap.evaluate.metrics import chamfer_distance
 

@@ -51,8 +51,7 @@ class CaptureSettings:
     reverse_samples: int | None = 500
     """How many of the surface samples (the first, a random subset) enter the body-to-points
     direction of the fitted Chamfer, each a nearest-point query (None, or more than there are:
-    all of them). That
-    direction weighs 1 - points_weight; on validation 500 of 2,000 fit as well, in less time."""
+    all of them). That direction weighs 1 - points_weight (the value: docs/experiments.md)."""
     probe_points: int | None = None
     """The front/back and unfold probes compare their hypotheses on this many of each frame's
     fitted points (a random subset) and surface samples in proportion: a cheaper ranking

@@ -190,7 +190,9 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     if cfg.resume and (out / "ckpt").exists():
         meta, _ = read_checkpoint(out / "ckpt" / "last.safetensors")
         if meta["config"] != asdict(mcfg):
-            raise PrimocapError("the run was started with another model config; use the same --preset", out)
+            raise PrimocapError(
+                "the run was started with another model config; use the same --preset and --dropout", out
+            )
         if Normalisation(**meta["normalisation"]) != norm:
             raise PrimocapError(
                 f"the run was started with another normalisation ({meta['normalisation']})",
