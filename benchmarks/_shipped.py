@@ -17,6 +17,18 @@ def shipped_models(encoder=None, prior=None):
     return m.body, m.body_full, m.prior, m.encoder, m.norm
 
 
+def run_cli(*args):
+    """Run ``primocap ARGS`` in a child process (as a user would); -> the completed process. Exits
+    with the command's stderr when it fails."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "primocap.cli", *map(str, args)], capture_output=True, text=True)
+    if r.returncode:
+        raise SystemExit(r.stderr)
+    return r
+
+
 def clips_named(cache, split: str, names: str) -> list[int]:
     """Clip indices of ``split`` whose file name contains one of the comma-separated ``names``."""
     wanted = names.split(",")

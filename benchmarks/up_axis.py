@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +23,7 @@ def main():
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--out", type=Path, default=Path("runs/up_axis"))
     a = ap.parse_args()
+    from _shipped import run_cli as cli
     from scipy.spatial import cKDTree
 
     from primocap.body.anny import AnnyBody
@@ -32,12 +31,6 @@ def main():
     from primocap.geometry.scene import rotation_onto_z
     from primocap.io.pointclouds import read_sequence, write_sequence
     from primocap.model.shipped import ASSETS
-
-    def cli(*args):
-        r = subprocess.run([sys.executable, "-m", "primocap.cli", *map(str, args)], capture_output=True, text=True)
-        if r.returncode:
-            raise SystemExit(r.stderr)
-        return r
 
     src = a.out / "synth"
     cli(

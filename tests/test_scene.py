@@ -113,6 +113,7 @@ def test_cli_capture_crops_the_scene(tmp_path):
     assert "scene clean-up: floor found" in r.stderr
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["floor_found"] and summary["dropped_floor_points"] > 5 * 150 and summary["dropped_far_points"] > 0
+    assert summary["input_points"] > summary["dropped_floor_points"] + summary["dropped_far_points"] + 5 * 250
     r = cli("capture", out, "--out", tmp_path / "r2.npz", "--iters", 3, "--refine-iters", 3, "--json", "--no-crop")
     assert "floor_found" not in r.stdout
 

@@ -115,8 +115,38 @@ def test_benchmark_realistic_inputs(anny_decimated, anny_full, motion, monkeypat
     assert floors[1] is None  # no clean-up, no floor
     assert r["dropped_floor"] > 0.3 * r["input_points"] / 1.8 and r["dropped_far"] > 0
     assert np.isfinite(r["height_error_mm"]) and r["height_error_mm"] > 0
-    with pytest.raises(PrimocapError, match="--shapes"):
+    with pytest.raises(PrimocapError, match="unknown phenotype 'thin'"):
         benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], NO_FIT, shapes="thin")
+    with pytest.raises(PrimocapError, match="weight must be in"):
+        benchmark([motion], models, [50], [5.0], 1.0, ["encoder-only"], NO_FIT, shapes="weight=1.5")
+
+
+def test_benchmark_fixed_shape(anny_decimated, anny_full, motion, monkeypatch):
+    """``shapes`` given as phenotypes puts every window on that body: its height is the one asked."""
+    import primocap.data.synth as synth
+    from primocap.body.anny import PHENOTYPE_LABELS, beta_to_phenotype
+
+    torch.manual_seed(0)
+    cfg = preset("tiny", num_joints=21, shape_dim=6)
+    models = Models(
+        MotionPrior(cfg).eval(), PointCloudEncoder(cfg).eval(), Normalisation(), None, anny_decimated, anny_full
+    )
+    shapes, real = [], synth.synthesize
+
+    def spy(*args, **kw):
+        seq, gt = real(*args, **kw)
+        shapes.append(gt["shape"])
+        return seq, gt
+
+    monkeypatch.setattr(synth, "synthesize", spy)
+    spec = "weight=0.95,height=0.1"
+    (r,) = benchmark([motion], models, [100], [5.0], 1.0, ["encoder-only"], NO_FIT, shapes=spec)
+    phen = beta_to_phenotype(torch.as_tensor(shapes[0], dtype=torch.float64)).numpy()
+    assert phen[PHENOTYPE_LABELS.index("weight")] == pytest.approx(0.95, abs=1e-4)
+    assert phen[PHENOTYPE_LABELS.index("height")] == pytest.approx(0.1, abs=1e-4)
+    benchmark([motion], models, [100], [5.0], 1.0, ["encoder-only"], NO_FIT)
+    assert not np.allclose(shapes[1], shapes[0], atol=1e-3)  # the motion's own shape otherwise
+    assert np.isfinite(r["height_error_mm"])
 
 
 def test_score_root_orientation_error(anny_full):

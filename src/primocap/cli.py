@@ -247,7 +247,10 @@ class CaptureCmd:
         if cleaner is not None:
             r = cleaner.report
             summary.update(
-                floor_found=r.floor is not None, dropped_floor_points=r.dropped_floor, dropped_far_points=r.dropped_far
+                floor_found=r.floor is not None,
+                input_points=r.total,
+                dropped_floor_points=r.dropped_floor,
+                dropped_far_points=r.dropped_far,
             )
             print(r.summary(), file=sys.stderr)
         summary["up_rotation"] = np.round(Q, 6).tolist()
@@ -290,8 +293,9 @@ class BenchmarkCmd:
     """Add floor points under the subject."""
     clutter: int = 0
     """Add this many boxes around the subject."""
-    shapes: Literal["motion", "random"] = "motion"
-    """Body shapes: the one estimated from each motion, or a random adult draw per window."""
+    shapes: str = "motion"
+    """Body shapes: motion (the one estimated from each motion), random (an adult draw per window),
+    or Anny phenotypes in [0, 1] for every window, e.g. weight=0.95,height=0.1,gender=1."""
     crop: bool = False
     """Run capture's scene clean-up (floor, far points) on each input before every method."""
     protocol: Literal["clean", "realistic"] = "clean"

@@ -233,6 +233,31 @@ def random_adult_phenotypes(rng: np.random.Generator, size: int | None = None) -
     return phen
 
 
+def parse_shape(spec: str) -> dict[str, float]:
+    """``"weight=0.9,height=0.2"`` -> ``{"weight": 0.9, "height": 0.2}``: Anny phenotypes in [0, 1]
+    (``"random"`` -> ``{}``, drawn later). Raises :class:`PrimocapError` naming the bad part."""
+    from primocap.body.anny import PHENOTYPE_LABELS
+
+    if spec.strip().lower() == "random":
+        return {}
+    out = {}
+    for part in spec.split(","):
+        name, _, val = part.partition("=")
+        name = name.strip().lower()
+        if name not in PHENOTYPE_LABELS:
+            raise PrimocapError(
+                f"--shape: unknown phenotype {name!r}; choose from {', '.join(PHENOTYPE_LABELS)} (or 'random')"
+            )
+        try:
+            v = float(val)
+        except ValueError:
+            raise PrimocapError(f"--shape: {name} needs a value in [0, 1], got {val.strip()!r}") from None
+        if not 0.0 <= v <= 1.0:
+            raise PrimocapError(f"--shape: {name} must be in [0, 1], got {v}")
+        out[name] = v
+    return out
+
+
 def reshaped(motion: Motion, body: BodyModel, spec: str, seed: int = 0) -> Motion:
     """``motion`` on the body shape ``spec`` (see :attr:`SynthSettings.shape`)."""
     from dataclasses import replace
@@ -243,23 +268,11 @@ def reshaped(motion: Motion, body: BodyModel, spec: str, seed: int = 0) -> Motio
     if body.shape_dim != len(PHENOTYPE_LABELS) or not body.body_id.startswith("anny"):
         raise PrimocapError(f"--shape sets Anny phenotypes; the body is {body.body_id}")
     phen = beta_to_phenotype(torch.as_tensor(motion.shape, dtype=torch.float64)).numpy()
+    values = parse_shape(spec)
     if spec.strip().lower() == "random":
         phen = random_adult_phenotypes(np.random.default_rng([int(seed), 31]))
-    else:
-        for part in spec.split(","):
-            name, _, val = part.partition("=")
-            name = name.strip().lower()
-            if name not in PHENOTYPE_LABELS:
-                raise PrimocapError(
-                    f"--shape: unknown phenotype {name!r}; choose from {', '.join(PHENOTYPE_LABELS)} (or 'random')"
-                )
-            try:
-                v = float(val)
-            except ValueError:
-                raise PrimocapError(f"--shape: {name} needs a value in [0, 1], got {val.strip()!r}") from None
-            if not 0.0 <= v <= 1.0:
-                raise PrimocapError(f"--shape: {name} must be in [0, 1], got {v}")
-            phen[PHENOTYPE_LABELS.index(name)] = v
+    for name, v in values.items():
+        phen[PHENOTYPE_LABELS.index(name)] = v
     beta = phenotype_to_beta(torch.as_tensor(phen)).float()
     old = float(body.leg_length(torch.as_tensor(motion.shape, dtype=torch.float32)[None])[0])
     new = float(body.leg_length(beta[None])[0])

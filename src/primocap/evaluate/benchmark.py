@@ -132,12 +132,15 @@ def benchmark(
 
     ``settings``: primocap's capture settings (the other methods' derive from them, see
     :func:`method_settings`; their seed also draws the inputs); ``shapes``: ``motion`` (the shape
-    estimated from each motion) or ``random`` (a draw per window, see
-    :attr:`primocap.data.synth.SynthSettings.shape`); ``crop``: run the scene clean-up
+    estimated from each motion), ``random`` (a draw per window) or Anny phenotypes for every
+    window, e.g. ``weight=0.95,height=0.1`` (see :attr:`primocap.data.synth.SynthSettings.shape`); ``crop``: run the scene clean-up
     (:func:`primocap.geometry.scene.clean_scene`) on each input before every method."""
     seed = settings.seed
     check_methods(methods)
-    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.data.synth import SynthSettings, parse_shape, synthesize
+
+    if shapes != "motion":
+        parse_shape(shapes)
 
     jobs = []
     for mi, m in enumerate(motions):
@@ -150,13 +153,11 @@ def benchmark(
     jobs = jobs[i::n]
     recs = []
     bar = tqdm(total=len(jobs) * len(methods), desc="benchmark", unit="run", disable=None)
-    if shapes not in ("motion", "random"):
-        raise PrimocapError(f"--shapes must be motion or random, got {shapes!r}")
     for mi, s0, p, f in jobs:
         m = motions[mi]
-        shape = None if shapes == "motion" else "random"
+        shape = None if shapes == "motion" else shapes
         # a random shape per motion window (the same for every cell and method)
-        shape_seed = seed if shape is None else seed + 1000 * mi + int(round(s0 * 10))
+        shape_seed = seed + 1000 * mi + int(round(s0 * 10)) if shapes == "random" else seed
         st = SynthSettings(
             points=p,
             fps=f,
