@@ -968,20 +968,32 @@ def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
 
 @pytest.mark.parametrize(
     "kw",
-    [{}, {"flip_probe_iters": 0}, {"refine_iters": 0}, {"iters": 1, "flip_probe_iters": 5}, {"unfold": False}],
+    [
+        {},
+        {"flip_probe_iters": 0},
+        {"refine_iters": 0},
+        {"iters": 1, "flip_probe_iters": 5},
+        {"unfold": False},
+        {"margin_warn": 1e9},
+        {"margin_warn": 1e9, "flip_recheck_iters": 0},
+        {"margin_warn": 1e9, "iters": 3},
+    ],
 )
 def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
     """The progress bar's total (stage_steps, per stage) is the number of optimiser steps the
-    stages run; the history has one entry per step of the kept hypothesis."""
+    stages run, plus the runner-up's steps when the front/back margin is small enough for a
+    recheck (the bar's total grows by them); the history has one entry per step of the kept
+    hypothesis."""
     from primocap.capture.capture import STAGES, WindowFit, stage_steps, start_count, unfold_joints
 
     prior, enc, norm, _ = models
-    s = CaptureSettings(**{"iters": 4, "refine_iters": 3, "flip_probe_iters": 2, "unfold_probe_iters": 1, **kw})
-    s = replace(s, surface_samples=200, fit_points=100)
+    base = {"iters": 4, "refine_iters": 3, "flip_probe_iters": 2, "unfold_probe_iters": 1, "margin_warn": 0.0}
+    s = replace(CaptureSettings(**{**base, **kw}), surface_samples=200, fit_points=100)
     f = WindowFit(prior, enc, _dec, norm, seq, np.arange(seq.num_frames), seq.timestamps[0], seq.timestamps[-1], s)
+    steps = stage_steps(s, start_count(enc, s), 2 ** len(unfold_joints(_dec, s.unfold_labels)))
 
     class Bar:
-        n = 0
+        n, total = 0, sum(steps.values())
 
         def update(self):
             self.n += 1
@@ -991,9 +1003,10 @@ def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
 
     bar = Bar()
     hist = f.optimise(bar)
-    steps = stage_steps(s, start_count(enc, s), 2 ** len(unfold_joints(_dec, s.unfold_labels)))
     assert list(steps) == [stage.__name__ for stage in STAGES]
-    assert bar.n == sum(steps.values())
+    probe = min(s.flip_probe_iters, s.iters)
+    recheck = min(s.flip_recheck_iters, s.iters - probe) if s.margin_warn > 1 and probe > 0 else 0
+    assert bar.n == bar.total == sum(steps.values()) + recheck
     assert len(hist) == s.iters + s.refine_iters
 
 

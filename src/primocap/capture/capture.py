@@ -389,11 +389,13 @@ class WindowFit:
         for v, x in zip(self._variables(), values):
             v.copy_(x)
 
-    def _probe_flips(self, groups, iters: int, gen, bar):
+    def _probe_flips(self, groups, iters: int, recheck: int, gen, bar):
         """Fit ``iters`` steps from each front/back starting hypothesis (the encoder's two readings,
         or the decoded body and it turned by pi about its root); keep the one with the lower mean
-        Chamfer over its last steps. -> (history, optimiser)."""
-        best, scores, facing = None, [], []
+        Chamfer over its last steps. When it beat the best hypothesis facing the other way by less
+        than ``margin_warn``, both go on for ``recheck`` more steps and are compared again.
+        -> (history, optimiser, rechecked steps of the one kept)."""
+        tried = []  # per start: [score, variables, optimiser, history, facing]
         for k in range(len(self.starts)):
             self.start(k)
             with self.coarse():
@@ -401,16 +403,39 @@ class WindowFit:
                 opt = torch.optim.Adam(groups)
                 h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:])) if h else cd * 1000
-            scores.append(score)
-            facing.append(float(self.yaw.detach()) + self.flip)
-            if best is None or score < best[0]:
-                best = (score, k, [v.detach().clone() for v in self._variables()], opt, h)
-        _, k, values, opt, h = best
+            tried.append(
+                [score, [v.detach().clone() for v in self._variables()], opt, h, float(self.yaw.detach()) + self.flip]
+            )
+        k = min(range(len(tried)), key=lambda i: tried[i][0])
+        margin, rival = self._margin(tried, k)
+        rechecked = 0
+        if recheck > 0 and rival is not None and margin < self.s.margin_warn:
+            if bar is not None:  # the runner-up's steps are beyond the planned total
+                bar.total += recheck
+            for i in (k, rival):
+                self.start(i)
+                self._set_variables(tried[i][1])
+                with self.coarse():
+                    tried[i][3] = tried[i][3] + self._run(tried[i][2], recheck, gen, bar)
+                tried[i][0] = float(np.mean(tried[i][3][-3:]))
+                tried[i][1] = [v.detach().clone() for v in self._variables()]
+            k = min((k, rival), key=lambda i: tried[i][0])
+            margin, _ = self._margin(tried, k)
+            rechecked = recheck
         self.start(k)  # its flip and z0
-        other = [sc for sc, f in zip(scores, facing) if math.cos(f - facing[k]) < 0]  # the body facing the other way
-        self.orientation_margin = (min(other) - best[0]) / max(best[0], 1e-9) if other else float("nan")
-        self._set_variables(values)
-        return h, opt
+        self.orientation_margin = margin
+        self._set_variables(tried[k][1])
+        return tried[k][3], tried[k][2], rechecked
+
+    @staticmethod
+    def _margin(tried, k: int) -> tuple[float, int | None]:
+        """How much better (relative Chamfer) start ``k`` is than the best start facing the other
+        way, and that start's index (nan and None when every start faces the same way)."""
+        other = [i for i, t in enumerate(tried) if math.cos(t[4] - tried[k][4]) < 0]
+        if not other:
+            return float("nan"), None
+        rival = min(other, key=lambda i: tried[i][0])
+        return (tried[rival][0] - tried[k][0]) / max(tried[k][0], 1e-9), rival
 
     def _run(self, opt, iters: int, gen, bar) -> list[float]:
         hist, match = [], None
@@ -437,6 +462,8 @@ class FitState:
     groups: list[dict]
     opt: torch.optim.Optimizer | None = None
     history: list[float] = field(default_factory=list)
+    rechecked: int = 0
+    """Latent steps the orientation probe's recheck ran on the start kept (part of ``iters``)."""
 
 
 def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
@@ -446,7 +473,8 @@ def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
     first start)."""
     probe = min(f.s.flip_probe_iters, f.s.iters)
     if f.s.flip_probe_iters > 0:  # with iters = 0 the starts are compared as they are (no steps)
-        st.history, st.opt = f._probe_flips(st.groups, probe, st.gen, bar)
+        recheck = min(f.s.flip_recheck_iters, f.s.iters - probe)
+        st.history, st.opt, st.rechecked = f._probe_flips(st.groups, probe, recheck, st.gen, bar)
     else:
         f.pick_heading(f.s.headings, st.gen)
         st.opt = torch.optim.Adam(st.groups)
@@ -454,8 +482,9 @@ def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
 
 
 def fit_latent(f: WindowFit, st: FitState, bar) -> FitState:
-    """Stage 2: the paper's fit (eq. 6) of z, beta, offset and yaw, up to ``iters`` steps in all."""
-    st.history += f._run(st.opt, f.s.iters - min(f.s.flip_probe_iters, f.s.iters), st.gen, bar)
+    """Stage 2: the paper's fit (eq. 6) of z, beta, offset and yaw, up to ``iters`` steps in all
+    (those the orientation probe already ran on the start kept included)."""
+    st.history += f._run(st.opt, f.s.iters - min(f.s.flip_probe_iters, f.s.iters) - st.rechecked, st.gen, bar)
     return st
 
 
@@ -544,6 +573,8 @@ def capture(
         raise PrimocapError(f"--refine-iters must be >= 0, got {s.refine_iters}")
     if s.flip_probe_iters < 0:
         raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
+    if s.flip_recheck_iters < 0:
+        raise PrimocapError(f"flip_recheck_iters must be >= 0, got {s.flip_recheck_iters}")
     if not s.floor_weight >= 0:
         raise PrimocapError(f"--floor-weight must be >= 0, got {s.floor_weight}")
     if not 0.0 < s.points_weight < 1.0:

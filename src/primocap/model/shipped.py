@@ -13,10 +13,10 @@ PRIOR = "prior_anny.safetensors"
 ENCODER = "pointcloud_encoder_anny.safetensors"
 """The point-cloud encoder (stage 2), trained into :data:`CAPTURE_PRIOR`'s latent space; it also
 reads each window's heading, horizontal centre and root height."""
-CAPTURE_PRIOR = "prior_anny_capture.safetensors"
-"""The prior whose latent space the shipped encoder maps into (``cpu-m16``, the run before
-:data:`PRIOR`): capture, the benchmark and the demo decode the encoder's codes with it, until an
-encoder is trained into :data:`PRIOR`."""
+CAPTURE_PRIOR = PRIOR
+"""The prior whose latent space the shipped encoder maps into: capture, the benchmark and the demo
+decode the encoder's codes with it. The shipped prior itself; while an encoder is being trained
+into a newer prior, a copy of the older one may ship under its own name."""
 
 
 def asset_path(name: str) -> Path:
