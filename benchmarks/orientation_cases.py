@@ -1,16 +1,17 @@
 """Does capture face the body the right way? Clips from other mocap sources, moving and held still.
 
-    python benchmarks/orientation_cases.py [--encoder CKPT --prior CKPT] [--bvh FILES] [--threads 1]
+    python benchmarks/orientation_cases.py [--encoder CKPT --prior CKPT] [--bvh FILES] [--settings JSON] [--threads 1]
 
 For each clip (default: the CMU dev clips beside the repository and the shipped sample), its
 first 4 s and its first frame held for 4.5 s are synthesized at 1000 points / 10 fps and captured
-with the default settings; prints Chamfer and per-vertex error (mm), the mean root-orientation
+with the default settings (``--settings``: CaptureSettings overrides, JSON); prints Chamfer and per-vertex error (mm), the mean root-orientation
 error (degrees) and the orientation margin of the kept start.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,6 +24,7 @@ def main():
     ap.add_argument("--encoder", default=None)
     ap.add_argument("--prior", default=None)
     ap.add_argument("--bvh", nargs="*", default=None)
+    ap.add_argument("--settings", default="{}", help="CaptureSettings overrides, JSON")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -56,7 +58,7 @@ def main():
                 m.norm,
                 m.body,
                 m.body_full,
-                CaptureSettings(),
+                CaptureSettings(**json.loads(a.settings)),
                 gt["timestamps"],
                 progress=False,
             )

@@ -1,4 +1,4 @@
-"""Optional data-parallel training under ``torchrun`` (gloo on CPU, nccl on GPU).
+"""Optional data-parallel training under ``torchrun`` (gloo: the training tensors live on the CPU).
 
 Without ``torchrun`` (no ``WORLD_SIZE`` in the environment) everything is a no-op: rank 0 of 1.
 Each rank draws its own windows (step * world + rank); rank 0 alone logs and writes files.
@@ -28,7 +28,7 @@ def setup_distributed() -> DistInfo:
     if world <= 1:
         return DistInfo()
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        dist.init_process_group("gloo")  # nccl only reduces CUDA tensors; training runs on the CPU
     return DistInfo(dist.get_rank(), dist.get_world_size())
 
 
