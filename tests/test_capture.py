@@ -1049,3 +1049,47 @@ def test_models_capture_uses_each_priors_normalisation(monkeypatch):
     models.capture(None, None, None)
     models.capture(None, None, None, single_code=True)
     assert seen == [("prior", "encoder", own), ("m1", None, other)]
+
+
+def test_front_back_recheck_decides_a_near_tie(_dec, monkeypatch):
+    """Scripted fitted Chamfers: after the probe the first start leads the best start facing the
+    other way by 0.2 % (a near tie); both go on for ``flip_recheck_iters`` steps, where the other
+    does better, so it is kept, with the margin of the recheck. With the recheck off, or a margin
+    above ``margin_warn``, the first comparison stands."""
+    from primocap.capture.capture import WindowFit
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    seq, _ = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=100, fps=10.0, duration=1.0, seed=0))
+    enc = _encoder_reading(prior, 0.5, (0.0, 0.0))
+    idx = np.arange(seq.num_frames)
+
+    def fit(script, **kw):
+        s = CaptureSettings(headings=1, iters=40, flip_probe_iters=20, surface_samples=100, **kw)
+        f = WindowFit(
+            prior, enc, _dec, Normalisation(), seq, idx, float(seq.timestamps[0]), float(seq.timestamps[-1]), s
+        )
+        calls = []
+
+        def run(self, opt, iters, gen, bar):
+            calls.append(iters)
+            return [script[len(calls) - 1]] * iters
+
+        monkeypatch.setattr(WindowFit, "_run", run)
+        h, _, rechecked = f._probe_flips([{"params": f._variables()}], 20, s.flip_recheck_iters, None, None)
+        return f, calls, rechecked, h
+
+    # starts: reading 1 (facing h), reading 2 (h + pi), reading 1 turned round (h + pi)
+    near_tie = [10.0, 10.02, 10.5, 12.0, 9.0]
+    f, calls, rechecked, h = fit(near_tie)
+    assert calls == [20, 20, 20, 20, 20] and rechecked == 20 and len(h) == 40
+    assert f.flip == f.starts[1][3] and torch.equal(f.z0, f.starts[1][0])  # reading 2 kept
+    assert f.orientation_margin == pytest.approx((12.0 - 9.0) / 9.0)
+    f, calls, rechecked, _ = fit(near_tie, flip_recheck_iters=0)
+    assert calls == [20, 20, 20] and rechecked == 0 and torch.equal(f.z0, f.starts[0][0])
+    assert f.orientation_margin == pytest.approx(0.002)
+    f, calls, rechecked, _ = fit([10.0, 11.0, 12.0])  # a 10 % margin: no recheck
+    assert calls == [20, 20, 20] and rechecked == 0 and torch.equal(f.z0, f.starts[0][0])
