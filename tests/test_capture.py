@@ -974,9 +974,9 @@ def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
         {"refine_iters": 0},
         {"iters": 1, "flip_probe_iters": 5},
         {"unfold": False},
-        {"margin_warn": 1e9},
-        {"margin_warn": 1e9, "flip_recheck_iters": 0},
-        {"margin_warn": 1e9, "iters": 3},
+        {"flip_recheck_margin": 1e9},
+        {"flip_recheck_margin": 1e9, "flip_recheck_iters": 0},
+        {"flip_recheck_margin": 1e9, "iters": 3},
     ],
 )
 def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
@@ -987,7 +987,7 @@ def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
     from primocap.capture.capture import STAGES, WindowFit, stage_steps, start_count, unfold_joints
 
     prior, enc, norm, _ = models
-    base = {"iters": 4, "refine_iters": 3, "flip_probe_iters": 2, "unfold_probe_iters": 1, "margin_warn": 0.0}
+    base = {"iters": 4, "refine_iters": 3, "flip_probe_iters": 2, "unfold_probe_iters": 1, "flip_recheck_margin": 0.0}
     s = replace(CaptureSettings(**{**base, **kw}), surface_samples=200, fit_points=100)
     f = WindowFit(prior, enc, _dec, norm, seq, np.arange(seq.num_frames), seq.timestamps[0], seq.timestamps[-1], s)
     steps = stage_steps(s, start_count(enc, s), 2 ** len(unfold_joints(_dec, s.unfold_labels)))
@@ -1005,7 +1005,7 @@ def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
     hist = f.optimise(bar)
     assert list(steps) == [stage.__name__ for stage in STAGES]
     probe = min(s.flip_probe_iters, s.iters)
-    recheck = min(s.flip_recheck_iters, s.iters - probe) if s.margin_warn > 1 and probe > 0 else 0
+    recheck = min(s.flip_recheck_iters, s.iters - probe) if s.flip_recheck_margin > 1 and probe > 0 else 0
     assert bar.n == bar.total == sum(steps.values()) + recheck
     assert len(hist) == s.iters + s.refine_iters
 
@@ -1055,7 +1055,7 @@ def test_front_back_recheck_decides_a_near_tie(_dec, monkeypatch):
     """Scripted fitted Chamfers: after the probe the first start leads the best start facing the
     other way by 0.2 % (a near tie); both go on for ``flip_recheck_iters`` steps, where the other
     does better, so it is kept, with the margin of the recheck. With the recheck off, or a margin
-    above ``margin_warn``, the first comparison stands."""
+    above ``flip_recheck_margin``, the first comparison stands."""
     from primocap.capture.capture import WindowFit
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.config import preset

@@ -393,7 +393,7 @@ class WindowFit:
         """Fit ``iters`` steps from each front/back starting hypothesis (the encoder's two readings,
         or the decoded body and it turned by pi about its root); keep the one with the lower mean
         Chamfer over its last steps. When it beat the best hypothesis facing the other way by less
-        than ``margin_warn``, both go on for ``recheck`` more steps and are compared again.
+        than ``flip_recheck_margin``, both go on for ``recheck`` more steps and are compared again.
         -> (history, optimiser, rechecked steps of the one kept)."""
         tried = []  # per start: [score, variables, optimiser, history, facing]
         for k in range(len(self.starts)):
@@ -409,7 +409,7 @@ class WindowFit:
         k = min(range(len(tried)), key=lambda i: tried[i][0])
         margin, rival = self._margin(tried, k)
         rechecked = 0
-        if recheck > 0 and rival is not None and margin < self.s.margin_warn:
+        if recheck > 0 and rival is not None and margin < self.s.flip_recheck_margin:
             if bar is not None:  # the runner-up's steps are beyond the planned total
                 bar.total += recheck
             for i in (k, rival):
@@ -575,6 +575,8 @@ def capture(
         raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
     if s.flip_recheck_iters < 0:
         raise PrimocapError(f"flip_recheck_iters must be >= 0, got {s.flip_recheck_iters}")
+    if not s.flip_recheck_margin >= 0:
+        raise PrimocapError(f"flip_recheck_margin must be >= 0, got {s.flip_recheck_margin}")
     if not s.floor_weight >= 0:
         raise PrimocapError(f"--floor-weight must be >= 0, got {s.floor_weight}")
     if not 0.0 < s.points_weight < 1.0:

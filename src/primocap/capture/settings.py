@@ -36,9 +36,11 @@ class CaptureSettings:
     whom the encoder reads as walking forwards the other way)."""
     flip_recheck_iters: int = 20
     """When the front/back probe's winner beat the best hypothesis facing the other way by less
-    than ``margin_warn``, both go on for this many more latent steps before one is kept (taken
-    from the latent fit's ``iters``; the runner-up's steps are extra). A near tie after the probe's
-    first steps is often decided by the next ones (0: keep the first comparison)."""
+    than ``flip_recheck_margin``, both go on for this many more latent steps before one is kept
+    (taken from the latent fit's ``iters``; the runner-up's steps are extra). A near tie after the
+    probe's first steps is often decided by the next ones (0: keep the first comparison)."""
+    flip_recheck_margin: float = 0.05
+    """The front/back margin (a fraction of the winner's Chamfer) under which the probe rechecks."""
     margin_warn: float = 0.05
     """Warn (stderr) when the front/back hypothesis kept beat the other by less than this
     fraction of its Chamfer: the orientation of that window is then not to be trusted."""
