@@ -1091,5 +1091,5 @@ def test_front_back_recheck_decides_a_near_tie(_dec, monkeypatch):
     f, calls, rechecked, _ = fit(near_tie, flip_recheck_iters=0)
     assert calls == [20, 20, 20] and rechecked == 0 and torch.equal(f.z0, f.starts[0][0])
     assert f.orientation_margin == pytest.approx(0.002)
-    f, calls, rechecked, _ = fit([10.0, 11.0, 12.0])  # a 10 % margin: no recheck
+    f, calls, rechecked, _ = fit([10.0, 12.0, 13.0])  # a 20 % margin: no recheck
     assert calls == [20, 20, 20] and rechecked == 0 and torch.equal(f.z0, f.starts[0][0])

@@ -39,8 +39,9 @@ class CaptureSettings:
     than ``flip_recheck_margin``, both go on for this many more latent steps before one is kept
     (taken from the latent fit's ``iters``; the runner-up's steps are extra). A near tie after the
     probe's first steps is often decided by the next ones (0: keep the first comparison)."""
-    flip_recheck_margin: float = 0.05
-    """The front/back margin (a fraction of the winner's Chamfer) under which the probe rechecks."""
+    flip_recheck_margin: float = 0.1
+    """The front/back margin (a fraction of the winner's Chamfer) under which the probe rechecks
+    (a wrong facing has been seen to win the first comparison by 8 %)."""
     margin_warn: float = 0.05
     """Warn (stderr) when the front/back hypothesis kept beat the other by less than this
     fraction of its Chamfer: the orientation of that window is then not to be trusted."""
