@@ -272,7 +272,7 @@ def _nn_kdtree(
 
     def frame(t: int) -> None:  # each frame writes its own rows; cKDTree releases the GIL
         p, q = P_np[t, : lp[t]], Q_np[t, : lq[t]]
-        # trees queried once: split at the midpoint, not the median (build and query ~15 % faster, same pairs)
+        # trees queried once: split at the midpoint, which builds faster than the median (same exact pairs)
         if need_pq:
             idx_pq[t, : lp[t]] = cKDTree(q, balanced_tree=False).query(p, k=1)[1]
         if need_qp:
