@@ -225,3 +225,20 @@ def test_cli_capture_y_up_and_tilted_clouds_match_z_up(tmp_path):
             for a, b in zip(verts[name], verts["z"])
         ]
         assert np.mean(cd) < bound, (name, np.mean(cd))
+
+
+def test_person_cluster_splits_a_cluster_too_wide_for_a_person():
+    """A person (a 1.7 m cylinder) whom a box within the linkage joins to a long bar (the union
+    3 m wide) and a smaller box elsewhere: the wide union is split at a finer linkage and the
+    person is kept, not the lone box (which was kept when wide clusters were only skipped)."""
+    from primocap.geometry.scene import person_cluster
+
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 2 * np.pi, 1000)
+    person = np.c_[0.2 * np.cos(a), 0.2 * np.sin(a), rng.uniform(0, 1.7, 1000)]
+    box = rng.uniform(0, 0.3, (100, 3)) + [0.6, -0.15, 0.2]  # 0.4 m from the person
+    bar = np.c_[np.linspace(1.3, 2.8, 150), np.zeros(150), np.full(150, 0.5)]  # 0.4 m from the box
+    lone = rng.uniform(0, 0.3, (200, 3)) + [0.0, 5.0, 0.0]
+    pts = np.concatenate([person, box, bar, lone])
+    keep = person_cluster(pts, 0.5, np.random.default_rng(1))
+    assert keep[:1000].all() and not keep[1000:].any()

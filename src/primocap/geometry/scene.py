@@ -131,11 +131,14 @@ def person_cluster(
     sub = np.arange(n) if n <= max_points else np.sort(rng.choice(n, max_points, replace=False))
     p = points[sub]
     tree = cKDTree(p)
-    if len(p) > 1:  # sparse clouds link further: three times the typical spacing of their points
-        link_m = max(link_m, 3.0 * float(np.median(tree.query(p, k=2)[0][:, 1])))
+    spacing = 3.0 * float(np.median(tree.query(p, k=2)[0][:, 1])) if len(p) > 1 else link_m
+    link_m = max(link_m, spacing)  # sparse clouds link further: three times the typical spacing of their points
     pairs = tree.query_pairs(link_m, output_type="ndarray")
     g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(p), len(p)))
     k, lab = connected_components(g, directed=False)
+    # a cluster too wide for a person (a wall; or a person whom a box within the linkage joins to
+    # something further) is split at half the linkage, down to the points' own spacing
+    lab, k = _split_wide(p, lab, k, link_m, spacing, max_extent_m)
     sizes = np.bincount(lab, minlength=k)
     best = None
     for c in np.argsort(-sizes):
@@ -147,6 +150,34 @@ def person_cluster(
         best = int(np.argmax(sizes))
     _, nearest = tree.query(points)
     return lab[nearest] == best
+
+
+def _split_wide(p, lab, k, link_m, spacing, max_extent_m):
+    """Labels (N,) of ``k`` single-linkage clusters -> the same with every cluster wider than
+    ``max_extent_m`` re-clustered at half the linkage (recursively, while the linkage stays above
+    ``spacing``) -> (labels, count)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    half = link_m / 2
+    if half < spacing:
+        return lab, k
+    out, n = np.empty_like(lab), 0
+    for c in range(k):
+        idx = np.flatnonzero(lab == c)
+        q = p[idx]
+        if len(q) > 1 and (q[:, :2].max(0) - q[:, :2].min(0)).max() > max_extent_m:
+            pairs = cKDTree(q).query_pairs(half, output_type="ndarray")
+            g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(q), len(q)))
+            kk, sub = connected_components(g, directed=False)
+            sub, kk = _split_wide(q, sub, kk, half, spacing, max_extent_m)
+            out[idx] = sub + n
+            n += kk
+        else:
+            out[idx] = n
+            n += 1
+    return out, n
 
 
 class SceneCleaner:
