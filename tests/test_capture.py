@@ -1079,17 +1079,17 @@ def test_front_back_recheck_decides_a_near_tie(_dec, monkeypatch):
             return [script[len(calls) - 1]] * iters
 
         monkeypatch.setattr(WindowFit, "_run", run)
-        h, _, rechecked = f._probe_flips([{"params": f._variables()}], 20, s.flip_recheck_iters, None, None)
-        return f, calls, rechecked, h
+        h, _ = f._probe_flips([{"params": f._variables()}], 20, s.flip_recheck_iters, None, None)
+        return f, calls, h
 
     # starts: reading 1 (facing h), reading 2 (h + pi), reading 1 turned round (h + pi)
     near_tie = [10.0, 10.02, 10.5, 12.0, 9.0]
-    f, calls, rechecked, h = fit(near_tie)
-    assert calls == [20, 20, 20, 20, 20] and rechecked == 20 and len(h) == 40
+    f, calls, h = fit(near_tie)
+    assert calls == [20, 20, 20, 20, 20] and len(h) == 40  # the kept start's probe and recheck steps
     assert f.flip == f.starts[1][3] and torch.equal(f.z0, f.starts[1][0])  # reading 2 kept
     assert f.orientation_margin == pytest.approx((12.0 - 9.0) / 9.0)
-    f, calls, rechecked, _ = fit(near_tie, flip_recheck_iters=0)
-    assert calls == [20, 20, 20] and rechecked == 0 and torch.equal(f.z0, f.starts[0][0])
+    f, calls, h = fit(near_tie, flip_recheck_iters=0)
+    assert calls == [20, 20, 20] and len(h) == 20 and torch.equal(f.z0, f.starts[0][0])
     assert f.orientation_margin == pytest.approx(0.002)
-    f, calls, rechecked, _ = fit([10.0, 12.0, 13.0])  # a 20 % margin: no recheck
-    assert calls == [20, 20, 20] and rechecked == 0 and torch.equal(f.z0, f.starts[0][0])
+    f, calls, h = fit([10.0, 12.0, 13.0])  # a 20 % margin: no recheck
+    assert calls == [20, 20, 20] and len(h) == 20 and torch.equal(f.z0, f.starts[0][0])

@@ -394,8 +394,8 @@ class WindowFit:
         or the decoded body and it turned by pi about its root); keep the one with the lower mean
         Chamfer over its last steps. When it beat the best hypothesis facing the other way by less
         than ``flip_recheck_margin``, both go on for ``recheck`` more steps and are compared again.
-        -> (history, optimiser, rechecked steps of the one kept)."""
-        tried = []  # per start: [score, variables, optimiser, history, facing]
+        -> (history of the one kept, its optimiser)."""
+        tried = []
         for k in range(len(self.starts)):
             self.start(k)
             with self.coarse():
@@ -403,39 +403,27 @@ class WindowFit:
                 opt = torch.optim.Adam(groups)
                 h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:])) if h else cd * 1000
-            tried.append(
-                [score, [v.detach().clone() for v in self._variables()], opt, h, float(self.yaw.detach()) + self.flip]
-            )
-        k = min(range(len(tried)), key=lambda i: tried[i][0])
-        margin, rival = self._margin(tried, k)
-        rechecked = 0
+            tried.append(_Tried(score, self._snapshot(), opt, h, float(self.yaw.detach()) + self.flip))
+        k = min(range(len(tried)), key=lambda i: tried[i].score)
+        margin, rival = _margin(tried, k)
         if recheck > 0 and rival is not None and margin < self.s.flip_recheck_margin:
             if bar is not None:  # the runner-up's steps are beyond the planned total
                 bar.total += recheck
-            for i in (k, rival):
+            for t, i in ((tried[k], k), (tried[rival], rival)):
                 self.start(i)
-                self._set_variables(tried[i][1])
+                self._set_variables(t.values)
                 with self.coarse():
-                    tried[i][3] = tried[i][3] + self._run(tried[i][2], recheck, gen, bar)
-                tried[i][0] = float(np.mean(tried[i][3][-3:]))
-                tried[i][1] = [v.detach().clone() for v in self._variables()]
-            k = min((k, rival), key=lambda i: tried[i][0])
-            margin, _ = self._margin(tried, k)
-            rechecked = recheck
+                    t.history = t.history + self._run(t.opt, recheck, gen, bar)
+                t.score, t.values = float(np.mean(t.history[-3:])), self._snapshot()
+            k = min((k, rival), key=lambda i: tried[i].score)
+            margin, _ = _margin(tried, k)
         self.start(k)  # its flip and z0
         self.orientation_margin = margin
-        self._set_variables(tried[k][1])
-        return tried[k][3], tried[k][2], rechecked
+        self._set_variables(tried[k].values)
+        return tried[k].history, tried[k].opt
 
-    @staticmethod
-    def _margin(tried, k: int) -> tuple[float, int | None]:
-        """How much better (relative Chamfer) start ``k`` is than the best start facing the other
-        way, and that start's index (nan and None when every start faces the same way)."""
-        other = [i for i, t in enumerate(tried) if math.cos(t[4] - tried[k][4]) < 0]
-        if not other:
-            return float("nan"), None
-        rival = min(other, key=lambda i: tried[i][0])
-        return (tried[rival][0] - tried[k][0]) / max(tried[k][0], 1e-9), rival
+    def _snapshot(self) -> list[torch.Tensor]:
+        return [v.detach().clone() for v in self._variables()]
 
     def _run(self, opt, iters: int, gen, bar) -> list[float]:
         hist, match = [], None
@@ -452,6 +440,28 @@ class WindowFit:
 
 
 @dataclass
+class _Tried:
+    """A front/back start of the orientation probe: its score (mean fitted Chamfer of its last
+    steps, mm), fitted variables, optimiser, per-step history (mm) and facing (radians)."""
+
+    score: float
+    values: list[torch.Tensor]
+    opt: torch.optim.Optimizer
+    history: list[float]
+    facing: float
+
+
+def _margin(tried: list[_Tried], k: int) -> tuple[float, int | None]:
+    """How much better (relative Chamfer) start ``k`` is than the best start facing the other
+    way, and that start's index (nan and None when every start faces the same way)."""
+    other = [i for i, t in enumerate(tried) if math.cos(t.facing - tried[k].facing) < 0]
+    if not other:
+        return float("nan"), None
+    rival = min(other, key=lambda i: tried[i].score)
+    return (tried[rival].score - tried[k].score) / max(tried[k].score, 1e-9), rival
+
+
+@dataclass
 class FitState:
     """What one fitting stage of a window hands to the next (the fitted variables live on the
     :class:`WindowFit`): the random generator of the surface samples, the optimiser's parameter
@@ -462,8 +472,6 @@ class FitState:
     groups: list[dict]
     opt: torch.optim.Optimizer | None = None
     history: list[float] = field(default_factory=list)
-    rechecked: int = 0
-    """Latent steps the orientation probe's recheck ran on the start kept (part of ``iters``)."""
 
 
 def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
@@ -474,7 +482,7 @@ def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
     probe = min(f.s.flip_probe_iters, f.s.iters)
     if f.s.flip_probe_iters > 0:  # with iters = 0 the starts are compared as they are (no steps)
         recheck = min(f.s.flip_recheck_iters, f.s.iters - probe)
-        st.history, st.opt, st.rechecked = f._probe_flips(st.groups, probe, recheck, st.gen, bar)
+        st.history, st.opt = f._probe_flips(st.groups, probe, recheck, st.gen, bar)
     else:
         f.pick_heading(f.s.headings, st.gen)
         st.opt = torch.optim.Adam(st.groups)
@@ -483,8 +491,8 @@ def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
 
 def fit_latent(f: WindowFit, st: FitState, bar) -> FitState:
     """Stage 2: the paper's fit (eq. 6) of z, beta, offset and yaw, up to ``iters`` steps in all
-    (those the orientation probe already ran on the start kept included)."""
-    st.history += f._run(st.opt, f.s.iters - min(f.s.flip_probe_iters, f.s.iters) - st.rechecked, st.gen, bar)
+    (those the orientation probe ran on the start kept, its recheck included, count)."""
+    st.history += f._run(st.opt, f.s.iters - len(st.history), st.gen, bar)
     return st
 
 

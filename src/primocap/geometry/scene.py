@@ -121,8 +121,6 @@ def person_cluster(
     times the median spacing of the points where that is larger) whose horizontal extent stays
     under ``max_extent_m`` (walls and room furniture are wider; a tall person with raised arms
     is not); clustering runs on at most ``max_points`` of them, the rest follow their nearest."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
     n = len(points)
@@ -131,19 +129,13 @@ def person_cluster(
     sub = np.arange(n) if n <= max_points else np.sort(rng.choice(n, max_points, replace=False))
     p = points[sub]
     tree = cKDTree(p)
-    spacing = 3.0 * float(np.median(tree.query(p, k=2)[0][:, 1])) if len(p) > 1 else link_m
-    link_m = max(link_m, spacing)  # sparse clouds link further: three times the typical spacing of their points
-    pairs = tree.query_pairs(link_m, output_type="ndarray")
-    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(p), len(p)))
-    k, lab = connected_components(g, directed=False)
-    # a cluster too wide for a person (a wall; or a person whom a box within the linkage joins to
-    # something further) is split at half the linkage, down to the points' own spacing
-    lab, k = _split_wide(p, lab, k, link_m, spacing, max_extent_m)
+    # sparse clouds link further: three times the typical spacing of their points
+    min_link = 3.0 * float(np.median(tree.query(p, k=2)[0][:, 1])) if len(p) > 1 else link_m
+    lab, k = _clusters(p, max(link_m, min_link), min_link, max_extent_m, tree)
     sizes = np.bincount(lab, minlength=k)
     best = None
     for c in np.argsort(-sizes):
-        q = p[lab == c]
-        if (q[:, :2].max(0) - q[:, :2].min(0)).max() <= max_extent_m:
+        if _width(p[lab == c]) <= max_extent_m:
             best = c
             break
     if best is None:
@@ -152,26 +144,29 @@ def person_cluster(
     return lab[nearest] == best
 
 
-def _split_wide(p, lab, k, link_m, spacing, max_extent_m):
-    """Labels (N,) of ``k`` single-linkage clusters -> the same with every cluster wider than
-    ``max_extent_m`` re-clustered at half the linkage (recursively, while the linkage stays above
-    ``spacing``) -> (labels, count)."""
+def _width(q: np.ndarray) -> float:
+    """Horizontal extent (m) of (N, 3) points: the larger of their x and y ranges."""
+    return float((q[:, :2].max(0) - q[:, :2].min(0)).max())
+
+
+def _clusters(p, link_m: float, min_link: float, max_extent_m: float, tree=None) -> tuple[np.ndarray, int]:
+    """Single-linkage clusters of (N, 3) points at ``link_m`` -> (labels (N,), count). A cluster
+    too wide for a person (a wall; or a person whom a box within the linkage joins to something
+    further) is split at half the linkage, recursively while that stays above ``min_link``."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    half = link_m / 2
-    if half < spacing:
+    pairs = (cKDTree(p) if tree is None else tree).query_pairs(link_m, output_type="ndarray")
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(p), len(p)))
+    k, lab = connected_components(g, directed=False)
+    if link_m / 2 < min_link:
         return lab, k
     out, n = np.empty_like(lab), 0
     for c in range(k):
         idx = np.flatnonzero(lab == c)
-        q = p[idx]
-        if len(q) > 1 and (q[:, :2].max(0) - q[:, :2].min(0)).max() > max_extent_m:
-            pairs = cKDTree(q).query_pairs(half, output_type="ndarray")
-            g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(q), len(q)))
-            kk, sub = connected_components(g, directed=False)
-            sub, kk = _split_wide(q, sub, kk, half, spacing, max_extent_m)
+        if len(idx) > 1 and _width(p[idx]) > max_extent_m:
+            sub, kk = _clusters(p[idx], link_m / 2, min_link, max_extent_m)
             out[idx] = sub + n
             n += kk
         else:
