@@ -23,8 +23,7 @@ def test_torchrun_two_processes(sample_cache, tmp_path):
         torchrun,
         "--nproc_per_node",
         "2",
-        "--master_port",
-        "29533",
+        "--standalone",  # rendezvous on a free port: no clash with another run on the machine
         "-m",
         "primocap.cli",
         "train",
@@ -50,7 +49,11 @@ def test_torchrun_two_processes(sample_cache, tmp_path):
         "--val-every",
         "100",
     ]
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    try:
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    except subprocess.TimeoutExpired as e:  # fail with what the ranks printed, not a bare timeout
+        tail = (e.stderr or b"")[-3000:]
+        pytest.fail(f"torchrun did not finish in 240 s; stderr tail:\n{tail!r}")
     assert r.returncode == 0, r.stderr[-2000:]
     steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert steps == [2, 4]
