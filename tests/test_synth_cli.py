@@ -171,7 +171,21 @@ def test_evaluate_ground_truth_against_itself(synth_dir, capsys):
     out = last_json(capsys.readouterr().out)
     assert out["chamfer_mm"] < 1e-3
     assert out["vertex_error_mm"] < 1e-3 and out["mpjpe_mm"] < 1e-3 and out["vertex_error_area_mm"] < 1e-3
+    assert out["root_deg"] < 0.05  # float32 rotations: the angle near 0 is ill-conditioned
     assert out["frames"] == N_GT
+
+
+def test_evaluate_turned_result_reports_the_root_angle(synth_dir, tmp_path, capsys):
+    """A result turned by 150 degrees about the vertical reads 150 in ``root_deg``."""
+    gt = synth_dir / "ground_truth.npz"
+    m = Motion.load(gt)
+    a = np.radians(150)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], np.float32)
+    m.rotations = m.rotations.copy()
+    m.rotations[:, 0] = Rz @ m.rotations[:, 0]
+    capsys.readouterr()
+    assert main(["evaluate", str(m.save(tmp_path / "turned.npz")), "--gt", str(gt), "--json"]) == 0
+    assert last_json(capsys.readouterr().out)["root_deg"] == pytest.approx(150.0, abs=0.1)
 
 
 def test_evaluate_shifted_result(synth_dir, tmp_path, capsys):
@@ -391,6 +405,7 @@ def test_synth_shape_phenotypes_and_random(clip, synth_dir, tmp_path, capsys):
     )
     out = last_json(capsys.readouterr().out)
     assert out["height_error_mm"] > 100
+    assert out["root_deg"] < 0.05  # the same motion on another body
     a = np.load(synth(clip, tmp_path / "r1", "--seed", "3", "--shape", "random") / "ground_truth.npz")["shape"]
     b = np.load(synth(clip, tmp_path / "r2", "--seed", "3", "--shape", "random") / "ground_truth.npz")["shape"]
     c = np.load(synth(clip, tmp_path / "r3", "--seed", "4", "--shape", "random") / "ground_truth.npz")["shape"]

@@ -425,17 +425,28 @@ class WindowFit:
     def _snapshot(self) -> list[torch.Tensor]:
         return [v.detach().clone() for v in self._variables()]
 
-    def _run(self, opt, iters: int, gen, bar) -> list[float]:
-        hist, match = [], None
-        for i in range(iters):  # the samples and their pairs are kept for match_every steps
-            cd, total, match = self.loss(gen, match if i % self.s.match_every else None)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            opt.step()
-            hist.append(cd.item() * 1000)
-            if bar is not None:
-                bar.update()
-                bar.set_postfix(chamfer_mm=f"{hist[-1]:.1f}")
+    def _run(self, opt, iters: int, gen, bar, decay: float = 1.0) -> list[float]:
+        """``iters`` optimiser steps -> the fitted Chamfer (mm) of each. With ``decay`` < 1 the
+        learning rates fall along a half cosine from their values to ``decay`` times them (and are
+        restored afterwards: the groups are shared with later optimisers)."""
+        hist, match, base = [], None, [g["lr"] for g in opt.param_groups]
+        try:
+            for i in range(iters):  # the samples and their pairs are kept for match_every steps
+                if decay < 1:
+                    c = decay + (1 - decay) * 0.5 * (1 + math.cos(math.pi * i / max(iters - 1, 1)))
+                    for g, lr in zip(opt.param_groups, base):
+                        g["lr"] = lr * c
+                cd, total, match = self.loss(gen, match if i % self.s.match_every else None)
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                opt.step()
+                hist.append(cd.item() * 1000)
+                if bar is not None:
+                    bar.update()
+                    bar.set_postfix(chamfer_mm=f"{hist[-1]:.1f}")
+        finally:
+            for g, lr in zip(opt.param_groups, base):
+                g["lr"] = lr
         return hist
 
 
@@ -492,7 +503,8 @@ def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
 def fit_latent(f: WindowFit, st: FitState, bar) -> FitState:
     """Stage 2: the paper's fit (eq. 6) of z, beta, offset and yaw, up to ``iters`` steps in all
     (those the orientation probe ran on the start kept, its recheck included, count)."""
-    st.history += f._run(st.opt, f.s.iters - len(st.history), st.gen, bar)
+    last = f.s.refine_iters <= 0
+    st.history += f._run(st.opt, f.s.iters - len(st.history), st.gen, bar, decay=f.s.lr_final if last else 1.0)
     return st
 
 
@@ -503,7 +515,7 @@ def refine(f: WindowFit, st: FitState, bar) -> FitState:
         f.use_residual = True
         st.groups.append({"params": [f.dpose, f.dtrans], "lr": f.s.lr_residual})
         h, st.opt = f._probe_unfold(st.groups, min(f.s.unfold_probe_iters, f.s.refine_iters), st.gen, bar)
-        st.history += h + f._run(st.opt, f.s.refine_iters - len(h), st.gen, bar)
+        st.history += h + f._run(st.opt, f.s.refine_iters - len(h), st.gen, bar, decay=f.s.lr_final)
     return st
 
 

@@ -92,6 +92,10 @@ class CaptureSettings:
     """Knot spacing of the residual, seconds (never finer than the input frame spacing)."""
     lr_residual: float = 0.02
     """Adam learning rate of the residual (radians, and metres / 10 for the offset)."""
+    lr_final: float = 1.0
+    """The learning rates of the window's last fitting stage (the refinement, or the latent fit
+    without one) fall along a half cosine to this fraction of their values over its steps, so the
+    fit settles instead of jittering by a step's size around its minimum (1: constant rates)."""
     residual_weight: float = 1e-4
     """Weight of the mean squared residual rotation (rad^2)."""
     smooth_weight: float = 1e-2

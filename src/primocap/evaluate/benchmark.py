@@ -20,7 +20,6 @@ from tqdm import tqdm
 from primocap.capture.capture import CaptureSettings
 from primocap.errors import PrimocapError
 from primocap.evaluate.models import Models
-from primocap.geometry.rotations import rotation_angle
 
 #: the paper's Table 1 (Chamfer, mm): {method: {(points, fps): value}}
 PAPER_TABLE1 = {
@@ -90,24 +89,16 @@ REALISTIC = dict(noise_mm=5.0, outliers=0.02, views=4, floor=True, clutter=3, sh
 
 
 def score(result: dict, gt: dict, body_full) -> dict:
-    from primocap.evaluate.evaluate import surface_chamfer_mm
-    from primocap.evaluate.metrics import area_vertex_error_mm, vertex_error_mm
+    """Surface metrics (:func:`primocap.evaluate.evaluate.surface_scores`) of a capture's
+    ``rotations``, ``trans`` and ``shape`` at the ground truth's timestamps."""
+    from primocap.evaluate.evaluate import surface_scores
 
     R = torch.as_tensor(result["rotations"])
     T = torch.as_tensor(result["trans"])
     sh = torch.as_tensor(result["shape"])[None]
     with torch.no_grad():
         V = torch.cat([body_full(sh, R[a : a + 64], T[a : a + 64]).vertices for a in range(0, len(R), 64)])
-        h = body_full.height(torch.stack([sh[0].float(), torch.as_tensor(gt["shape"], dtype=torch.float32)]))
-    gt_v = torch.as_tensor(gt["vertices"])
-    root_angle = rotation_angle(R[:, 0].double(), torch.as_tensor(gt["rotations"][:, 0], dtype=torch.float64))
-    return {
-        "root_deg": float(torch.rad2deg(root_angle).mean()),
-        "chamfer_mm": surface_chamfer_mm(V, gt_v, body_full.faces(), gt["faces"]),
-        "vertex_error_mm": vertex_error_mm(V, gt_v),
-        "vertex_error_area_mm": area_vertex_error_mm(V, gt_v, body_full.faces()),
-        "height_error_mm": float((h[0] - h[1]).abs() * 1000),
-    }
+    return surface_scores(V, R[:, 0], result["shape"], gt, body_full)
 
 
 def benchmark(

@@ -12,7 +12,9 @@ ground-truth timestamps (the result is resampled there: SLERP / linear):
   over the body surface (Anny's dense fingers and face would otherwise dominate);
 - ``mpjpe_mm``: mean per-joint position error over the joints both bodies share by name;
 - ``height_error_mm``: |standing height (rest-pose mesh) of the result's shape - the truth's|
-  (same body model only, else null).
+  (same body model only, else null);
+- ``root_deg``: mean geodesic angle between the result's and the truth's root orientations, in
+  degrees (same body model only, else null): a body fitted back to front reads about 180.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from primocap.body.registry import BodyArgs, load_body
 from primocap.data.motion import Motion, load_npz
 from primocap.errors import PrimocapError
 from primocap.evaluate.metrics import area_vertex_error_mm, chamfer_mm, mpjpe_mm, vertex_error_mm
+from primocap.geometry.rotations import rotation_angle
 from primocap.geometry.sampling import interpolate_barycentric, sample_surface_barycentric
 
 SURFACE_SAMPLES = 10000
@@ -85,22 +88,8 @@ def evaluate(result_path: str | Path, gt_path: str | Path, body=None, body_args:
         raise PrimocapError(f"result joints do not match body model {body.body_id}", result_path)
     m = res.interpolate(gt["timestamps"])
     v, j = decode_vertices(body, m)
-    gt_v = torch.as_tensor(gt["vertices"], dtype=torch.float32)
-    same_body = str(gt["body_model"]) == res.body_id and v.shape == gt_v.shape
-    out = {
-        "chamfer_mm": surface_chamfer_mm(v, gt_v, body.faces(), gt["faces"]),
-        "vertex_error_mm": vertex_error_mm(v, gt_v) if same_body else None,
-        "vertex_error_area_mm": area_vertex_error_mm(v, gt_v, body.faces()) if same_body else None,
-        "height_error_mm": None,
-    }
-    if same_body and "shape" in gt:
-        with torch.no_grad():
-            h = body.height(
-                torch.stack(
-                    [torch.as_tensor(res.shape, dtype=torch.float32), torch.as_tensor(gt["shape"], dtype=torch.float32)]
-                )
-            )
-        out["height_error_mm"] = float((h[0] - h[1]).abs() * 1000)
+    same_body = str(gt["body_model"]) == res.body_id
+    out = surface_scores(v, m.rotations[:, 0], res.shape, gt, body, same_body)
     gt_names = [str(n) for n in gt["joint_names"]]
     common = [n for n in body.joint_names if n in gt_names]
     if common:
@@ -110,6 +99,33 @@ def evaluate(result_path: str | Path, gt_path: str | Path, body=None, body_args:
     else:
         out["mpjpe_mm"] = None
     out["frames"] = int(len(gt["timestamps"]))
+    return out
+
+
+def surface_scores(v, root_rotations, shape, gt: dict, body, same_body: bool = True) -> dict:
+    """The surface metrics of a result's vertices ``v`` (T, V, 3) at the ground truth's timestamps:
+    ``chamfer_mm``, and where the result is on the ground truth's body (``same_body``, and the
+    same vertex count) ``vertex_error_mm``, ``vertex_error_area_mm``, ``height_error_mm`` (from
+    ``shape``) and ``root_deg`` (from ``root_rotations`` (T, 3, 3)); None where they do not apply."""
+    gt_v = torch.as_tensor(gt["vertices"], dtype=torch.float32)
+    same_body = same_body and v.shape == gt_v.shape
+    out = {
+        "chamfer_mm": surface_chamfer_mm(v, gt_v, body.faces(), gt["faces"]),
+        "vertex_error_mm": vertex_error_mm(v, gt_v) if same_body else None,
+        "vertex_error_area_mm": area_vertex_error_mm(v, gt_v, body.faces()) if same_body else None,
+        "height_error_mm": None,
+        "root_deg": None,
+    }
+    if same_body and "rotations" in gt:
+        angle = rotation_angle(
+            torch.as_tensor(root_rotations, dtype=torch.float64),
+            torch.as_tensor(gt["rotations"][:, 0], dtype=torch.float64),
+        )
+        out["root_deg"] = float(torch.rad2deg(angle).mean())
+    if same_body and "shape" in gt:
+        with torch.no_grad():
+            h = body.height(torch.stack([torch.as_tensor(x, dtype=torch.float32) for x in (shape, gt["shape"])]))
+        out["height_error_mm"] = float((h[0] - h[1]).abs() * 1000)
     return out
 
 
