@@ -316,6 +316,43 @@ def test_match_every_keeps_the_samples_and_pairs_between_searches(models, seq, _
     assert float(kept) >= float(fresh) - 1e-9 and float(kept) != float(cd0)
 
 
+def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec, monkeypatch):
+    """``_run(decay=d)``: step i runs at lr * (d + (1 - d) (1 + cos(pi i / (n - 1))) / 2), from
+    lr to d * lr; the groups (shared with later optimisers) get their rates back. The stages give
+    the decay to the refinement's steps, or to the latent fit's without a refinement."""
+    import primocap.capture.capture as cap
+
+    f = _window(models, seq, _dec, surface_samples=100)
+    opt = torch.optim.Adam([{"params": [f.z], "lr": 0.05}, {"params": [f.beta], "lr": 0.02}])
+    seen, real = [], cap.WindowFit.loss
+    monkeypatch.setattr(
+        cap.WindowFit, "loss", lambda self, *a: seen.append([g["lr"] for g in opt.param_groups]) or real(self, *a)
+    )
+    f._run(opt, 5, torch.Generator().manual_seed(0), None, decay=0.1)
+    want = [0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * i / 4)) for i in range(5)]
+    np.testing.assert_allclose(np.array(seen), np.outer(want, [0.05, 0.02]), rtol=1e-12)
+    assert [g["lr"] for g in opt.param_groups] == [0.05, 0.02]
+    seen.clear()
+    f._run(opt, 3, torch.Generator().manual_seed(0), None)  # the default: constant rates
+    assert seen == [[0.05, 0.02]] * 3
+    decays = []
+    monkeypatch.setattr(
+        cap.WindowFit, "_run", lambda self, opt, n, gen, bar, decay=1.0: decays.append((n, decay)) or [1.0] * n
+    )
+    for refine, want in ((0, [(8, 0.2)]), (5, [(8, 1.0)])):
+        decays.clear()
+        s = replace(f.s, iters=8, refine_iters=refine, unfold=False, lr_final=0.2)
+        g = _window(models, seq, _dec, surface_samples=100)
+        g.s = s
+        st = cap.FitState(gen=torch.Generator().manual_seed(0), groups=[{"params": [g.z], "lr": 0.03}])
+        st.opt = torch.optim.Adam(st.groups)
+        st = cap.fit_latent(g, st, None)
+        assert decays == want
+        if refine:
+            cap.refine(g, st, None)
+            assert decays[-1] == (5, 0.2)
+
+
 def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
     f = _window(models, seq, _dec, surface_samples=300, fit_points=200, probe_points=50)
     full = (f.fit_pad.clone(), list(f.fit_len), f.samples)
