@@ -4,6 +4,7 @@ the floor), default settings; prints each capture's Chamfer to its input and the
 the captured surfaces (decimated body, mm), back in the Z-up frame.
 
     python benchmarks/up_axis.py [--points 1000] [--fps 10] [--duration 2] [--out runs/up_axis]
+        [--capture-args "--lr-final 0.1"]
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ def main():
     ap.add_argument("--fps", type=float, default=10.0)
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--out", type=Path, default=Path("runs/up_axis"))
+    ap.add_argument("--capture-args", default="", help="further `primocap capture` options, one string")
     a = ap.parse_args()
     from _shipped import run_cli as cli
     from scipy.spatial import cKDTree
@@ -63,7 +65,7 @@ def main():
             d, seq.mapped(lambda p, i: (p.astype(np.float64) @ M.T).astype(np.float32)), format="ply", force=True
         )
         summary = json.loads(
-            cli("capture", d, "--out", out, "--up", up, "--json", "--force").stdout.strip().splitlines()[-1]
+            cli("capture", d, "--out", out, "--up", up, "--json", "--force", *a.capture_args.split()).stdout.strip().splitlines()[-1]
         )
         m = load_result_motion(out)
         with torch.no_grad():
