@@ -65,7 +65,9 @@ def main():
             d, seq.mapped(lambda p, i: (p.astype(np.float64) @ M.T).astype(np.float32)), format="ply", force=True
         )
         summary = json.loads(
-            cli("capture", d, "--out", out, "--up", up, "--json", "--force", *a.capture_args.split()).stdout.strip().splitlines()[-1]
+            cli("capture", d, "--out", out, "--up", up, "--json", "--force", *a.capture_args.split())
+            .stdout.strip()
+            .splitlines()[-1]
         )
         m = load_result_motion(out)
         with torch.no_grad():
