@@ -233,13 +233,13 @@ def random_adult_phenotypes(rng: np.random.Generator, size: int | None = None) -
     return phen
 
 
-def parse_shape(spec: str) -> dict[str, float]:
+def parse_shape(spec: str) -> dict[str, float] | None:
     """``"weight=0.9,height=0.2"`` -> ``{"weight": 0.9, "height": 0.2}``: Anny phenotypes in [0, 1]
-    (``"random"`` -> ``{}``, drawn later). Raises :class:`PrimocapError` naming the bad part."""
+    (``"random"`` -> None: drawn later). Raises :class:`PrimocapError` naming the bad part."""
     from primocap.body.anny import PHENOTYPE_LABELS
 
     if spec.strip().lower() == "random":
-        return {}
+        return None
     out = {}
     for part in spec.split(","):
         name, _, val = part.partition("=")
@@ -269,9 +269,9 @@ def reshaped(motion: Motion, body: BodyModel, spec: str, seed: int = 0) -> Motio
         raise PrimocapError(f"--shape sets Anny phenotypes; the body is {body.body_id}")
     phen = beta_to_phenotype(torch.as_tensor(motion.shape, dtype=torch.float64)).numpy()
     values = parse_shape(spec)
-    if spec.strip().lower() == "random":
+    if values is None:
         phen = random_adult_phenotypes(np.random.default_rng([int(seed), 31]))
-    for name, v in values.items():
+    for name, v in (values or {}).items():
         phen[PHENOTYPE_LABELS.index(name)] = v
     beta = phenotype_to_beta(torch.as_tensor(phen)).float()
     old = float(body.leg_length(torch.as_tensor(motion.shape, dtype=torch.float32)[None])[0])
