@@ -21,6 +21,7 @@ from primocap.cli import main
 from primocap.data.motion import Motion
 from primocap.data.prepare import BANDAI_LICENCE, MotionCache
 from primocap.data.synth import GT_FPS, camera_positions
+from primocap.geometry.rotations import rotation_z
 from primocap.io.pointclouds import read_sequence
 
 SYNTH_ARGS = ["--duration", "2", "--points", "500", "--fps", "10"]
@@ -179,8 +180,7 @@ def test_evaluate_turned_result_reports_the_root_angle(synth_dir, tmp_path, caps
     """A result turned by 150 degrees about the vertical reads 150 in ``root_deg``."""
     gt = synth_dir / "ground_truth.npz"
     m = Motion.load(gt)
-    a = np.radians(150)
-    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], np.float32)
+    Rz = rotation_z(torch.tensor(np.radians(150))).numpy().astype(np.float32)
     m.rotations = m.rotations.copy()
     m.rotations[:, 0] = Rz @ m.rotations[:, 0]
     capsys.readouterr()

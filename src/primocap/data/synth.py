@@ -271,8 +271,9 @@ def reshaped(motion: Motion, body: BodyModel, spec: str, seed: int = 0) -> Motio
     values = parse_shape(spec)
     if values is None:
         phen = random_adult_phenotypes(np.random.default_rng([int(seed), 31]))
-    for name, v in (values or {}).items():
-        phen[PHENOTYPE_LABELS.index(name)] = v
+    else:
+        for name, v in values.items():
+            phen[PHENOTYPE_LABELS.index(name)] = v
     beta = phenotype_to_beta(torch.as_tensor(phen)).float()
     old = float(body.leg_length(torch.as_tensor(motion.shape, dtype=torch.float32)[None])[0])
     new = float(body.leg_length(beta[None])[0])
