@@ -337,11 +337,13 @@ def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec
     assert seen == [[0.05, 0.02]] * 3
     decays = []
     monkeypatch.setattr(
-        cap.WindowFit, "_run", lambda self, opt, n, gen, bar, decay=1.0: decays.append((n, decay)) or [1.0] * n
+        cap.WindowFit,
+        "_run",
+        lambda self, opt, n, gen, bar, decay=1.0, average=0.0: decays.append((n, decay, average)) or [1.0] * n,
     )
-    for refine, want in ((0, [(8, 0.2)]), (5, [(8, 1.0)])):
+    for refine, want in ((0, [(8, 0.2, 0.4)]), (5, [(8, 1.0, 0.0)])):
         decays.clear()
-        s = replace(f.s, iters=8, refine_iters=refine, unfold=False, lr_final=0.2)
+        s = replace(f.s, iters=8, refine_iters=refine, unfold=False, lr_final=0.2, average_last=0.4)
         g = _window(models, seq, _dec, surface_samples=100)
         g.s = s
         st = cap.FitState(gen=torch.Generator().manual_seed(0), groups=[{"params": [g.z], "lr": 0.03}])
@@ -350,7 +352,30 @@ def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec
         assert decays == want
         if refine:
             cap.refine(g, st, None)
-            assert decays[-1] == (5, 0.2)
+            assert decays[-1] == (5, 0.2, 0.4)
+
+
+def test_last_steps_average_ends_at_the_mean_of_their_iterates(models, seq, _dec, monkeypatch):
+    """``_run(average=a)`` ends with every variable at the mean of its values after each of the
+    last round(a n) steps (a naive mean of the recorded iterates); a = 0 leaves the last step's."""
+    f = _window(models, seq, _dec, surface_samples=100)
+    opt = torch.optim.Adam([{"params": [f.z], "lr": 0.05}, {"params": [f.beta], "lr": 0.02}])
+    seen, step = [], opt.step
+
+    def record(*a, **k):
+        out = step(*a, **k)
+        seen.append((f.z.detach().clone(), f.beta.detach().clone()))
+        return out
+
+    monkeypatch.setattr(opt, "step", record)
+    f._run(opt, 10, torch.Generator().manual_seed(0), None, average=0.4)
+    want = [torch.stack([s[v] for s in seen[-4:]]).mean(0) for v in (0, 1)]
+    torch.testing.assert_close(f.z.detach(), want[0], rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(f.beta.detach(), want[1], rtol=1e-6, atol=1e-7)
+    assert not torch.equal(f.z.detach(), seen[-1][0])  # the mean, not the last iterate
+    seen.clear()
+    f._run(opt, 3, torch.Generator().manual_seed(0), None)
+    assert torch.equal(f.z.detach(), seen[-1][0])
 
 
 def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
@@ -377,6 +402,10 @@ def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
         ({"probe_points": 0}, "probe-points"),
         ({"match_every": 0}, "match-every"),
         ({"reverse_samples": 0}, "reverse-samples"),
+        ({"lr_final": 0.0}, "lr-final"),
+        ({"lr_final": 1.5}, "lr-final"),
+        ({"average_last": -0.1}, "average-last"),
+        ({"average_last": 1.2}, "average-last"),
     ],
 )
 def test_matching_settings_refused(models, seq, _dec, _full, kw, msg):

@@ -491,11 +491,31 @@ def test_train_mapping_smoke(prior_run, cache_val, tmp_path, body):
     assert _steps(out) == [1, 2, 3]
 
 
+def test_train_mapping_joint_term_enters_the_loss(prior_run, cache_val, tmp_path):
+    """``joints_weight``: the decoded codes' joint error is logged and weighted into the total
+    beside eq. 5's KL and the heading and centre terms; off by default."""
+    from primocap.train.mapping import train_mapping
+
+    for w in (0.0, 50.0):
+        out = tmp_path / f"map{w}"
+        train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, out, joints_weight=w))
+        rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+        for r in rows:
+            rest = r["kl"] + 10.0 * r["heading"] + 1000.0 * r["centre"]
+            if w:
+                assert r["joints"] > 0
+                assert r["total"] == pytest.approx(rest + w * r["joints"], rel=1e-5)
+            else:
+                assert "joints" not in r and r["total"] == pytest.approx(rest, rel=1e-5)
+
+
 def test_train_mapping_bad_balance(prior_run, cache_val, tmp_path):
     from primocap.train.mapping import train_mapping
 
     with pytest.raises(PrimocapError, match="--balance"):
         train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, tmp_path / "m", balance=1.5))
+    with pytest.raises(PrimocapError, match="--joints-weight"):
+        train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, tmp_path / "m", joints_weight=-1))
 
 
 def test_train_mapping_refuses_other_body_prior(prior_run, cache, tmp_path):

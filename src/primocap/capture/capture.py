@@ -425,11 +425,15 @@ class WindowFit:
     def _snapshot(self) -> list[torch.Tensor]:
         return [v.detach().clone() for v in self._variables()]
 
-    def _run(self, opt, iters: int, gen, bar, decay: float = 1.0) -> list[float]:
+    def _run(self, opt, iters: int, gen, bar, decay: float = 1.0, average: float = 0.0) -> list[float]:
         """``iters`` optimiser steps -> the fitted Chamfer (mm) of each. With ``decay`` < 1 the
         learning rates fall along a half cosine from their values to ``decay`` times them (and are
-        restored afterwards: the groups are shared with later optimisers)."""
+        restored afterwards: the groups are shared with later optimisers). With ``average`` > 0 the
+        variables end at their mean over that fraction of the last steps (Polyak averaging)."""
         hist, match, base = [], None, [g["lr"] for g in opt.param_groups]
+        params = [p for g in opt.param_groups for p in g["params"]]
+        n_avg = min(round(average * iters), iters)
+        mean = None
         try:
             for i in range(iters):  # the samples and their pairs are kept for match_every steps
                 if decay < 1:
@@ -440,10 +444,22 @@ class WindowFit:
                 opt.zero_grad(set_to_none=True)
                 total.backward()
                 opt.step()
+                if i >= iters - n_avg:
+                    with torch.no_grad():
+                        k = i - (iters - n_avg)
+                        if mean is None:
+                            mean = [p.detach().clone() for p in params]
+                        else:
+                            for m, p in zip(mean, params):
+                                m.mul_(k / (k + 1)).add_(p.detach(), alpha=1 / (k + 1))
                 hist.append(cd.item() * 1000)
                 if bar is not None:
                     bar.update()
                     bar.set_postfix(chamfer_mm=f"{hist[-1]:.1f}")
+            if mean is not None:
+                with torch.no_grad():
+                    for m, p in zip(mean, params):
+                        p.copy_(m)
         finally:
             for g, lr in zip(opt.param_groups, base):
                 g["lr"] = lr
@@ -504,7 +520,14 @@ def fit_latent(f: WindowFit, st: FitState, bar) -> FitState:
     """Stage 2: the paper's fit (eq. 6) of z, beta, offset and yaw, up to ``iters`` steps in all
     (those the orientation probe ran on the start kept, its recheck included, count)."""
     last = f.s.refine_iters <= 0
-    st.history += f._run(st.opt, f.s.iters - len(st.history), st.gen, bar, decay=f.s.lr_final if last else 1.0)
+    st.history += f._run(
+        st.opt,
+        f.s.iters - len(st.history),
+        st.gen,
+        bar,
+        decay=f.s.lr_final if last else 1.0,
+        average=f.s.average_last if last else 0.0,
+    )
     return st
 
 
@@ -515,7 +538,9 @@ def refine(f: WindowFit, st: FitState, bar) -> FitState:
         f.use_residual = True
         st.groups.append({"params": [f.dpose, f.dtrans], "lr": f.s.lr_residual})
         h, st.opt = f._probe_unfold(st.groups, min(f.s.unfold_probe_iters, f.s.refine_iters), st.gen, bar)
-        st.history += h + f._run(st.opt, f.s.refine_iters - len(h), st.gen, bar, decay=f.s.lr_final)
+        st.history += h + f._run(
+            st.opt, f.s.refine_iters - len(h), st.gen, bar, decay=f.s.lr_final, average=f.s.average_last
+        )
     return st
 
 
@@ -607,6 +632,10 @@ def capture(
         raise PrimocapError(f"--probe-points must be >= 1 per frame, got {s.probe_points}")
     if s.match_every < 1:
         raise PrimocapError(f"--match-every must be >= 1 step, got {s.match_every}")
+    if not 0.0 < s.lr_final <= 1.0:
+        raise PrimocapError(f"--lr-final must be in (0, 1] (a fraction of the rates), got {s.lr_final}")
+    if not 0.0 <= s.average_last <= 1.0:
+        raise PrimocapError(f"--average-last must be in [0, 1] (a fraction of the steps), got {s.average_last}")
     if s.unfold_probe_iters < 0:
         raise PrimocapError(f"unfold_probe_iters must be >= 0, got {s.unfold_probe_iters}")
     if not s.unfold_group_s > 0:

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
+from primocap.body.metrics import posed_joints
 from primocap.model.prior import Decoded, kl_standard_normal
 
 
@@ -63,3 +64,12 @@ def prior_losses(
         weighted["joints"] = w.joints * joint_term
     out["total"] = sum(weighted.values())
     return out, weighted
+
+
+def joint_loss(body, dec: Decoded, batch, norm) -> torch.Tensor:
+    """Mean squared joint-position error (m^2, summed over xyz) of the decoded motion ``dec``
+    against the batch's (a :class:`~primocap.train.data.Batch`, translations in ``norm``'s units)
+    on every frame."""
+    with torch.no_grad():
+        gt = posed_joints(body, batch.pose6d, batch.trans * norm.trans_scale, batch.beta)
+    return (posed_joints(body, dec.pose6d, dec.trans * norm.trans_scale, batch.beta) - gt).pow(2).sum(-1).mean()

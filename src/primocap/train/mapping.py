@@ -37,6 +37,7 @@ from primocap.model.pointnet import (
 from primocap.model.prior import kl_gaussians
 from primocap.runtime import denormals_flushed
 from primocap.train.data import WindowSampler
+from primocap.train.losses import joint_loss
 from primocap.train.runstate import (
     RunConfig,
     clear_run,
@@ -91,6 +92,10 @@ class TrainMappingConfig(RunConfig, BodyArgs):
     heading_jitter: float = 0.1
     """Standard deviation (radians) of the error added to the true heading before the clouds are
     turned for the codes' pass, as capture's predicted heading is never exact."""
+    joints_weight: float = 0.0
+    """Weight of the squared joint-position error (m^2, as ``train prior``'s joint term) of the
+    motion the frozen decoder makes of the encoder's mean codes, beside the KL of eq. 5: the error
+    capture starts from, rather than its distance in the latent space (0: off, eq. 5 alone)."""
     init_from_prior: bool = True
     """Without --init, start the encoder's transformer from the prior's parametric encoder."""
     init: Path | None = None
@@ -225,6 +230,8 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         raise PrimocapError("--steps and --batch-size must be >= 1")
     if not 0.0 <= cfg.balance <= 1.0:
         raise PrimocapError(f"--balance must lie in [0, 1], got {cfg.balance}")
+    if not cfg.joints_weight >= 0:
+        raise PrimocapError(f"--joints-weight must be >= 0, got {cfg.joints_weight}")
     if out.exists() and not (cfg.resume or cfg.force):
         raise PrimocapError("run folder exists; pass --resume to continue it or --force to start afresh", out)
     body = cfg.load_body("decimated")
@@ -286,7 +293,7 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
             g["lr"] = lr_at(step, cfg)
         gen = torch.Generator().manual_seed(cfg.seed * 104729 + step)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            terms = mapping_losses(enc, cfg, (mu, lv), batch, pts, mask, centre, gen)
+            terms = mapping_losses(enc, cfg, (mu, lv), batch, pts, mask, centre, gen, (prior, body, norm))
         loss = terms["total"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -328,28 +335,39 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
     return out
 
 
-def mapping_losses(enc, cfg: TrainMappingConfig, target, batch, pts, mask, centre, gen) -> dict[str, torch.Tensor]:
+def mapping_losses(
+    enc, cfg: TrainMappingConfig, target, batch, pts, mask, centre, gen, decoding=None
+) -> dict[str, torch.Tensor]:
     """Eq. 5's KL to the parametric encoder's Gaussians ``target`` (mu, logvar), and with
     ``cfg.heading`` the heading error (on the clouds as given) and the root-centre error (on the
-    clouds turned to the true heading plus jitter, which also give the codes); ``total``: their
-    weighted sum, the training loss."""
+    clouds turned to the true heading plus jitter, which also give the codes); with
+    ``cfg.joints_weight`` the joint-position error of the codes' means decoded by ``decoding``
+    (prior, body, normalisation); ``total``: their weighted sum, the training loss."""
     mu, lv = target
     if not cfg.heading:
         mu2, lv2 = enc(pts, mask, batch.t)
         kl = kl_gaussians(mu, lv, mu2.float(), lv2.float())
-        return {"kl": kl, "total": kl}
-    h = batch.heading.float()
-    sub, smask = subsample_points(pts, mask, enc.pcfg.heading_points, gen)
-    out1 = enc.read(sub, smask, batch.t)[2].float()
-    heading = (out1[:, :4] - heading_targets(h)).pow(2).sum(-1).mean()
-    hc = h + torch.randn(h.shape, generator=gen) * cfg.heading_jitter
-    mu2, lv2, out2 = enc.read(turn_about_z(pts, -hc), mask, batch.t)
-    root = turn_about_z(-centre, -hc)  # root centre from the clouds' centre, turned frame
-    k = 3 if enc.pcfg.height else 2
-    centre_err = (out2.float()[:, 4 : 4 + k] - root[:, :k]).pow(2).sum(-1).mean()
-    kl = kl_gaussians(mu, lv, mu2.float(), lv2.float())
-    total = kl + cfg.heading_weight * heading + cfg.centre_weight * centre_err
-    return {"kl": kl, "heading": heading, "centre": centre_err, "total": total}
+        terms = {"kl": kl, "total": kl}
+    else:
+        h = batch.heading.float()
+        sub, smask = subsample_points(pts, mask, enc.pcfg.heading_points, gen)
+        out1 = enc.read(sub, smask, batch.t)[2].float()
+        heading = (out1[:, :4] - heading_targets(h)).pow(2).sum(-1).mean()
+        hc = h + torch.randn(h.shape, generator=gen) * cfg.heading_jitter
+        mu2, lv2, out2 = enc.read(turn_about_z(pts, -hc), mask, batch.t)
+        root = turn_about_z(-centre, -hc)  # root centre from the clouds' centre, turned frame
+        k = 3 if enc.pcfg.height else 2
+        centre_err = (out2.float()[:, 4 : 4 + k] - root[:, :k]).pow(2).sum(-1).mean()
+        kl = kl_gaussians(mu, lv, mu2.float(), lv2.float())
+        total = kl + cfg.heading_weight * heading + cfg.centre_weight * centre_err
+        terms = {"kl": kl, "heading": heading, "centre": centre_err, "total": total}
+    if cfg.joints_weight > 0:
+        if decoding is None:
+            raise ValueError("joints_weight > 0 needs decoding=(prior, body, norm)")
+        prior, body, norm = decoding
+        terms["joints"] = joint_loss(body, prior.decoder(mu2, batch.beta, batch.t), batch, norm)
+        terms["total"] = terms["total"] + cfg.joints_weight * terms["joints"]
+    return terms
 
 
 @torch.no_grad()

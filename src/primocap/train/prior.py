@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from primocap.body.metrics import full_rotations, motion_errors, posed_joints
+from primocap.body.metrics import full_rotations, motion_errors
 from primocap.body.registry import BodyArgs
 from primocap.errors import PrimocapError
 from primocap.io.atomic import write_text_atomic
@@ -28,7 +28,7 @@ from primocap.model.config import DECODING_FIELDS, TRAINING_FIELDS, Normalisatio
 from primocap.model.prior import MotionPrior
 from primocap.runtime import denormals_flushed, native_bf16
 from primocap.train.data import Batch, WindowSampler, upper_body_joints
-from primocap.train.losses import LossWeights, prior_losses
+from primocap.train.losses import LossWeights, joint_loss, prior_losses
 from primocap.train.runstate import (
     RunConfig,
     clear_run,
@@ -97,13 +97,6 @@ class TrainPriorConfig(RunConfig, BodyArgs):
 
     def run(self):
         train_prior(self)
-
-
-def joint_loss(body, dec, batch: Batch, norm: Normalisation) -> torch.Tensor:
-    """Mean squared joint-position error (m^2, summed over xyz) on every frame of the batch."""
-    with torch.no_grad():
-        gt = posed_joints(body, batch.pose6d, batch.trans * norm.trans_scale, batch.beta)
-    return (posed_joints(body, dec.pose6d, dec.trans * norm.trans_scale, batch.beta) - gt).pow(2).sum(-1).mean()
 
 
 def vertex_loss(body, dec, batch: Batch, modelled, norm: Normalisation, k: int, gen: torch.Generator):
