@@ -188,6 +188,29 @@ def test_train_prior_without_val_split(cache, tmp_path):
     assert (out / "best.safetensors").is_file() and (out / "last.safetensors").is_file()
 
 
+def test_train_prior_window_range(cache_val, tmp_path, monkeypatch):
+    """``window_s``: the training windows are drawn in that range, which the checkpoint stores;
+    validation keeps Normalisation's range; a range that is not 0 < MIN <= MAX is refused."""
+    import primocap.train.prior as P
+
+    seen, real = {}, P.WindowSampler
+
+    def spy(cache, split, modelled, norm, *a, **k):
+        seen[split] = (norm.window_min_s, norm.window_max_s)
+        return real(cache, split, modelled, norm, *a, **k)
+
+    monkeypatch.setattr(P, "WindowSampler", spy)
+    out = tmp_path / "run"
+    P.train_prior(_tiny_prior_cfg(cache_val, out, vertex_frames=0, window_s=(1.0, 1.5)))
+    d = Normalisation()
+    assert seen == {"train": (1.0, 1.5), "val": (d.window_min_s, d.window_max_s)}
+    _, meta = load_prior(out / "last.safetensors")
+    assert (meta["normalisation"]["window_min_s"], meta["normalisation"]["window_max_s"]) == (1.0, 1.5)
+    for bad in ((0.0, 2.0), (3.0, 2.0)):
+        with pytest.raises(PrimocapError, match="--window-s"):
+            P.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "bad", window_s=bad))
+
+
 def test_load_prior_strict(prior_run, body):
     model, meta = load_prior(prior_run / "last.safetensors", body)
     assert not model.training
