@@ -319,7 +319,8 @@ def test_match_every_keeps_the_samples_and_pairs_between_searches(models, seq, _
 def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec, monkeypatch):
     """``_run(decay=d)``: step i runs at lr * (d + (1 - d) (1 + cos(pi i / (n - 1))) / 2), from
     lr to d * lr; the groups (shared with later optimisers) get their rates back. The stages give
-    the decay to the refinement's steps, or to the latent fit's without a refinement."""
+    the decay to the refinement's steps, or to the latent fit's without a refinement; the
+    averaging of ``average_last`` to the refinement's only."""
     import primocap.capture.capture as cap
 
     f = _window(models, seq, _dec, surface_samples=100)
@@ -341,7 +342,7 @@ def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec
         "_run",
         lambda self, opt, n, gen, bar, decay=1.0, average=0.0: decays.append((n, decay, average)) or [1.0] * n,
     )
-    for refine, want in ((0, [(8, 0.2, 0.4)]), (5, [(8, 1.0, 0.0)])):
+    for refine, want in ((0, [(8, 0.2, 0.0)]), (5, [(8, 1.0, 0.0)])):
         decays.clear()
         s = replace(f.s, iters=8, refine_iters=refine, unfold=False, lr_final=0.2, average_last=0.4)
         g = _window(models, seq, _dec, surface_samples=100)

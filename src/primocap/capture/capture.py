@@ -520,14 +520,7 @@ def fit_latent(f: WindowFit, st: FitState, bar) -> FitState:
     """Stage 2: the paper's fit (eq. 6) of z, beta, offset and yaw, up to ``iters`` steps in all
     (those the orientation probe ran on the start kept, its recheck included, count)."""
     last = f.s.refine_iters <= 0
-    st.history += f._run(
-        st.opt,
-        f.s.iters - len(st.history),
-        st.gen,
-        bar,
-        decay=f.s.lr_final if last else 1.0,
-        average=f.s.average_last if last else 0.0,
-    )
+    st.history += f._run(st.opt, f.s.iters - len(st.history), st.gen, bar, decay=f.s.lr_final if last else 1.0)
     return st
 
 
