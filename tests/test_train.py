@@ -209,6 +209,8 @@ def test_train_prior_window_range(cache_val, tmp_path, monkeypatch):
     for bad in ((0.0, 2.0), (3.0, 2.0)):
         with pytest.raises(PrimocapError, match="--window-s"):
             P.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "bad", window_s=bad))
+    with pytest.raises(PrimocapError, match="normalisation"):  # resumed with another range
+        P.train_prior(_tiny_prior_cfg(cache_val, out, vertex_frames=0, window_s=(1.0, 2.0), steps=3, resume=True))
 
 
 def test_load_prior_strict(prior_run, body):
@@ -521,15 +523,33 @@ def test_train_mapping_joint_term_enters_the_loss(prior_run, cache_val, tmp_path
 
     for w in (0.0, 50.0):
         out = tmp_path / f"map{w}"
-        train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, out, joints_weight=w))
+        cfg = _tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, out, joints_weight=w)
+        train_mapping(cfg)
         rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
         for r in rows:
-            rest = r["kl"] + 10.0 * r["heading"] + 1000.0 * r["centre"]
+            rest = r["kl"] + cfg.heading_weight * r["heading"] + cfg.centre_weight * r["centre"]
             if w:
                 assert r["joints"] > 0
                 assert r["total"] == pytest.approx(rest + w * r["joints"], rel=1e-5)
             else:
                 assert "joints" not in r and r["total"] == pytest.approx(rest, rel=1e-5)
+
+
+def test_train_mapping_joint_term_in_float32_under_bf16(prior_run, cache_val, tmp_path, monkeypatch):
+    """With bf16 autocast, the joint term still gets a float32 decoded motion and runs its
+    forward kinematics with autocast off (bf16 kinematics are millimetres off)."""
+    import primocap.train.mapping as M
+
+    seen, real = [], M.joint_loss
+
+    def spy(body, dec, batch, norm):
+        seen.append((dec.pose6d.dtype, dec.trans.dtype, torch.is_autocast_enabled("cpu")))
+        return real(body, dec, batch, norm)
+
+    monkeypatch.setattr(M, "joint_loss", spy)
+    cfg = _tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, tmp_path / "m", joints_weight=50.0, bf16=True)
+    M.train_mapping(cfg)
+    assert seen and all(s == (torch.float32, torch.float32, False) for s in seen)
 
 
 def test_train_mapping_bad_balance(prior_run, cache_val, tmp_path):

@@ -429,10 +429,11 @@ class WindowFit:
         """``iters`` optimiser steps -> the fitted Chamfer (mm) of each. With ``decay`` < 1 the
         learning rates fall along a half cosine from their values to ``decay`` times them (and are
         restored afterwards: the groups are shared with later optimisers). With ``average`` > 0 the
-        variables end at their mean over that fraction of the last steps (Polyak averaging)."""
+        variables end at their mean over that fraction (rounded up) of the last steps (Polyak
+        averaging; the optimiser's moments stay those of the last step: for the last stage only)."""
         hist, match, base = [], None, [g["lr"] for g in opt.param_groups]
         params = [p for g in opt.param_groups for p in g["params"]]
-        n_avg = min(round(average * iters), iters)
+        n_avg = min(math.ceil(average * iters), iters)
         mean = None
         try:
             for i in range(iters):  # the samples and their pairs are kept for match_every steps

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import torch
 
@@ -73,3 +73,8 @@ def joint_loss(body, dec: Decoded, batch, norm) -> torch.Tensor:
     with torch.no_grad():
         gt = posed_joints(body, batch.pose6d, batch.trans * norm.trans_scale, batch.beta)
     return (posed_joints(body, dec.pose6d, dec.trans * norm.trans_scale, batch.beta) - gt).pow(2).sum(-1).mean()
+
+
+def decoded_float(dec: Decoded) -> Decoded:
+    """``dec`` with every field in float32 (a decoder's output under bf16 autocast)."""
+    return replace(dec, **{f.name: getattr(dec, f.name).float() for f in fields(dec)})

@@ -37,7 +37,7 @@ from primocap.model.pointnet import (
 from primocap.model.prior import kl_gaussians
 from primocap.runtime import denormals_flushed
 from primocap.train.data import WindowSampler
-from primocap.train.losses import joint_loss
+from primocap.train.losses import decoded_float, joint_loss
 from primocap.train.runstate import (
     RunConfig,
     clear_run,
@@ -365,7 +365,9 @@ def mapping_losses(
         if decoding is None:
             raise ValueError("joints_weight > 0 needs decoding=(prior, body, norm)")
         prior, body, norm = decoding
-        terms["joints"] = joint_loss(body, prior.decoder(mu2, batch.beta, batch.t), batch, norm)
+        dec = decoded_float(prior.decoder(mu2, batch.beta, batch.t))
+        with torch.autocast("cpu", enabled=False):  # forward kinematics in float32, as in train prior
+            terms["joints"] = joint_loss(body, dec, batch, norm)
         terms["total"] = terms["total"] + cfg.joints_weight * terms["joints"]
     return terms
 

@@ -28,7 +28,7 @@ from primocap.model.config import DECODING_FIELDS, TRAINING_FIELDS, Normalisatio
 from primocap.model.prior import MotionPrior
 from primocap.runtime import denormals_flushed, native_bf16
 from primocap.train.data import Batch, WindowSampler, upper_body_joints
-from primocap.train.losses import LossWeights, joint_loss, prior_losses
+from primocap.train.losses import LossWeights, decoded_float, joint_loss, prior_losses
 from primocap.train.runstate import (
     RunConfig,
     clear_run,
@@ -201,7 +201,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
             raise PrimocapError(
                 f"the run was started with another normalisation ({meta['normalisation']})",
                 out,
-                hint="resume with its --frames, --canonical-heading and --height-ref (None before that option)",
+                hint="resume with its --frames, --canonical-heading, --height-ref (None before that option) and --window-s",
             )
         step, best, _ = load_run_state(out, model, opt)
         truncate_metrics(metrics_path, step)
@@ -325,7 +325,7 @@ def training_step(
     norm over the sum of them (one extra backward pass per term)."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=native_bf16() if bf16 is None else bf16):
         dec, mu, logvar = net(batch.pose6d, batch.trans, batch.t, batch.beta)
-    dec = _float(dec)
+    dec = decoded_float(dec)
     vt = vertex_loss(body, dec, batch, modelled, norm, vertex_frames, gen) if vertex_frames else None
     jt = joint_loss(body, dec, batch, norm) if weights.joints else None
     losses, weighted = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, weights, step, vt, jt)
@@ -345,12 +345,6 @@ def training_step(
     losses["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip).detach()  # before clipping
     opt.step()
     return losses
-
-
-def _float(dec):
-    from dataclasses import fields, replace
-
-    return replace(dec, **{f.name: getattr(dec, f.name).float() for f in fields(dec)})
 
 
 @torch.no_grad()
