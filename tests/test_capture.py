@@ -358,7 +358,7 @@ def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec
 
 def test_last_steps_average_ends_at_the_mean_of_their_iterates(models, seq, _dec, monkeypatch):
     """``_run(average=a)`` ends with every variable at the mean of its values after each of the
-    last round(a n) steps (a naive mean of the recorded iterates); a = 0 leaves the last step's."""
+    last ceil(a n) steps (a naive mean of the recorded iterates); a = 0 leaves the last step's."""
     f = _window(models, seq, _dec, surface_samples=100)
     opt = torch.optim.Adam([{"params": [f.z], "lr": 0.05}, {"params": [f.beta], "lr": 0.02}])
     seen, step = [], opt.step

@@ -98,10 +98,10 @@ class CaptureSettings:
     fit settles instead of jittering by a step's size around its minimum (1: constant rates)."""
     average_last: float = 0.5
     """The refinement ends at the mean of its variables over this fraction (rounded up) of its
-    steps after the unfold probe (Polyak averaging: the jitter of a constant rate averages out, so the same cloud given in
-    another frame gives the same capture, and the fit lands nearer the minimum; chosen on
-    validation clips, docs/experiments.md; 0: the variables of the last step). The latent fit,
-    far from converged in its steps, is not averaged."""
+    steps after the unfold probe (Polyak averaging: the jitter of a constant rate averages out,
+    so the same cloud given in another frame gives the same capture, and the fit lands nearer
+    the minimum; chosen on validation clips, docs/experiments.md; 0: the variables of the last
+    step). The latent fit, far from converged in its steps, is not averaged."""
     residual_weight: float = 1e-4
     """Weight of the mean squared residual rotation (rad^2)."""
     smooth_weight: float = 1e-2
