@@ -79,7 +79,13 @@ def main():
                 r = (
                     r
                     if isinstance(r, dict)
-                    else {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
+                    else {
+                        "rotations": r.rotations,
+                        "trans": r.trans,
+                        "shape": r.shape,
+                        "seconds": r.seconds,
+                        "margin": r.orientation_margin,
+                    }
                 )
                 sc = score(r, gt, body_full)
                 rot = roma.rotmat_geodesic_distance(
@@ -95,9 +101,12 @@ def main():
                     )
                 )
                 if a.per_clip:
+                    margin = r.get("margin")
+                    margin = float(np.nanmin(margin)) if margin is not None and np.isfinite(margin).any() else None
                     print(
                         f"| {name} {m.source.rsplit('/', 1)[-1][:28]} {p}/{f:g} | "
                         + " | ".join(f"{v:.1f}" for v in rows[-1])
+                        + ("" if margin is None else f" | margin {margin:.2f}")
                         + " |",
                         flush=True,
                     )

@@ -1044,6 +1044,8 @@ def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
         {"flip_recheck_margin": 1e9},
         {"flip_recheck_margin": 1e9, "flip_recheck_iters": 0},
         {"flip_recheck_margin": 1e9, "iters": 3},
+        {"flip_confirm_margin": 1e9},
+        {"flip_confirm_margin": 1e9, "flip_recheck_margin": 1e9},
     ],
 )
 def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
@@ -1054,7 +1056,14 @@ def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
     from primocap.capture.capture import STAGES, WindowFit, stage_steps, start_count, unfold_joints
 
     prior, enc, norm, _ = models
-    base = {"iters": 4, "refine_iters": 3, "flip_probe_iters": 2, "unfold_probe_iters": 1, "flip_recheck_margin": 0.0}
+    base = {
+        "iters": 4,
+        "refine_iters": 3,
+        "flip_probe_iters": 2,
+        "unfold_probe_iters": 1,
+        "flip_recheck_margin": 0.0,
+        "flip_confirm_margin": 0.0,
+    }
     s = replace(CaptureSettings(**{**base, **kw}), surface_samples=200, fit_points=100)
     f = WindowFit(prior, enc, _dec, norm, seq, np.arange(seq.num_frames), seq.timestamps[0], seq.timestamps[-1], s)
     steps = stage_steps(s, start_count(enc, s), 2 ** len(unfold_joints(_dec, s.unfold_labels)))
@@ -1073,7 +1082,8 @@ def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
     assert list(steps) == [stage.__name__ for stage in STAGES]
     probe = min(s.flip_probe_iters, s.iters)
     recheck = min(s.flip_recheck_iters, s.iters - probe) if s.flip_recheck_margin > 1 and probe > 0 else 0
-    assert bar.n == bar.total == sum(steps.values()) + recheck
+    confirm = s.iters - probe - recheck + steps["refine"] if s.flip_confirm_margin > 1 else 0
+    assert bar.n == bar.total == sum(steps.values()) + recheck + confirm
     assert len(hist) == s.iters + s.refine_iters
 
 
@@ -1160,3 +1170,65 @@ def test_front_back_recheck_decides_a_near_tie(_dec, monkeypatch):
     assert f.orientation_margin == pytest.approx(0.002)
     f, calls, h = fit([10.0, 12.0, 13.0])  # a 20 % margin: no recheck
     assert calls == [20, 20, 20] and len(h) == 20 and torch.equal(f.z0, f.starts[0][0])
+
+
+def test_front_back_confirmation_carries_the_runner_up_through_the_whole_fit(_dec, monkeypatch):
+    """Scripted fitted Chamfers: the first start wins the probe by 20 % (no recheck); under
+    ``flip_confirm_margin`` the best start facing the other way is carried through the latent
+    fit and the refinement as well, ends nearer its points and is kept, with the margin of that
+    last comparison and every variable of its own fit. With the confirmation off, or a margin
+    above it, the probe's choice stands and nothing more runs."""
+    from primocap.capture.capture import FitState, WindowFit, confirm_orientation
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    seq, _ = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=100, fps=10.0, duration=1.0, seed=0))
+    enc = _encoder_reading(prior, 0.5, (0.0, 0.0))
+    idx = np.arange(seq.num_frames)
+
+    def fit(probe_scores, final_scores, **kw):
+        s = CaptureSettings(headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, **kw)
+        f = WindowFit(
+            prior, enc, _dec, Normalisation(), seq, idx, float(seq.timestamps[0]), float(seq.timestamps[-1]), s
+        )
+        calls, finals = [], list(final_scores)
+
+        def run(self, opt, iters, gen, bar, decay=1.0, average=0.0):
+            calls.append(iters)
+            with torch.no_grad():  # each run leaves its own mark on z
+                self.z.fill_(float(len(calls)))
+            return [probe_scores[len(calls) - 1] if len(calls) <= len(probe_scores) else 1.0] * iters
+
+        monkeypatch.setattr(WindowFit, "_run", run)
+        monkeypatch.setattr(WindowFit, "fit_score", lambda self, draws=4: finals.pop(0))
+        groups = [
+            {"params": [f.z], "lr": 0.0},
+            {"params": [f.beta], "lr": 0.0},
+            {"params": [f.offset], "lr": 0.0},
+            {"params": [f.yaw], "lr": 0.0},
+        ]
+        st = FitState(gen=torch.Generator().manual_seed(0), groups=groups)
+        st.history, st.opt = f._probe_flips(st.groups, 20, s.flip_recheck_iters, None, None)
+        from primocap.capture.capture import fit_latent, refine
+
+        st = confirm_orientation(f, refine(f, fit_latent(f, st, None), None), None)
+        return f, calls, st
+
+    # starts: reading 1 (facing h), reading 2 (h + pi), reading 1 turned round (h + pi); the
+    # probe: 10, 12, 13 mm -> reading 1 by 20 %; then its latent fit and refinement (calls 4, 5)
+    f, calls, st = fit([10.0, 12.0, 13.0], [9.0, 6.0])
+    assert calls == [20, 20, 20, 20, 10, 20, 10]  # the runner-up (reading 2) goes on: calls 6, 7
+    assert f.flip == f.starts[1][3] and torch.equal(f.z0, f.starts[1][0])
+    assert float(f.z.detach().flatten()[0]) == 7.0 and len(st.history) == 50  # its own fit and history
+    assert f.orientation_margin == pytest.approx((9.0 - 6.0) / 6.0)
+    f, calls, st = fit([10.0, 12.0, 13.0], [6.0, 9.0])  # the probe's choice confirmed
+    assert calls == [20, 20, 20, 20, 10, 20, 10] and torch.equal(f.z0, f.starts[0][0])
+    assert float(f.z.detach().flatten()[0]) == 5.0 and len(st.history) == 50
+    assert f.orientation_margin == pytest.approx(0.5)
+    f, calls, st = fit([10.0, 12.0, 13.0], [], flip_confirm_margin=0.0)
+    assert calls == [20, 20, 20, 20, 10] and f.orientation_margin == pytest.approx(0.2)
+    f, calls, st = fit([10.0, 20.0, 30.0], [])  # won by 100 %: no confirmation
+    assert calls == [20, 20, 20, 20, 10] and f.orientation_margin == pytest.approx(1.0)

@@ -79,6 +79,8 @@ def test_benchmark_plumbing(anny_decimated, anny_full, motion):
     assert [r["method"] for r in recs] == methods
     for r in recs:
         assert np.isfinite(r["chamfer_mm"]) and r["chamfer_mm"] > 0 and r["vertex_error_mm"] > 0
+    # the front/back margin of the capture-based methods' kept facing, where it was compared
+    assert recs[0]["orientation_margin"] >= 0 and "orientation_margin" not in recs[3]
     summ = summarise(recs)
     assert summ["primocap|50|5"]["sequences"] == 1
     md = table_md(summ)

@@ -184,6 +184,7 @@ class WindowFit:
         self.dtrans = torch.zeros(k, 3, requires_grad=True)
         self.use_residual = False
         self.orientation_margin = float("nan")
+        self.rival: tuple[int, _Tried] | None = None  # the probe's runner-up facing (start index, its fit)
         fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
         self.fit_pad = torch.nn.utils.rnn.pad_sequence(fit_pts, batch_first=True)  # (n, N, 3), zero-padded
         self.fit_len = [len(p) for p in fit_pts]
@@ -220,8 +221,9 @@ class WindowFit:
         self.offset.copy_(offset)
 
     def release(self) -> None:
-        """Drop the window's points (the fitted variables stay, for decoding)."""
+        """Drop the window's points and the probe's runner-up (the fitted variables stay, for decoding)."""
         self.fit_pad, self.fit_len, self.fit_trees, self.probe, self.all_pts = None, None, None, None, []
+        self.rival = None
 
     def decode(self, t_norm: torch.Tensor, beta: torch.Tensor | None = None):
         """Rotations (T, J, 3, 3) of all joints and translations (T, 3) metres at normalised times."""
@@ -420,10 +422,30 @@ class WindowFit:
         self.start(k)  # its flip and z0
         self.orientation_margin = margin
         self._set_variables(tried[k].values)
+        _, rival = _margin(tried, k)
+        self.rival = None if rival is None else (rival, tried[rival])
         return tried[k].history, tried[k].opt
 
     def _snapshot(self) -> list[torch.Tensor]:
         return [v.detach().clone() for v in self._variables()]
+
+    def _full_state(self) -> tuple:
+        """Everything a fit changes: its variables, the residual, the start's flip and z0."""
+        values = [v.detach().clone() for v in (*self._variables(), self.dpose, self.dtrans)]
+        return values, self.flip, self.z0, self.use_residual
+
+    @torch.no_grad()
+    def _set_full_state(self, state: tuple) -> None:
+        values, self.flip, self.z0, self.use_residual = state
+        for v, x in zip((*self._variables(), self.dpose, self.dtrans), values):
+            v.copy_(x)
+
+    @torch.no_grad()
+    def fit_score(self, draws: int = 4) -> float:
+        """The fitted Chamfer (mm) at the current variables, averaged over ``draws`` fixed draws
+        of surface samples (the same for every hypothesis compared)."""
+        gen = torch.Generator().manual_seed(self.s.seed + 7919)
+        return float(np.mean([float(self.loss(gen)[0]) for _ in range(draws)])) * 1000
 
     def _run(self, opt, iters: int, gen, bar, decay: float = 1.0, average: float = 0.0) -> list[float]:
         """``iters`` optimiser steps -> the fitted Chamfer (mm) of each. With ``decay`` < 1 the
@@ -538,7 +560,43 @@ def refine(f: WindowFit, st: FitState, bar) -> FitState:
     return st
 
 
-STAGES = (choose_orientation, fit_latent, refine)
+def confirm_orientation(f: WindowFit, st: FitState, bar) -> FitState:
+    """Stage 4 (beyond the paper): where the front/back probe's margin is under
+    ``flip_confirm_margin``, the runner-up facing goes through the latent fit and the refinement
+    too, from where its probe left it, and the facing whose whole fit ends nearer its points
+    (:meth:`WindowFit.fit_score`) is kept; the margin becomes that of the final comparison. A
+    wrong facing can lead after the latent fit and fall behind once both are refined."""
+    s = f.s
+    if f.rival is None or s.iters == 0 or not f.orientation_margin < s.flip_confirm_margin:
+        return st
+    k, rival = f.rival
+    f.rival = None
+    kept, kept_score = f._full_state(), f.fit_score()
+    base = st.groups[:4]  # z, beta, offset, yaw (refine appended the residual's group)
+    if bar is not None:  # the runner-up's steps are beyond the planned total
+        bar.total += (
+            max(s.iters - len(rival.history), 0)
+            + stage_steps(s, 1, 2 ** len(unfold_joints(f.body, s.unfold_labels)))["refine"]
+        )
+    f.start(k)
+    f._set_variables(rival.values)
+    with torch.no_grad():
+        f.dpose.zero_()
+        f.dtrans.zero_()
+    f.use_residual = False
+    alt = FitState(gen=torch.Generator().manual_seed(s.seed + 1), groups=list(base), opt=rival.opt)
+    alt.history = list(rival.history)
+    alt = refine(f, fit_latent(f, alt, bar), bar)
+    alt_score = f.fit_score()
+    if alt_score < kept_score:
+        f.orientation_margin = (kept_score - alt_score) / max(alt_score, 1e-9)
+        return alt
+    f._set_full_state(kept)
+    f.orientation_margin = (alt_score - kept_score) / max(kept_score, 1e-9)
+    return st
+
+
+STAGES = (choose_orientation, fit_latent, refine, confirm_orientation)
 """The fitting stages of a window, in order, between the encoder's initialisation
 (:class:`WindowFit`) and the decoding (:func:`capture`)."""
 
@@ -552,6 +610,7 @@ def stage_steps(s: CaptureSettings, starts: int, unfold_combinations: int) -> di
         "choose_orientation": starts * probe,
         "fit_latent": s.iters - probe,
         "refine": s.refine_iters + (unfold_combinations - 1) * unfold,
+        "confirm_orientation": 0,  # only where the margin is small (the bar's total then grows)
     }
 
 
@@ -616,6 +675,8 @@ def capture(
         raise PrimocapError(f"flip_recheck_iters must be >= 0, got {s.flip_recheck_iters}")
     if not s.flip_recheck_margin >= 0:
         raise PrimocapError(f"flip_recheck_margin must be >= 0, got {s.flip_recheck_margin}")
+    if not s.flip_confirm_margin >= 0:
+        raise PrimocapError(f"flip_confirm_margin must be >= 0, got {s.flip_confirm_margin}")
     if not s.floor_weight >= 0:
         raise PrimocapError(f"--floor-weight must be >= 0, got {s.floor_weight}")
     if not 0.0 < s.points_weight < 1.0:

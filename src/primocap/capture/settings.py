@@ -42,6 +42,12 @@ class CaptureSettings:
     flip_recheck_margin: float = 0.1
     """The front/back margin (a fraction of the winner's Chamfer) under which the probe rechecks
     (a wrong facing has been seen to win the first comparison by 8 %)."""
+    flip_confirm_margin: float = 0.25
+    """When the front/back hypothesis kept (after the probe and its recheck) beat the best one
+    facing the other way by less than this fraction of its Chamfer, the other facing is carried
+    through the latent fit and the refinement as well, and the facing whose whole fit ends nearer
+    its points is kept (a window's time about doubles where it runs). A wrong facing has been
+    seen to lead by 13 % after the probe and end 15 % behind once both were refined (0: off)."""
     margin_warn: float = 0.05
     """Warn (stderr) when the front/back hypothesis kept beat the other by less than this
     fraction of its Chamfer: the orientation of that window is then not to be trusted."""

@@ -75,7 +75,9 @@ def run_method(method: str, seq, models: Models, t_out: np.ndarray, settings: Ca
             single_code=method == "single-code",
             floor=floor,
         )
-        return {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds}
+        m = r.orientation_margin
+        margin = float(np.nanmin(m)) if m is not None and np.isfinite(m).any() else None
+        return {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds, "margin": margin}
     if method == "perframe-slerp":
         if models.pose_vae is None:
             raise PrimocapError("perframe-slerp needs a pose VAE (--pose-vae)")
@@ -182,6 +184,7 @@ def benchmark(
                     "fps": f,
                     "method": meth,
                     "seconds": res["seconds"],
+                    **({} if res.get("margin") is None else {"orientation_margin": res["margin"]}),
                     **sc,
                     **extra,
                 }
