@@ -340,9 +340,11 @@ def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec
     monkeypatch.setattr(
         cap.WindowFit,
         "_run",
-        lambda self, opt, n, gen, bar, decay=1.0, average=0.0: decays.append((n, decay, average)) or [1.0] * n,
+        lambda self, opt, n, gen, bar, decay=1.0, average=0.0, span=None: (
+            decays.append((n, decay, average, span)) or [1.0] * n
+        ),
     )
-    for refine, want in ((0, [(8, 0.2, 0.0)]), (5, [(8, 1.0, 0.0)])):
+    for refine, want in ((0, [(8, 0.2, 0.0, None)]), (5, [(8, 1.0, 0.0, None)])):
         decays.clear()
         s = replace(f.s, iters=8, refine_iters=refine, unfold=False, lr_final=0.2, average_last=0.4)
         g = _window(models, seq, _dec, surface_samples=100)
@@ -351,9 +353,25 @@ def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec
         st.opt = torch.optim.Adam(st.groups)
         st = cap.fit_latent(g, st, None)
         assert decays == want
-        if refine:
-            cap.refine(g, st, None)
-            assert decays[-1] == (5, 0.2, 0.4)
+        if refine:  # the refinement's run in two parts (before and after the front/back confirmation)
+            cap.settle(g, cap.refine(g, st, None), None)
+            assert decays[-2:] == [(3, 0.2, 0.4, (0, 5)), (2, 0.2, 0.4, (3, 5))]
+
+
+def test_a_run_in_two_parts_is_the_run_in_one(models, seq, _dec):
+    """``_run`` in two parts (``span``) takes the same steps as in one, bit for bit: the same
+    cosine of rates, the same averaged steps (only the part that ends the schedule averages)."""
+    ends = []
+    for parts in ((10,), (4, 6), (6, 4)):  # the averaged steps (the last 4) in the last part
+        f = _window(models, seq, _dec, surface_samples=100)
+        opt = torch.optim.Adam([{"params": [f.z], "lr": 0.05}, {"params": [f.beta], "lr": 0.02}])
+        gen, off = torch.Generator().manual_seed(0), 0
+        for n in parts:
+            f._run(opt, n, gen, None, decay=0.3, average=0.4, span=(off, 10))
+            off += n
+        ends.append((f.z.detach().clone(), f.beta.detach().clone()))
+    for z, beta in ends[1:]:
+        assert torch.equal(z, ends[0][0]) and torch.equal(beta, ends[0][1])
 
 
 def test_last_steps_average_ends_at_the_mean_of_their_iterates(models, seq, _dec, monkeypatch):
@@ -1196,7 +1214,7 @@ def test_front_back_confirmation_carries_the_runner_up_through_the_whole_fit(_de
         )
         calls, finals = [], list(final_scores)
 
-        def run(self, opt, iters, gen, bar, decay=1.0, average=0.0):
+        def run(self, opt, iters, gen, bar, decay=1.0, average=0.0, span=None):
             calls.append(iters)
             with torch.no_grad():  # each run leaves its own mark on z
                 self.z.fill_(float(len(calls)))
@@ -1212,23 +1230,25 @@ def test_front_back_confirmation_carries_the_runner_up_through_the_whole_fit(_de
         ]
         st = FitState(gen=torch.Generator().manual_seed(0), groups=groups)
         st.history, st.opt = f._probe_flips(st.groups, 20, s.flip_recheck_iters, None, None)
-        from primocap.capture.capture import fit_latent, refine
+        from primocap.capture.capture import fit_latent, refine, settle
 
         st = confirm_orientation(f, refine(f, fit_latent(f, st, None), None), None)
-        return f, calls, st
+        mark = float(f.z.detach().flatten()[0])  # the fit kept, before the refinement's last steps
+        return f, calls, settle(f, st, None), mark
 
     # starts: reading 1 (facing h), reading 2 (h + pi), reading 1 turned round (h + pi); the
-    # probe: 10, 12, 13 mm -> reading 1 by 20 %; then its latent fit and refinement (calls 4, 5)
-    f, calls, st = fit([10.0, 12.0, 13.0], [9.0, 6.0])
-    assert calls == [20, 20, 20, 20, 10, 20, 10]  # the runner-up (reading 2) goes on: calls 6, 7
-    assert f.flip == f.starts[1][3] and torch.equal(f.z0, f.starts[1][0])
-    assert float(f.z.detach().flatten()[0]) == 7.0 and len(st.history) == 50  # its own fit and history
+    # probe: 10, 12, 13 mm -> reading 1 by 20 %; its latent fit and the refinement's first 5 steps
+    # (calls 4, 5; the last 5 are averaged), then the runner-up's (6, 7), then the last 5 (8)
+    f, calls, st, mark = fit([10.0, 12.0, 13.0], [9.0, 6.0])
+    assert calls == [20, 20, 20, 20, 5, 20, 5, 5]
+    assert f.flip == f.starts[1][3] and torch.equal(f.z0, f.starts[1][0])  # reading 2 kept
+    assert mark == 7.0 and len(st.history) == 50  # its own fit and history
     assert f.orientation_margin == pytest.approx((9.0 - 6.0) / 6.0)
-    f, calls, st = fit([10.0, 12.0, 13.0], [6.0, 9.0])  # the probe's choice confirmed
-    assert calls == [20, 20, 20, 20, 10, 20, 10] and torch.equal(f.z0, f.starts[0][0])
-    assert float(f.z.detach().flatten()[0]) == 5.0 and len(st.history) == 50
+    f, calls, st, mark = fit([10.0, 12.0, 13.0], [6.0, 9.0])  # the probe's choice confirmed
+    assert calls == [20, 20, 20, 20, 5, 20, 5, 5] and torch.equal(f.z0, f.starts[0][0])
+    assert mark == 5.0 and len(st.history) == 50 and f.flip == f.starts[0][3]
     assert f.orientation_margin == pytest.approx(0.5)
-    f, calls, st = fit([10.0, 12.0, 13.0], [], flip_confirm_margin=0.0)
-    assert calls == [20, 20, 20, 20, 10] and f.orientation_margin == pytest.approx(0.2)
-    f, calls, st = fit([10.0, 20.0, 30.0], [])  # won by 100 %: no confirmation
-    assert calls == [20, 20, 20, 20, 10] and f.orientation_margin == pytest.approx(1.0)
+    f, calls, st, mark = fit([10.0, 12.0, 13.0], [], flip_confirm_margin=0.0)
+    assert calls == [20, 20, 20, 20, 5, 5] and f.orientation_margin == pytest.approx(0.2)
+    f, calls, st, mark = fit([10.0, 20.0, 30.0], [])  # won by 100 %: no confirmation
+    assert calls == [20, 20, 20, 20, 5, 5] and f.orientation_margin == pytest.approx(1.0)

@@ -447,29 +447,37 @@ class WindowFit:
         gen = torch.Generator().manual_seed(self.s.seed + 7919)
         return float(np.mean([float(self.loss(gen)[0]) for _ in range(draws)])) * 1000
 
-    def _run(self, opt, iters: int, gen, bar, decay: float = 1.0, average: float = 0.0) -> list[float]:
+    def _run(
+        self, opt, iters: int, gen, bar, decay: float = 1.0, average: float = 0.0, span: tuple[int, int] | None = None
+    ) -> list[float]:
         """``iters`` optimiser steps -> the fitted Chamfer (mm) of each. With ``decay`` < 1 the
         learning rates fall along a half cosine from their values to ``decay`` times them (and are
         restored afterwards: the groups are shared with later optimisers). With ``average`` > 0 the
         variables end at their mean over that fraction (rounded up) of the last steps (Polyak
-        averaging; the optimiser's moments stay those of the last step: for the last stage only)."""
+        averaging; the optimiser's moments stay those of the last step: for the last stage only).
+        ``span`` = (offset, total): these steps are steps offset, offset + 1, ... of a schedule of
+        ``total`` steps run in parts (the cosine and the averaged steps are the whole schedule's;
+        only the part that ends it averages)."""
         hist, match, base = [], None, [g["lr"] for g in opt.param_groups]
         params = [p for g in opt.param_groups for p in g["params"]]
-        n_avg = min(math.ceil(average * iters), iters)
+        off, total = span if span is not None else (0, iters)
+        n_avg = min(math.ceil(average * total), total) if off + iters == total else 0
+        first_avg = max(total - n_avg, off)
         mean = None
         try:
             for i in range(iters):  # the samples and their pairs are kept for match_every steps
+                j = off + i
                 if decay < 1:
-                    c = decay + (1 - decay) * 0.5 * (1 + math.cos(math.pi * i / max(iters - 1, 1)))
+                    c = decay + (1 - decay) * 0.5 * (1 + math.cos(math.pi * j / max(total - 1, 1)))
                     for g, lr in zip(opt.param_groups, base):
                         g["lr"] = lr * c
-                cd, total, match = self.loss(gen, match if i % self.s.match_every else None)
+                cd, total_loss, match = self.loss(gen, match if i % self.s.match_every else None)
                 opt.zero_grad(set_to_none=True)
-                total.backward()
+                total_loss.backward()
                 opt.step()
-                if i >= iters - n_avg:
+                if n_avg and j >= first_avg:
                     with torch.no_grad():
-                        k = i - (iters - n_avg)
+                        k = j - first_avg
                         if mean is None:
                             mean = [p.detach().clone() for p in params]
                         else:
@@ -515,13 +523,16 @@ def _margin(tried: list[_Tried], k: int) -> tuple[float, int | None]:
 class FitState:
     """What one fitting stage of a window hands to the next (the fitted variables live on the
     :class:`WindowFit`): the random generator of the surface samples, the optimiser's parameter
-    groups, the optimiser (its moments carry over from the orientation probe into the latent fit)
-    and the fitted Chamfer (mm) of every step so far."""
+    groups, the optimiser (its moments carry over from the orientation probe into the latent fit),
+    the fitted Chamfer (mm) of every step so far and how far the refinement has gone."""
 
     gen: torch.Generator
     groups: list[dict]
     opt: torch.optim.Optimizer | None = None
     history: list[float] = field(default_factory=list)
+    refined: int = 0
+    """Steps of the refinement's run (after the unfold probe) done so far, of ``refine_total``."""
+    refine_total: int = 0
 
 
 def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
@@ -547,45 +558,54 @@ def fit_latent(f: WindowFit, st: FitState, bar) -> FitState:
     return st
 
 
+def refine_split(s: CaptureSettings, unfold_steps: int) -> tuple[int, int]:
+    """-> (steps of the refinement's run before the front/back confirmation, its steps in all),
+    the run being the refinement's steps after the unfold probe's ``unfold_steps``; the part
+    before the confirmation ends before the averaged steps begin."""
+    n = max(s.refine_iters - unfold_steps, 0)
+    n_avg = min(math.ceil(s.average_last * n), n)
+    return min(s.flip_confirm_iters, n - n_avg), n
+
+
 def refine(f: WindowFit, st: FitState, bar) -> FitState:
-    """Stage 3 (beyond the paper): ``refine_iters`` steps that also fit the smooth residual, the
-    unfold probe first."""
+    """Stage 3 (beyond the paper): the refinement, which also fits the smooth residual: the
+    unfold probe, then the first ``flip_confirm_iters`` steps of its run (:func:`settle` runs the
+    rest)."""
     if f.s.refine_iters > 0:
         f.use_residual = True
         st.groups.append({"params": [f.dpose, f.dtrans], "lr": f.s.lr_residual})
         h, st.opt = f._probe_unfold(st.groups, min(f.s.unfold_probe_iters, f.s.refine_iters), st.gen, bar)
+        first, st.refine_total = refine_split(f.s, len(h))
         st.history += h + f._run(
-            st.opt, f.s.refine_iters - len(h), st.gen, bar, decay=f.s.lr_final, average=f.s.average_last
+            st.opt, first, st.gen, bar, decay=f.s.lr_final, average=f.s.average_last, span=(0, st.refine_total)
         )
+        st.refined = first
     return st
 
 
 def confirm_orientation(f: WindowFit, st: FitState, bar) -> FitState:
     """Stage 4 (beyond the paper): where the front/back probe's margin is under
-    ``flip_confirm_margin``, the runner-up facing goes through the latent fit and the refinement
-    too, from where its probe left it, and the facing whose whole fit ends nearer its points
-    (:meth:`WindowFit.fit_score`) is kept; the margin becomes that of the final comparison. A
-    wrong facing can lead after the latent fit and fall behind once both are refined."""
+    ``flip_confirm_margin``, the runner-up facing goes through the latent fit and the first steps
+    of the refinement too, from where its probe left it, and the facing then nearer its points
+    (:meth:`WindowFit.fit_score`) is kept; the margin becomes that of this comparison. A wrong
+    facing can lead after the latent fit and fall behind once the residual lets both fit."""
     s = f.s
     if f.rival is None or s.iters == 0 or not f.orientation_margin < s.flip_confirm_margin:
         return st
     k, rival = f.rival
     f.rival = None
     kept, kept_score = f._full_state(), f.fit_score()
-    base = st.groups[:4]  # z, beta, offset, yaw (refine appended the residual's group)
     if bar is not None:  # the runner-up's steps are beyond the planned total
-        bar.total += (
-            max(s.iters - len(rival.history), 0)
-            + stage_steps(s, 1, 2 ** len(unfold_joints(f.body, s.unfold_labels)))["refine"]
-        )
+        steps = stage_steps(s, 1, 2 ** len(unfold_joints(f.body, s.unfold_labels)))
+        bar.total += max(s.iters - len(rival.history), 0) + steps["refine"]
     f.start(k)
     f._set_variables(rival.values)
     with torch.no_grad():
         f.dpose.zero_()
         f.dtrans.zero_()
     f.use_residual = False
-    alt = FitState(gen=torch.Generator().manual_seed(s.seed + 1), groups=list(base), opt=rival.opt)
-    alt.history = list(rival.history)
+    alt = FitState(gen=torch.Generator().manual_seed(s.seed + 1), groups=list(st.groups[:4]), opt=rival.opt)
+    alt.history = list(rival.history)  # the groups: z, beta, offset, yaw (refine appends the residual's)
     alt = refine(f, fit_latent(f, alt, bar), bar)
     alt_score = f.fit_score()
     if alt_score < kept_score:
@@ -596,7 +616,23 @@ def confirm_orientation(f: WindowFit, st: FitState, bar) -> FitState:
     return st
 
 
-STAGES = (choose_orientation, fit_latent, refine, confirm_orientation)
+def settle(f: WindowFit, st: FitState, bar) -> FitState:
+    """Stage 5: the rest of the refinement's run, its last ``average_last`` of steps averaged."""
+    if st.refine_total > st.refined:
+        st.history += f._run(
+            st.opt,
+            st.refine_total - st.refined,
+            st.gen,
+            bar,
+            decay=f.s.lr_final,
+            average=f.s.average_last,
+            span=(st.refined, st.refine_total),
+        )
+        st.refined = st.refine_total
+    return st
+
+
+STAGES = (choose_orientation, fit_latent, refine, confirm_orientation, settle)
 """The fitting stages of a window, in order, between the encoder's initialisation
 (:class:`WindowFit`) and the decoding (:func:`capture`)."""
 
@@ -605,12 +641,14 @@ def stage_steps(s: CaptureSettings, starts: int, unfold_combinations: int) -> di
     """Optimiser steps of each stage of one window (the progress bar's units): the probes run
     their steps once per start (``starts``) or unfold combination."""
     probe = min(s.flip_probe_iters, s.iters)
-    unfold = min(s.unfold_probe_iters, s.refine_iters)
+    unfold = min(s.unfold_probe_iters, s.refine_iters) if unfold_combinations > 1 else 0
+    first, run = refine_split(s, unfold)
     return {
         "choose_orientation": starts * probe,
         "fit_latent": s.iters - probe,
-        "refine": s.refine_iters + (unfold_combinations - 1) * unfold,
+        "refine": unfold_combinations * unfold + first if s.refine_iters > 0 else 0,
         "confirm_orientation": 0,  # only where the margin is small (the bar's total then grows)
+        "settle": run - first,
     }
 
 
@@ -677,6 +715,8 @@ def capture(
         raise PrimocapError(f"flip_recheck_margin must be >= 0, got {s.flip_recheck_margin}")
     if not s.flip_confirm_margin >= 0:
         raise PrimocapError(f"flip_confirm_margin must be >= 0, got {s.flip_confirm_margin}")
+    if s.flip_confirm_iters < 0:
+        raise PrimocapError(f"flip_confirm_iters must be >= 0, got {s.flip_confirm_iters}")
     if not s.floor_weight >= 0:
         raise PrimocapError(f"--floor-weight must be >= 0, got {s.floor_weight}")
     if not 0.0 < s.points_weight < 1.0:

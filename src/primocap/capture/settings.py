@@ -45,9 +45,13 @@ class CaptureSettings:
     flip_confirm_margin: float = 0.25
     """When the front/back hypothesis kept (after the probe and its recheck) beat the best one
     facing the other way by less than this fraction of its Chamfer, the other facing is carried
-    through the latent fit and the refinement as well, and the facing whose whole fit ends nearer
-    its points is kept (a window's time about doubles where it runs). A wrong facing has been
-    seen to lead by 13 % after the probe and end 15 % behind once both were refined (0: off)."""
+    through the latent fit and the first ``flip_confirm_iters`` steps of the refinement as well,
+    and the facing then nearer its points goes on. A wrong facing has been seen to lead by 13 %
+    after the probe and fall 16 % behind 20 steps into the refinement (docs/experiments.md; 0: off)."""
+    flip_confirm_iters: int = 20
+    """Refinement steps (after the unfold probe) both facings run before the confirmation
+    compares them (``flip_confirm_margin``); never into the averaged steps (``average_last``).
+    Without a refinement they are compared at the end of the latent fit."""
     margin_warn: float = 0.05
     """Warn (stderr) when the front/back hypothesis kept beat the other by less than this
     fraction of its Chamfer: the orientation of that window is then not to be trusted."""
