@@ -570,6 +570,26 @@ def test_train_mapping_refuses_other_body_prior(prior_run, cache, tmp_path):
         train_mapping(_tiny_mapping_cfg(tmp_path / "other.safetensors", cache, tmp_path / "map"))
 
 
+def test_reversed_windows_play_the_same_poses_backwards(cache, body):
+    """``reverse`` 1: each window shows the frames of the forward window (the same seed, so the
+    same clip, stretch and frames) last first, at mirrored times: its joint rotations (the root
+    aside, which the window's random turn changes) are the forward ones in reverse order, its time
+    gaps the forward ones reversed, its times still increasing in [0, 1]."""
+    from primocap.data.prepare import MotionCache
+
+    c = MotionCache.load(cache)
+    norm = Normalisation(frames=16)
+    fwd, back = (
+        WindowSampler(c, "train", body.modelled_indices, norm, seed=0, mirror=False, reverse=r) for r in (0.0, 1.0)
+    )
+    f = fwd.window(np.random.default_rng(3))
+    b = back.window(np.random.default_rng(3))
+    torch.testing.assert_close(b[0][:, 1:], f[0].flip(0)[:, 1:])
+    torch.testing.assert_close(b[2].diff(), f[2].diff().flip(0))
+    assert bool((b[2].diff() >= 0).all()) and 0 <= float(b[2][0]) and float(b[2][-1]) <= 1 + 1e-6
+    assert not torch.allclose(b[0][:, 1:], f[0][:, 1:])
+
+
 def test_sample_clouds_shapes(cache, body):
     from primocap.data.prepare import MotionCache
     from primocap.train.mapping import make_batch

@@ -2,7 +2,7 @@
 
 Each sample is a random window of 3-5 s (configurable) of one clip, ``n`` frames drawn at
 random (sorted, irregular timestamps), optionally played faster or slower (``speed``), with
-optional left/right mirroring, a random yaw, horizontal centring, translation and time
+optional left/right mirroring, optionally played backwards (``reverse``), a random yaw, horizontal centring, translation and time
 normalisation, and (``Normalisation.canonical_heading``) its heading turned to zero. With
 ``mix_upper``, some windows take their upper body's joint rotations from another window of the
 batch (sampled at the same normalised times), so that joint-angle combinations the clips never
@@ -143,6 +143,7 @@ class WindowSampler:
         balance: float = 0.0,
         mix_limbs: float = 0.0,
         parents: list[int] | None = None,
+        reverse: float = 0.0,
     ):
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
@@ -158,6 +159,9 @@ class WindowSampler:
         """(lo, hi): each window plays its clip at a speed drawn log-uniformly in [lo, hi]."""
         self.still = still
         """Probability that a window holds its first frame still over its timestamps (a person standing still)."""
+        self.reverse = reverse
+        """Probability that a window plays its stretch of clip backwards in time (the same poses,
+        the last first: walking backwards, sitting down from standing up)."""
         self.mix_upper = mix_upper
         """Probability that a window takes its upper body (``upper``) from another window of the batch."""
         if mix_upper > 0:
@@ -248,9 +252,12 @@ class WindowSampler:
         n = norm.frames if frames is None else frames
         pick = np.sort(rng.choice(idx, size=n, replace=len(idx) < n)) if len(idx) != n else idx
         shown = np.full_like(pick, pick[0]) if self.still > 0 and rng.random() < self.still else pick
+        at = times[pick] - times[idx[0]]  # seconds into the window
+        if self.reverse > 0 and rng.random() < self.reverse:  # frame k shows frame n - 1 - k at its mirrored time
+            shown, at = shown[::-1].copy(), times[idx[-1]] - times[pick[::-1]]
         r6 = torch.from_numpy(np.asarray(self.cache.rot6d[a + shown], dtype=np.float32))[:, self.modelled]  # (n, J, 6)
         tr = torch.from_numpy(np.asarray(self.cache.trans[a + shown], dtype=np.float32))
-        t = torch.from_numpy(((times[pick] - times[idx[0]]) / max(dur, 1e-6)).astype(np.float32))
+        t = torch.from_numpy((at / max(dur, 1e-6)).astype(np.float32))
         beta = torch.from_numpy(np.array(self.cache.shapes[c], dtype=np.float32))
         R = sixd_to_rotmat(r6)
         if self.mirror and rng.random() < 0.5:
