@@ -547,3 +547,23 @@ def test_area_vertex_error_against_naive_loops():
     assert torch.autograd.gradcheck(lambda p: area_vertex_error(p, gt, faces), (pred.clone().requires_grad_(True),))
     with pytest.raises(PrimocapError):
         area_vertex_error(pred, gt, faces, reduction="sum")
+
+
+def test_posed_surface_in_chunks_is_the_body_in_one_call(anny_decimated):
+    """``posed_surface`` over frames in chunks (of 3 here, the last one short) gives the body's
+    vertices and joints in one call, in float32, from arrays as from tensors."""
+    from primocap.body.metrics import posed_surface
+    from primocap.geometry.rotations import axis_angle_to_rotmat
+
+    torch.manual_seed(0)
+    body = anny_decimated
+    T = 7
+    R = axis_angle_to_rotmat(0.3 * torch.randn(T, body.num_joints, 3))
+    tr = torch.randn(T, 3) * 0.2
+    sh = torch.rand(body.shape_dim) - 0.5
+    with torch.no_grad():
+        want = body(sh[None], R, tr)
+    V, J = posed_surface(body, sh.numpy(), R.numpy(), tr.numpy(), chunk=3)
+    assert V.dtype == torch.float32 and V.shape == want.vertices.shape and J.shape == want.joints.shape
+    torch.testing.assert_close(V, want.vertices.float(), rtol=0, atol=1e-6)
+    torch.testing.assert_close(J, want.joints.float(), rtol=0, atol=1e-6)

@@ -37,6 +37,21 @@ def posed_joints(body, pose6d: torch.Tensor, trans: torch.Tensor, beta: torch.Te
 
 
 @torch.no_grad()
+def posed_surface(body, shape, rotations, trans, chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+    """Vertices (T, V, 3) and joints (T, Ja, 3) in float32 of the body ``shape`` (S,) posed by
+    ``rotations`` (T, Ja, 3, 3) and ``trans`` (T, 3) metres (tensors or arrays), ``chunk`` frames
+    at a time and without gradients, so that long motions fit in memory."""
+    sh = torch.as_tensor(shape)[None]
+    R, T = torch.as_tensor(rotations), torch.as_tensor(trans)
+    vs, js = [], []
+    for a in range(0, len(R), chunk):
+        o = body(sh, R[a : a + chunk], T[a : a + chunk])
+        vs.append(o.vertices.float())
+        js.append(o.joints.float())
+    return torch.cat(vs), torch.cat(js)
+
+
+@torch.no_grad()
 def motion_errors(body, pred6d, pred_trans, gt6d, gt_trans, beta) -> dict[str, float]:
     """Errors of a predicted motion against the ground truth (shapes as :func:`posed_joints`)."""
     if body.modelled_indices[0] != 0:

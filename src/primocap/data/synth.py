@@ -19,6 +19,7 @@ import torch
 from scipy.ndimage import minimum_filter
 
 from primocap.body.base import BodyModel
+from primocap.body.metrics import posed_surface
 from primocap.data.motion import Motion
 from primocap.errors import PrimocapError
 from primocap.geometry.sampling import sample_surface
@@ -84,13 +85,7 @@ def window_timestamps(motion: Motion, fps: float, start: float, duration: float 
 def decode_vertices(body: BodyModel, motion: Motion, chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
     """(T, V, 3) vertices and (T, J, 3) joints of ``motion`` on ``body`` (no grad, chunked)."""
     R, tr, sh = motion.torch()
-    vs, js = [], []
-    with torch.no_grad():
-        for a in range(0, motion.num_frames, chunk):
-            o = body(sh[None], R[a : a + chunk], tr[a : a + chunk])
-            vs.append(o.vertices.float())
-            js.append(o.joints.float())
-    return torch.cat(vs), torch.cat(js)
+    return posed_surface(body, sh, R, tr, chunk)
 
 
 def camera_positions(views: int, center: np.ndarray, radius: float = 3.0, height: float = 1.2) -> np.ndarray:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from primocap.body.metrics import posed_surface
 from primocap.capture.capture import CaptureSettings
 from primocap.errors import PrimocapError
 from primocap.evaluate.models import Models
@@ -95,12 +96,8 @@ def score(result: dict, gt: dict, body_full) -> dict:
     ``rotations``, ``trans`` and ``shape`` at the ground truth's timestamps."""
     from primocap.evaluate.evaluate import surface_scores
 
-    R = torch.as_tensor(result["rotations"])
-    T = torch.as_tensor(result["trans"])
-    sh = torch.as_tensor(result["shape"])[None]
-    with torch.no_grad():
-        V = torch.cat([body_full(sh, R[a : a + 64], T[a : a + 64]).vertices for a in range(0, len(R), 64)])
-    return surface_scores(V, R[:, 0], result["shape"], gt, body_full)
+    V, _ = posed_surface(body_full, result["shape"], result["rotations"], result["trans"])
+    return surface_scores(V, torch.as_tensor(result["rotations"])[:, 0], result["shape"], gt, body_full)
 
 
 def benchmark(
