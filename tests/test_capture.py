@@ -1190,12 +1190,13 @@ def test_front_back_recheck_decides_a_near_tie(_dec, monkeypatch):
     assert calls == [20, 20, 20] and len(h) == 20 and torch.equal(f.z0, f.starts[0][0])
 
 
-def test_front_back_confirmation_carries_the_runner_up_through_the_whole_fit(_dec, monkeypatch):
+def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec, monkeypatch):
     """Scripted fitted Chamfers: the first start wins the probe by 20 % (no recheck); under
     ``flip_confirm_margin`` the best start facing the other way is carried through the latent
-    fit and the refinement as well, ends nearer its points and is kept, with the margin of that
-    last comparison and every variable of its own fit. With the confirmation off, or a margin
-    above it, the probe's choice stands and nothing more runs."""
+    fit and the refinement's first steps as well, ends them nearer its points and is kept (the
+    refinement's last steps are its own), with the margin of that comparison and every variable of
+    its own fit. With the confirmation off, or a margin above it, the probe's choice stands and
+    nothing more runs."""
     from primocap.capture.capture import FitState, WindowFit, confirm_orientation
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.config import preset
