@@ -84,7 +84,7 @@ def main():
                         "trans": r.trans,
                         "shape": r.shape,
                         "seconds": r.seconds,
-                        "margin": r.orientation_margin,
+                        "margin": r.orientation_margin_min,
                     }
                 )
                 sc = score(r, gt, body_full)
@@ -102,7 +102,6 @@ def main():
                 )
                 if a.per_clip:
                     margin = r.get("margin")
-                    margin = float(np.nanmin(margin)) if margin is not None and np.isfinite(margin).any() else None
                     print(
                         f"| {name} {m.source.rsplit('/', 1)[-1][:28]} {p}/{f:g} | "
                         + " | ".join(f"{v:.1f}" for v in rows[-1])

@@ -254,8 +254,7 @@ class CaptureCmd:
             )
             print(r.summary(), file=sys.stderr)
         summary["up_rotation"] = np.round(Q, 6).tolist()
-        m = res.orientation_margin
-        summary["orientation_margin_min"] = None if m is None or not np.isfinite(m).any() else float(np.nanmin(m))
+        summary["orientation_margin_min"] = res.orientation_margin_min
         if self.json:
             print(json.dumps(summary))
         else:

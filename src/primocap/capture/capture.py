@@ -62,7 +62,14 @@ class CaptureResult:
     history: list = field(default_factory=list)
     orientation_margin: np.ndarray | None = None
     """(W,) per window: (best facing the other way - kept) / kept, the mean Chamfer over the last
-    front/back probe steps of the starting hypotheses (NaN where the probe did not run)."""
+    front/back probe steps of the starting hypotheses, or the fitted Chamfers where the
+    confirmation (``flip_confirm_margin``) compared them (NaN where the probe did not run)."""
+
+    @property
+    def orientation_margin_min(self) -> float | None:
+        """The smallest margin over the windows (None where no window has one)."""
+        m = self.orientation_margin
+        return None if m is None or not np.isfinite(m).any() else float(np.nanmin(m))
 
 
 def in_input_frame(res: CaptureResult, body, Q: np.ndarray) -> CaptureResult:
@@ -418,11 +425,10 @@ class WindowFit:
                     t.history = t.history + self._run(t.opt, recheck, gen, bar)
                 t.score, t.values = float(np.mean(t.history[-3:])), self._snapshot()
             k = min((k, rival), key=lambda i: tried[i].score)
-            margin, _ = _margin(tried, k)
+            margin, rival = _margin(tried, k)
         self.start(k)  # its flip and z0
         self.orientation_margin = margin
         self._set_variables(tried[k].values)
-        _, rival = _margin(tried, k)
         self.rival = None if rival is None else (rival, tried[rival])
         return tried[k].history, tried[k].opt
 
@@ -646,7 +652,7 @@ def stage_steps(s: CaptureSettings, starts: int, unfold_combinations: int) -> di
     return {
         "choose_orientation": starts * probe,
         "fit_latent": s.iters - probe,
-        "refine": unfold_combinations * unfold + first if s.refine_iters > 0 else 0,
+        "refine": unfold_combinations * unfold + first,
         "confirm_orientation": 0,  # only where the margin is small (the bar's total then grows)
         "settle": run - first,
     }

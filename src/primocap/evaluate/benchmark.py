@@ -76,9 +76,13 @@ def run_method(method: str, seq, models: Models, t_out: np.ndarray, settings: Ca
             single_code=method == "single-code",
             floor=floor,
         )
-        m = r.orientation_margin
-        margin = float(np.nanmin(m)) if m is not None and np.isfinite(m).any() else None
-        return {"rotations": r.rotations, "trans": r.trans, "shape": r.shape, "seconds": r.seconds, "margin": margin}
+        return {
+            "rotations": r.rotations,
+            "trans": r.trans,
+            "shape": r.shape,
+            "seconds": r.seconds,
+            "margin": r.orientation_margin_min,
+        }
     if method == "perframe-slerp":
         if models.pose_vae is None:
             raise PrimocapError("perframe-slerp needs a pose VAE (--pose-vae)")
