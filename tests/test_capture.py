@@ -1253,3 +1253,62 @@ def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec,
     assert calls == [20, 20, 20, 20, 5, 5] and f.orientation_margin == pytest.approx(0.2)
     f, calls, st, mark = fit([10.0, 20.0, 30.0], [])  # won by 100 %: no confirmation
     assert calls == [20, 20, 20, 20, 5, 5] and f.orientation_margin == pytest.approx(1.0)
+
+
+def test_quarter_turn_readings_carry_every_close_facing_through_the_confirmation(_dec, monkeypatch):
+    """Scripted fitted Chamfers with ``heading_readings`` 4: the starts are the two front/back
+    readings, the first turned round, then the two quarter turns (facing h, h + pi, h + pi,
+    h + pi / 2, h + 3 pi / 2). The probe ranks them 10, 11.5, 13, 11.2, 14 mm: the rivals are the
+    best start of each other facing (the quarter turn h + pi / 2, the reading h + pi, the turn
+    h + 3 pi / 2; the start turned round faces as the reading h + pi and is not one). The two
+    within ``flip_confirm_margin`` of the winner go through the latent fit and the refinement's
+    first steps, and the one then nearest its points is kept with every variable of its own fit,
+    whether it ran last or not; the margin is the best against the next."""
+    from primocap.capture.capture import FitState, WindowFit, confirm_orientation, fit_latent, refine, settle
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    seq, _ = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=100, fps=10.0, duration=1.0, seed=0))
+    enc = _encoder_reading(prior, 0.5, (0.0, 0.0))
+    idx = np.arange(seq.num_frames)
+    probe_scores = [10.0, 11.5, 13.0, 11.2, 14.0]
+
+    def fit(final_scores):
+        s = CaptureSettings(
+            headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, heading_readings=4
+        )
+        f = WindowFit(
+            prior, enc, _dec, Normalisation(), seq, idx, float(seq.timestamps[0]), float(seq.timestamps[-1]), s
+        )
+        calls, finals = [], list(final_scores)
+
+        def run(self, opt, iters, gen, bar, decay=1.0, average=0.0, span=None):
+            calls.append(iters)
+            with torch.no_grad():  # each run leaves its own mark on z
+                self.z.fill_(float(len(calls)))
+            return [probe_scores[len(calls) - 1] if len(calls) <= len(probe_scores) else 1.0] * iters
+
+        monkeypatch.setattr(WindowFit, "_run", run)
+        monkeypatch.setattr(WindowFit, "fit_score", lambda self, draws=4: finals.pop(0))
+        groups = [{"params": [v], "lr": 0.0} for v in (f.z, f.beta, f.offset, f.yaw)]
+        st = FitState(gen=torch.Generator().manual_seed(0), groups=groups)
+        st.history, st.opt = f._probe_flips(st.groups, 20, s.flip_recheck_iters, None, None)
+        assert [k for k, _, _ in f.rivals] == [3, 1, 4]
+        assert [m for _, _, m in f.rivals] == pytest.approx([0.12, 0.15, 0.4])
+        st = confirm_orientation(f, refine(f, fit_latent(f, st, None), None), None)
+        mark = float(f.z.detach().flatten()[0])  # the fit kept, before the refinement's last steps
+        return f, calls, settle(f, st, None), mark
+
+    # probe (calls 1-5), the winner's latent fit and first refinement steps (6, 7), the quarter
+    # turn's (8, 9), the reading h + pi's (10, 11), the refinement's last steps (12)
+    f, calls, st, mark = fit([9.0, 7.0, 6.0])
+    assert len(f.starts) == 5 and calls == [20] * 6 + [5, 20, 5, 20, 5, 5]
+    assert torch.equal(f.z0, f.starts[1][0]) and f.flip == 0.0 and mark == 11.0 and len(st.history) == 50
+    assert f.orientation_margin == pytest.approx(1.0 / 6.0)
+    f, calls, st, mark = fit([9.0, 6.0, 7.0])  # the quarter turn, which ran before the last rival
+    assert torch.equal(f.z0, f.starts[3][0]) and mark == 9.0 and len(st.history) == 50
+    assert not torch.equal(f.starts[3][0], f.starts[1][0])
+    assert f.orientation_margin == pytest.approx(1.0 / 6.0)

@@ -504,23 +504,29 @@ def heading_encoder() -> PointCloudEncoder:
     return PointCloudEncoder(_cfg(), PointEncoderConfig(widths=(16, 32), heading=True, heading_points=8)).eval()
 
 
-def test_hypotheses_are_the_codes_of_the_turned_clouds(heading_encoder):
-    """Naive reference: each reading is the encoder run on the clouds turned to its heading."""
+@pytest.mark.parametrize("readings", [2, 4])
+def test_hypotheses_are_the_codes_of_the_turned_clouds(heading_encoder, readings):
+    """Naive reference: each reading is the encoder run on the clouds turned to its heading; with
+    4 readings the first two are the front/back pair and the others the quarter turns."""
     enc = heading_encoder
     pts, mask, t = _clouds(2, 4, 20)
     g = torch.Generator().manual_seed(3)
     with torch.no_grad():
-        h, mu, lv, c = enc.hypotheses(pts, mask, t, gen=g)
+        h, mu, lv, c = enc.hypotheses(pts, mask, t, gen=g, readings=readings)
         sub, smask = subsample_points(pts, mask, 8, torch.Generator().manual_seed(3))
         out = enc.read(sub, smask, t)[2]
+    R = readings
     assert (
-        h.shape == (2, 2)
-        and mu.shape == lv.shape == (2, 2, enc.cfg.num_primitives, enc.cfg.latent_dim)
-        and c.shape == (2, 2, 3)
+        h.shape == (2, R)
+        and mu.shape == lv.shape == (2, R, enc.cfg.num_primitives, enc.cfg.latent_dim)
+        and c.shape == (2, R, 3)
     )
-    torch.testing.assert_close(h, heading_pair(out))
+    pair = heading_pair(out)
+    torch.testing.assert_close(h[:, :2], pair)
+    if R == 4:
+        torch.testing.assert_close(h[:, 2:], pair + math.pi / 2)
     for b in range(2):
-        for k in range(2):
+        for k in range(R):
             a = float(h[b, k])
             Rt = torch.tensor([[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
             turned = torch.einsum("ij,npj->npi", Rt, pts[b])
@@ -537,6 +543,12 @@ def test_encoder_without_heading_refuses_hypotheses(pc_encoder):
     with pytest.raises(ValueError, match="heading"):
         pc_encoder.hypotheses(pts, mask, t)
     assert (pc_encoder.read(pts, mask, t)[2] == 0).all()
+
+
+def test_hypotheses_refuse_other_reading_counts(heading_encoder):
+    pts, mask, t = _clouds(1, 3, 10)
+    with pytest.raises(ValueError, match="readings must be 2 or 4, got 3"):
+        heading_encoder.hypotheses(pts, mask, t, readings=3)
 
 
 def test_cloud_centre_is_the_mean_of_frame_centroids():

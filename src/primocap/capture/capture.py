@@ -130,7 +130,16 @@ def reads_heading(encoder) -> bool:
 
 def start_count(encoder, s: CaptureSettings) -> int:
     """How many starting hypotheses :class:`WindowFit` tries with the front/back probe."""
-    return 3 if reads_heading(encoder) and s.flip_first_reading else 2
+    if not reads_heading(encoder):
+        return 2
+    return s.heading_readings + (1 if s.flip_first_reading else 0)
+
+
+def facing_spacing(encoder, s: CaptureSettings) -> float:
+    """The angle (radians) between the facings of neighbouring starting readings: pi for the
+    front/back pair, pi / 2 with quarter turns. Two fits whose facings differ by more than half
+    of it are rivals for the front/back probe and its confirmation."""
+    return 2 * math.pi / (s.heading_readings if reads_heading(encoder) else 2)
 
 
 class WindowFit:
@@ -167,10 +176,13 @@ class WindowFit:
         # the starting hypotheses (z0, yaw, offset, flip), each a front/back reading of the window
         if reads_heading(encoder):  # the encoder reads heading and centre
             with torch.no_grad():
-                h, mu, _, c = encoder.hypotheses(buf, mask, self.t_in[None], gen=torch.Generator().manual_seed(s.seed))
+                h, mu, _, c = encoder.hypotheses(
+                    buf, mask, self.t_in[None], gen=torch.Generator().manual_seed(s.seed), readings=s.heading_readings
+                )
             self.starts = [(mu[0, k], float(h[0, k]), c[0, k] * norm.trans_scale, 0.0) for k in range(2)]
             if s.flip_first_reading:  # the first reading's motion with the body turned round (walking backwards)
                 self.starts.append((mu[0, 0], float(h[0, 0]), c[0, 0] * norm.trans_scale, math.pi))
+            self.starts += [(mu[0, k], float(h[0, k]), c[0, k] * norm.trans_scale, 0.0) for k in range(2, h.shape[1])]
         else:  # the decoded body and it turned by pi; z = 0 (the prior's mean) without an encoder
             if encoder is None:
                 z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim)
@@ -178,6 +190,7 @@ class WindowFit:
                 with torch.no_grad():
                     z = encoder(buf, mask, self.t_in[None])[0][0]
             self.starts = [(z, 0.0, torch.zeros(3), flip) for flip in (0.0, math.pi)]
+        self.rival_cos = math.cos(0.5 * facing_spacing(encoder, s))  # facings further apart are rivals
         self.z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim, requires_grad=True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
         self.offset = torch.zeros(3, requires_grad=True)
@@ -191,7 +204,7 @@ class WindowFit:
         self.dtrans = torch.zeros(k, 3, requires_grad=True)
         self.use_residual = False
         self.orientation_margin = float("nan")
-        self.rival: tuple[int, _Tried] | None = None  # the probe's runner-up facing (start index, its fit)
+        self.rivals: list[tuple[int, _Tried, float]] = []  # the probe's runners-up, best first (start, fit, margin)
         fit_pts = [torch.as_tensor(p) for p in _subsample(pts, s.fit_points, rng)]
         self.fit_pad = torch.nn.utils.rnn.pad_sequence(fit_pts, batch_first=True)  # (n, N, 3), zero-padded
         self.fit_len = [len(p) for p in fit_pts]
@@ -230,7 +243,7 @@ class WindowFit:
     def release(self) -> None:
         """Drop the window's points and the probe's runner-up (the fitted variables stay, for decoding)."""
         self.fit_pad, self.fit_len, self.fit_trees, self.probe, self.all_pts = None, None, None, None, []
-        self.rival = None
+        self.rivals = []
 
     def decode(self, t_norm: torch.Tensor, beta: torch.Tensor | None = None):
         """Rotations (T, J, 3, 3) of all joints and translations (T, 3) metres at normalised times."""
@@ -414,7 +427,7 @@ class WindowFit:
             score = float(np.mean(h[-3:])) if h else cd * 1000
             tried.append(_Tried(score, self._snapshot(), opt, h, float(self.yaw.detach()) + self.flip))
         k = min(range(len(tried)), key=lambda i: tried[i].score)
-        margin, rival = _margin(tried, k)
+        margin, rival = _margin(tried, k, self.rival_cos)
         if recheck > 0 and rival is not None and margin < self.s.flip_recheck_margin:
             if bar is not None:  # the runner-up's steps are beyond the planned total
                 bar.total += recheck
@@ -425,11 +438,14 @@ class WindowFit:
                     t.history = t.history + self._run(t.opt, recheck, gen, bar)
                 t.score, t.values = float(np.mean(t.history[-3:])), self._snapshot()
             k = min((k, rival), key=lambda i: tried[i].score)
-            margin, rival = _margin(tried, k)
+            margin, rival = _margin(tried, k, self.rival_cos)
         self.start(k)  # its flip and z0
         self.orientation_margin = margin
         self._set_variables(tried[k].values)
-        self.rival = None if rival is None else (rival, tried[rival])
+        base = max(tried[k].score, 1e-9)
+        self.rivals = [
+            (i, tried[i], (tried[i].score - tried[k].score) / base) for i in _rivals(tried, k, self.rival_cos)
+        ]
         return tried[k].history, tried[k].opt
 
     def _snapshot(self) -> list[torch.Tensor]:
@@ -515,14 +531,24 @@ class _Tried:
     facing: float
 
 
-def _margin(tried: list[_Tried], k: int) -> tuple[float, int | None]:
-    """How much better (relative Chamfer) start ``k`` is than the best start facing the other
-    way, and that start's index (nan and None when every start faces the same way)."""
-    other = [i for i, t in enumerate(tried) if math.cos(t.facing - tried[k].facing) < 0]
-    if not other:
+def _rivals(tried: list[_Tried], k: int, rival_cos: float) -> list[int]:
+    """The best start of each facing other than start ``k``'s, best first: going down the starts
+    by score, each one facing away (cosine of the angle between the facings under ``rival_cos``)
+    from ``k`` and from every rival before it."""
+    kept = [k]
+    for i in sorted(range(len(tried)), key=lambda i: tried[i].score):
+        if all(math.cos(tried[i].facing - tried[j].facing) < rival_cos for j in kept):
+            kept.append(i)
+    return kept[1:]
+
+
+def _margin(tried: list[_Tried], k: int, rival_cos: float) -> tuple[float, int | None]:
+    """How much better (relative Chamfer) start ``k`` is than the best start facing away from it
+    (:func:`_rivals`), and that start's index (nan and None when every start faces its way)."""
+    rivals = _rivals(tried, k, rival_cos)
+    if not rivals:
         return float("nan"), None
-    rival = min(other, key=lambda i: tried[i].score)
-    return (tried[rival].score - tried[k].score) / max(tried[k].score, 1e-9), rival
+    return (tried[rivals[0]].score - tried[k].score) / max(tried[k].score, 1e-9), rivals[0]
 
 
 @dataclass
@@ -590,36 +616,37 @@ def refine(f: WindowFit, st: FitState, bar) -> FitState:
 
 
 def confirm_orientation(f: WindowFit, st: FitState, bar) -> FitState:
-    """Stage 4 (beyond the paper): where the front/back probe's margin is under
-    ``flip_confirm_margin``, the runner-up facing goes through the latent fit and the first steps
-    of the refinement too, from where its probe left it, and the facing then nearer its points
-    (:meth:`WindowFit.fit_score`) is kept; the margin becomes that of this comparison. A wrong
-    facing can lead after the latent fit and fall behind once the residual lets both fit."""
+    """Stage 4 (beyond the paper): each runner-up facing of the front/back probe (the best start
+    of each other facing) that the kept one beat by less than ``flip_confirm_margin`` goes
+    through the latent fit and the first steps of the refinement too, from where its probe left
+    it, and the facing then nearest its points (:meth:`WindowFit.fit_score`) is kept; the margin
+    becomes that of this comparison (the best against the next). A wrong facing can lead after
+    the latent fit and fall behind once the residual lets both fit."""
     s = f.s
-    if f.rival is None or s.iters == 0 or not f.orientation_margin < s.flip_confirm_margin:
+    rivals = [(k, r) for k, r, m in f.rivals if m < s.flip_confirm_margin]
+    f.rivals = []
+    if not rivals or s.iters == 0:
         return st
-    k, rival = f.rival
-    f.rival = None
-    kept, kept_score = f._full_state(), f.fit_score()
-    if bar is not None:  # the runner-up's steps are beyond the planned total
-        steps = stage_steps(s, 1, 2 ** len(unfold_joints(f.body, s.unfold_labels)))
-        bar.total += max(s.iters - len(rival.history), 0) + steps["refine"]
-    f.start(k)
-    f._set_variables(rival.values)
-    with torch.no_grad():
-        f.dpose.zero_()
-        f.dtrans.zero_()
-    f.use_residual = False
-    alt = FitState(gen=torch.Generator().manual_seed(s.seed + 1), groups=list(st.groups[:4]), opt=rival.opt)
-    alt.history = list(rival.history)  # the groups: z, beta, offset, yaw (refine appends the residual's)
-    alt = refine(f, fit_latent(f, alt, bar), bar)
-    alt_score = f.fit_score()
-    if alt_score < kept_score:
-        f.orientation_margin = (kept_score - alt_score) / max(alt_score, 1e-9)
-        return alt
-    f._set_full_state(kept)
-    f.orientation_margin = (alt_score - kept_score) / max(kept_score, 1e-9)
-    return st
+    fits = [(f.fit_score(), f._full_state(), st)]
+    for k, rival in rivals:
+        if bar is not None:  # the runner-up's steps are beyond the planned total
+            steps = stage_steps(s, 1, 2 ** len(unfold_joints(f.body, s.unfold_labels)))
+            bar.total += max(s.iters - len(rival.history), 0) + steps["refine"]
+        f.start(k)
+        f._set_variables(rival.values)
+        with torch.no_grad():
+            f.dpose.zero_()
+            f.dtrans.zero_()
+        f.use_residual = False
+        alt = FitState(gen=torch.Generator().manual_seed(s.seed + 1), groups=list(st.groups[:4]), opt=rival.opt)
+        alt.history = list(rival.history)  # the groups: z, beta, offset, yaw (refine appends the residual's)
+        alt = refine(f, fit_latent(f, alt, bar), bar)
+        fits.append((f.fit_score(), f._full_state(), alt))
+    fits.sort(key=lambda x: x[0])
+    (best, state, kept), nxt = fits[0], fits[1][0]
+    f._set_full_state(state)
+    f.orientation_margin = (nxt - best) / max(best, 1e-9)
+    return kept
 
 
 def settle(f: WindowFit, st: FitState, bar) -> FitState:
@@ -715,6 +742,8 @@ def capture(
         raise PrimocapError(f"--refine-iters must be >= 0, got {s.refine_iters}")
     if s.flip_probe_iters < 0:
         raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
+    if s.heading_readings not in (2, 4):
+        raise PrimocapError(f"--heading-readings must be 2 or 4, got {s.heading_readings}")
     if s.flip_recheck_iters < 0:
         raise PrimocapError(f"flip_recheck_iters must be >= 0, got {s.flip_recheck_iters}")
     if not s.flip_recheck_margin >= 0:

@@ -34,6 +34,12 @@ class CaptureSettings:
     """With an encoder that reads the heading, also start from its first reading with the body
     turned half-way round about its root and the trajectory kept (a person walking backwards,
     whom the encoder reads as walking forwards the other way)."""
+    heading_readings: int = 2
+    """With an encoder that reads the heading: how many of its readings start the front/back
+    probe, 2 (the heading read and the opposite one) or 4 (also the two quarter turns between
+    them, each read again with the clouds turned to it: for an encoder that reads a window
+    sideways). Starts then count as rivals when they face more than 180 / ``heading_readings``
+    degrees apart."""
     flip_recheck_iters: int = 20
     """When the front/back probe's winner beat the best hypothesis facing the other way by less
     than ``flip_recheck_margin``, both go on for this many more latent steps before one is kept

@@ -104,13 +104,16 @@ class PointCloudEncoder(nn.Module):
         t: torch.Tensor,
         fmask: torch.Tensor | None = None,
         gen: torch.Generator | None = None,
+        readings: int = 2,
     ):
-        """The two front/back readings of each window (needs ``heading``).
+        """The front/back readings of each window (needs ``heading``).
 
-        Args: as :meth:`forward`; the clouds centred horizontally.
+        Args: as :meth:`forward`; the clouds centred horizontally. ``readings``: 2 (the predicted
+            heading and the opposite one) or 4 (then also the two quarter turns between them).
         Returns:
-            heading (B, 2) radians (the predicted direction first, then turned by pi); mu, logvar
-            (B, 2, m, D) of the clouds turned to each heading; centre (B, 2, 3): the root's mean
+            heading (B, R) radians (R = ``readings``: the predicted direction, it turned by pi,
+            then by pi / 2 and 3 pi / 2); mu, logvar (B, R, m, D) of the clouds turned to each
+            heading; centre (B, R, 3): the root's mean
             horizontal position relative to the clouds' centre, in the clouds' frame and units,
             and with ``height`` the window's vertical move (the centre's third entry in
             :meth:`Normalisation.window`), else 0.
@@ -118,9 +121,13 @@ class PointCloudEncoder(nn.Module):
         if not self.pcfg.heading:
             raise ValueError("this point-cloud encoder does not predict the heading")
         sub, smask = subsample_points(pts, pmask, self.pcfg.heading_points, gen)
+        if readings not in (2, 4):
+            raise ValueError(f"readings must be 2 or 4, got {readings}")
         h = heading_pair(self.read(sub, smask, t, fmask)[2])
+        if readings == 4:
+            h = torch.cat([h, h + 0.5 * math.pi], -1)
         mus, lvs, cs = [], [], []
-        for k in range(2):
+        for k in range(readings):
             mu, lv, out = self.read(turn_about_z(pts, -h[:, k]), pmask, t, fmask)  # clouds -> canonical frame
             c = out[:, 4:7] if self.pcfg.height else torch.cat([out[:, 4:6], torch.zeros_like(out[:, :1])], -1)
             mus.append(mu), lvs.append(lv), cs.append(turn_about_z(c, h[:, k]))
