@@ -50,9 +50,9 @@ class CaptureSettings:
     (a wrong facing has been seen to win the first comparison by 8 %)."""
     flip_confirm_margin: float = 0.25
     """When the front/back hypothesis kept (after the probe and its recheck) beat the best one
-    facing the other way by less than this fraction of its Chamfer, the other facing is carried
-    through the latent fit and the first ``flip_confirm_iters`` steps of the refinement as well,
-    and the facing then nearer its points goes on. A wrong facing has been seen to lead by 13 %
+    of another facing by less than this fraction of its Chamfer, that facing is carried through
+    the latent fit and the first ``flip_confirm_iters`` steps of the refinement as well (each such
+    facing, with ``heading_readings`` 4), and the facing then nearest its points goes on. A wrong facing has been seen to lead by 13 %
     after the probe and fall 16 % behind 20 steps into the refinement (docs/experiments.md; 0: off)."""
     flip_confirm_iters: int = 20
     """Refinement steps (after the unfold probe) both facings run before the confirmation
