@@ -1,7 +1,7 @@
 """Where a capture's per-vertex error is: the mean error per body part on validation clips.
 
     python benchmarks/diag_capture_parts.py --data CACHE [--clips guide_happy,bow_happy] [--split val]
-        [--bvh FILE ...] [--points 1000 --fps 10] [--settings '{"refine_iters": 0}'] [--frames] [--encoder CKPT]
+        [--bvh FILE ...] [--points 1000 --fps 10] [--settings '{"refine_iters": 0}'] [--frames] [--encoder CKPT --prior CKPT]
 
 Captures 4 s of each named clip of ``--split`` (a substring of its file name; the test split for
 diagnosis only, never for choices) and of each ``--bvh`` file, with the shipped models and
@@ -52,6 +52,7 @@ def main():
         "--frames", action="store_true", help="per input frame: per-vertex error, Chamfer of fit and ground truth"
     )
     ap.add_argument("--encoder", default=None, help="point-cloud encoder checkpoint (default: the shipped one)")
+    ap.add_argument("--prior", default=None, help="prior checkpoint the encoder maps into (default: the shipped one)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     from _shipped import clips_named, nearest_frames, shipped_models
@@ -62,7 +63,7 @@ def main():
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.evaluate.metrics import chamfer_distance
 
-    body, body_full, prior, enc, norm = shipped_models(a.encoder)
+    body, body_full, prior, enc, norm = shipped_models(a.encoder, a.prior)
     cache = MotionCache.load(a.data)
     idx, w = body_full.skinning()
     dominant = idx[torch.arange(len(idx)), w.argmax(1)]
