@@ -52,8 +52,9 @@ class CaptureSettings:
     """When the front/back hypothesis kept (after the probe and its recheck) beat the best one
     of another facing by less than this fraction of its Chamfer, that facing is carried through
     the latent fit and the first ``flip_confirm_iters`` steps of the refinement as well (each such
-    facing, with ``heading_readings`` 4), and the facing then nearest its points goes on. A wrong facing has been seen to lead by 13 %
-    after the probe and fall 16 % behind 20 steps into the refinement (docs/experiments.md; 0: off)."""
+    facing, with ``heading_readings`` 4), and the facing then nearest its points goes on. A wrong
+    facing has been seen to lead by 13 % after the probe and fall 16 % behind 20 steps into the
+    refinement (docs/experiments.md; 0: off)."""
     flip_confirm_iters: int = 20
     """Refinement steps (after the unfold probe) both facings run before the confirmation
     compares them (``flip_confirm_margin``); never into the averaged steps (``average_last``).
