@@ -10,7 +10,14 @@ import pytest
 import torch
 
 from primocap.body.metrics import full_rotations, motion_errors, posed_joints
-from primocap.geometry.rotations import axis_angle_to_rotmat, heading, rotation_z, rotmat_to_6d, window_heading
+from primocap.geometry.rotations import (
+    axis_angle_to_rotmat,
+    heading,
+    rotation_z,
+    rotmat_to_6d,
+    sixd_to_rotmat,
+    window_heading,
+)
 from primocap.model.config import Normalisation, PriorConfig, preset
 from primocap.model.layers import SequenceToPrimitives, query_time_bias
 
@@ -173,6 +180,35 @@ def test_motion_errors_split(anny_decimated):
     assert motion_errors(body, a, tr, b, tr, beta)["root_deg"] == pytest.approx(math.degrees(0.3), abs=1e-2)
 
 
+def test_local_joint_loss_sees_the_joint_angles_only(anny_decimated):
+    """The local joint term: 0 for a wrong root alone (where the global term is not), and the
+    squared error of the joints posed with the true root (a naive reference) otherwise."""
+    from types import SimpleNamespace
+
+    from primocap.train.losses import joint_loss
+
+    body = anny_decimated
+    J = len(body.modelled_indices)
+    g = torch.Generator().manual_seed(6)
+    p6 = rotmat_to_6d(axis_angle_to_rotmat(torch.randn(2, 5, J, 3, generator=g) * 0.3))
+    tr = torch.randn(2, 5, 3, generator=g) * 0.1
+    beta = torch.randn(2, body.shape_dim, generator=g) * 0.3
+    norm = Normalisation(trans_scale=2.0)
+    batch = SimpleNamespace(pose6d=p6, trans=tr, beta=beta)
+    wrong_root = p6.clone()
+    wrong_root[..., 0, :] = rotmat_to_6d(rotation_z(torch.tensor(0.7)) @ sixd_to_rotmat(p6[..., 0, :]))
+    dec = SimpleNamespace(pose6d=wrong_root, trans=tr + 0.05)
+    assert float(joint_loss(body, dec, batch, norm, local=True)) < 1e-10
+    assert float(joint_loss(body, dec, batch, norm)) > 1e-3
+    bent = wrong_root.clone()
+    bent[..., 3, :] = rotmat_to_6d(axis_angle_to_rotmat(torch.randn(2, 5, 3, generator=g) * 0.5))
+    dec = SimpleNamespace(pose6d=bent, trans=tr + 0.05)
+    ref_pose = torch.cat([p6[..., :1, :], bent[..., 1:, :]], dim=-2)
+    ref = (posed_joints(body, ref_pose, tr * 2.0, beta) - posed_joints(body, p6, tr * 2.0, beta)).pow(2).sum(-1).mean()
+    torch.testing.assert_close(joint_loss(body, dec, batch, norm, local=True), ref)
+    assert float(ref) > 1e-4
+
+
 def test_window_sampler_canonical_and_speed(sample_cache, anny_decimated):
     from primocap.data.prepare import MotionCache
     from primocap.train.data import WindowSampler
@@ -182,7 +218,6 @@ def test_window_sampler_canonical_and_speed(sample_cache, anny_decimated):
     norm = Normalisation(frames=16, canonical_heading=True)
     s = WindowSampler(cache, "train", mod, norm, mirror=True, seed=0)
     b = s.batch(0, 6)
-    from primocap.geometry.rotations import sixd_to_rotmat
 
     hs = torch.stack([window_heading(sixd_to_rotmat(b.pose6d[i, :, 0])) for i in range(6)])
     assert float(hs.abs().max()) < 1e-4 and b.heading.shape == (6,)
@@ -230,6 +265,12 @@ def test_training_step_gradient_shares(sample_cache, anny_decimated):
     }
     assert sum(shares.values()) == pytest.approx(1.0, abs=1e-4) and all(v >= 0 for v in shares.values())
     assert float(L["joints"].detach()) > 0
+    L = training_step(
+        model, model, opt, b, body, mod, norm, LossWeights(local_joints=1.0), 10, 0, torch.Generator(), bf16=False
+    )
+    assert float(L["local_joints"].detach()) > 0 and "local_joints" not in training_step(
+        model, model, opt, b, body, mod, norm, LossWeights(), 10, 0, torch.Generator(), bf16=False
+    )
     # fixed segments: the duration prior is a constant, its share 0 (it used to raise)
     fixed = MotionPrior(preset("tiny", num_joints=len(mod), shape_dim=body.shape_dim, fixed_segments=True))
     opt = torch.optim.AdamW(fixed.parameters(), lr=1e-3)

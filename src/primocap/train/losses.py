@@ -18,6 +18,9 @@ class LossWeights:
     """Weight of the translation part of the parametric reconstruction."""
     joints: float = 1.0
     """lambda_3D on joints: squared joint-position error (m^2, forward kinematics) on every frame."""
+    local_joints: float = 0.0
+    """The same error with the true root rotation and translation put back (the decoded joint
+    angles alone: the "local" MPJPE of the evaluation), on every frame; 0: off."""
     vertex: float = 10.0
     """lambda_3D: per-vertex squared error (m^2) on the decimated mesh, on ``vertex_frames`` random frames."""
     segment: float = 1.0
@@ -30,13 +33,23 @@ class LossWeights:
 
 
 def prior_losses(
-    dec: Decoded, mu, logvar, pose6d, trans, w: LossWeights, step: int, vertex_term=None, joint_term=None
+    dec: Decoded,
+    mu,
+    logvar,
+    pose6d,
+    trans,
+    w: LossWeights,
+    step: int,
+    vertex_term=None,
+    joint_term=None,
+    local_term=None,
 ) -> dict[str, torch.Tensor]:
     """All terms (each a scalar), their weighted ``total`` and ``weighted``, the weighted terms.
 
     Args:
         dec: decoder output at the input timestamps; pose6d (B, n, J, 6), trans (B, n, 3) ground truth.
-        vertex_term, joint_term: optional precomputed squared position errors (scalars, m^2).
+        vertex_term, joint_term, local_term: optional precomputed squared position errors
+            (scalars, m^2; weights ``vertex``, ``joints``, ``local_joints``).
     """
     m = dec.durations.shape[1]
     rec_pose = (dec.pose6d - pose6d).pow(2).mean()
@@ -62,17 +75,26 @@ def prior_losses(
     if joint_term is not None:
         out["joints"] = joint_term
         weighted["joints"] = w.joints * joint_term
+    if local_term is not None:
+        out["local_joints"] = local_term
+        weighted["local_joints"] = w.local_joints * local_term
     out["total"] = sum(weighted.values())
     return out, weighted
 
 
-def joint_loss(body, dec: Decoded, batch, norm) -> torch.Tensor:
+def joint_loss(body, dec: Decoded, batch, norm, local: bool = False) -> torch.Tensor:
     """Mean squared joint-position error (m^2, summed over xyz) of the decoded motion ``dec``
     against the batch's (a :class:`~primocap.train.data.Batch`, translations in ``norm``'s units)
-    on every frame."""
+    on every frame; ``local``: with the batch's root rotation and translation in the decoded
+    motion's place (the decoded joint angles alone)."""
     with torch.no_grad():
         gt = posed_joints(body, batch.pose6d, batch.trans * norm.trans_scale, batch.beta)
-    return (posed_joints(body, dec.pose6d, dec.trans * norm.trans_scale, batch.beta) - gt).pow(2).sum(-1).mean()
+    if local:
+        pose6d = torch.cat([batch.pose6d[..., :1, :], dec.pose6d[..., 1:, :]], dim=-2)
+        pred = posed_joints(body, pose6d, batch.trans * norm.trans_scale, batch.beta)
+    else:
+        pred = posed_joints(body, dec.pose6d, dec.trans * norm.trans_scale, batch.beta)
+    return (pred - gt).pow(2).sum(-1).mean()
 
 
 def decoded_float(dec: Decoded) -> Decoded:

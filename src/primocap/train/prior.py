@@ -322,9 +322,10 @@ def training_step(
     grad_shares: bool = False,
 ) -> dict[str, torch.Tensor]:
     """One stage-1 step on ``batch``: forward (``net``, e.g. DDP-wrapped ``model``) under optional
-    bf16 autocast (None: where native, :func:`primocap.runtime.native_bf16`), the losses of eqs. (2)-(4) (joint positions on every frame unless
-    ``weights.joints`` is 0, per-vertex on ``vertex_frames`` random frames, 0: none), backward,
-    gradient clipping and the optimiser step. -> the loss terms, ``grad_norm``, the gradient
+    bf16 autocast (None: where native, :func:`primocap.runtime.native_bf16`), the losses of eqs.
+    (2)-(4) (joint positions on every frame unless ``weights.joints`` is 0, the same with the true
+    root where ``weights.local_joints`` is not 0, per-vertex on ``vertex_frames`` random frames, 0:
+    none), backward, gradient clipping and the optimiser step. -> the loss terms, ``grad_norm``, the gradient
     norm before clipping, and with ``grad_shares`` ``share_TERM``: each weighted term's gradient
     norm over the sum of them (one extra backward pass per term)."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=native_bf16() if bf16 is None else bf16):
@@ -332,7 +333,10 @@ def training_step(
     dec = decoded_float(dec)
     vt = vertex_loss(body, dec, batch, modelled, norm, vertex_frames, gen) if vertex_frames else None
     jt = joint_loss(body, dec, batch, norm) if weights.joints else None
-    losses, weighted = prior_losses(dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, weights, step, vt, jt)
+    lt = joint_loss(body, dec, batch, norm, local=True) if weights.local_joints else None
+    losses, weighted = prior_losses(
+        dec, mu.float(), logvar.float(), batch.pose6d, batch.trans, weights, step, vt, jt, lt
+    )
     opt.zero_grad(set_to_none=True)
     if grad_shares:
         params = [p for p in model.parameters() if p.requires_grad]
