@@ -1190,6 +1190,35 @@ def test_front_back_recheck_decides_a_near_tie(_dec, monkeypatch):
     assert calls == [20, 20, 20] and len(h) == 20 and torch.equal(f.z0, f.starts[0][0])
 
 
+def _scripted_fit(monkeypatch, prior, enc, body, seq, s, probe_scores, final_scores, check_probe=None):
+    """Run a window's stages with scripted Chamfers: each optimiser run returns the next of
+    ``probe_scores`` (then 1.0) and marks z with its call number; each ``fit_score`` is the next
+    of ``final_scores``. -> (the fit, the step count of every run, the state after the last
+    stage, z's mark before the refinement's last steps). ``check_probe(f)`` runs after the probe."""
+    from primocap.capture.capture import FitState, WindowFit, confirm_orientation, fit_latent, refine, settle
+
+    t_a, t_b = float(seq.timestamps[0]), float(seq.timestamps[-1])
+    f = WindowFit(prior, enc, body, Normalisation(), seq, np.arange(seq.num_frames), t_a, t_b, s)
+    calls, finals = [], list(final_scores)
+
+    def run(self, opt, iters, gen, bar, decay=1.0, average=0.0, span=None):
+        calls.append(iters)
+        with torch.no_grad():  # each run leaves its own mark on z
+            self.z.fill_(float(len(calls)))
+        return [probe_scores[len(calls) - 1] if len(calls) <= len(probe_scores) else 1.0] * iters
+
+    monkeypatch.setattr(WindowFit, "_run", run)
+    monkeypatch.setattr(WindowFit, "fit_score", lambda self, draws=4: finals.pop(0))
+    groups = [{"params": [v], "lr": 0.0} for v in (f.z, f.beta, f.offset, f.yaw)]
+    st = FitState(gen=torch.Generator().manual_seed(0), groups=groups)
+    st.history, st.opt = f._probe_flips(st.groups, s.flip_probe_iters, s.flip_recheck_iters, None, None)
+    if check_probe is not None:
+        check_probe(f)
+    st = confirm_orientation(f, refine(f, fit_latent(f, st, None), None), None)
+    mark = float(f.z.detach().flatten()[0])  # the fit kept, before the refinement's last steps
+    return f, calls, settle(f, st, None), mark
+
+
 def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec, monkeypatch):
     """Scripted fitted Chamfers: the first start wins the probe by 20 % (no recheck); under
     ``flip_confirm_margin`` the best start facing the other way is carried through the latent
@@ -1197,7 +1226,6 @@ def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec,
     refinement's last steps are its own), with the margin of that comparison and every variable of
     its own fit. With the confirmation off, or a margin above it, the probe's choice stands and
     nothing more runs."""
-    from primocap.capture.capture import FitState, WindowFit, confirm_orientation
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.config import preset
     from primocap.model.prior import MotionPrior
@@ -1206,36 +1234,10 @@ def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec,
     prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
     seq, _ = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=100, fps=10.0, duration=1.0, seed=0))
     enc = _encoder_reading(prior, 0.5, (0.0, 0.0))
-    idx = np.arange(seq.num_frames)
 
     def fit(probe_scores, final_scores, **kw):
         s = CaptureSettings(headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, **kw)
-        f = WindowFit(
-            prior, enc, _dec, Normalisation(), seq, idx, float(seq.timestamps[0]), float(seq.timestamps[-1]), s
-        )
-        calls, finals = [], list(final_scores)
-
-        def run(self, opt, iters, gen, bar, decay=1.0, average=0.0, span=None):
-            calls.append(iters)
-            with torch.no_grad():  # each run leaves its own mark on z
-                self.z.fill_(float(len(calls)))
-            return [probe_scores[len(calls) - 1] if len(calls) <= len(probe_scores) else 1.0] * iters
-
-        monkeypatch.setattr(WindowFit, "_run", run)
-        monkeypatch.setattr(WindowFit, "fit_score", lambda self, draws=4: finals.pop(0))
-        groups = [
-            {"params": [f.z], "lr": 0.0},
-            {"params": [f.beta], "lr": 0.0},
-            {"params": [f.offset], "lr": 0.0},
-            {"params": [f.yaw], "lr": 0.0},
-        ]
-        st = FitState(gen=torch.Generator().manual_seed(0), groups=groups)
-        st.history, st.opt = f._probe_flips(st.groups, 20, s.flip_recheck_iters, None, None)
-        from primocap.capture.capture import fit_latent, refine, settle
-
-        st = confirm_orientation(f, refine(f, fit_latent(f, st, None), None), None)
-        mark = float(f.z.detach().flatten()[0])  # the fit kept, before the refinement's last steps
-        return f, calls, settle(f, st, None), mark
+        return _scripted_fit(monkeypatch, prior, enc, _dec, seq, s, probe_scores, final_scores)
 
     # starts: reading 1 (facing h), reading 2 (h + pi), reading 1 turned round (h + pi); the
     # probe: 10, 12, 13 mm -> reading 1 by 20 %; its latent fit and the refinement's first 5 steps
@@ -1264,7 +1266,6 @@ def test_quarter_turn_readings_carry_every_close_facing_through_the_confirmation
     within ``flip_confirm_margin`` of the winner go through the latent fit and the refinement's
     first steps, and the one then nearest its points is kept with every variable of its own fit,
     whether it ran last or not; the margin is the best against the next."""
-    from primocap.capture.capture import FitState, WindowFit, confirm_orientation, fit_latent, refine, settle
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.config import preset
     from primocap.model.prior import MotionPrior
@@ -1273,34 +1274,17 @@ def test_quarter_turn_readings_carry_every_close_facing_through_the_confirmation
     prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
     seq, _ = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=100, fps=10.0, duration=1.0, seed=0))
     enc = _encoder_reading(prior, 0.5, (0.0, 0.0))
-    idx = np.arange(seq.num_frames)
     probe_scores = [10.0, 11.5, 13.0, 11.2, 14.0]
+
+    def probe_rivals(f):
+        assert [k for k, _, _ in f.rivals] == [3, 1, 4]
+        assert [m for _, _, m in f.rivals] == pytest.approx([0.12, 0.15, 0.4])
 
     def fit(final_scores):
         s = CaptureSettings(
             headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, heading_readings=4
         )
-        f = WindowFit(
-            prior, enc, _dec, Normalisation(), seq, idx, float(seq.timestamps[0]), float(seq.timestamps[-1]), s
-        )
-        calls, finals = [], list(final_scores)
-
-        def run(self, opt, iters, gen, bar, decay=1.0, average=0.0, span=None):
-            calls.append(iters)
-            with torch.no_grad():  # each run leaves its own mark on z
-                self.z.fill_(float(len(calls)))
-            return [probe_scores[len(calls) - 1] if len(calls) <= len(probe_scores) else 1.0] * iters
-
-        monkeypatch.setattr(WindowFit, "_run", run)
-        monkeypatch.setattr(WindowFit, "fit_score", lambda self, draws=4: finals.pop(0))
-        groups = [{"params": [v], "lr": 0.0} for v in (f.z, f.beta, f.offset, f.yaw)]
-        st = FitState(gen=torch.Generator().manual_seed(0), groups=groups)
-        st.history, st.opt = f._probe_flips(st.groups, 20, s.flip_recheck_iters, None, None)
-        assert [k for k, _, _ in f.rivals] == [3, 1, 4]
-        assert [m for _, _, m in f.rivals] == pytest.approx([0.12, 0.15, 0.4])
-        st = confirm_orientation(f, refine(f, fit_latent(f, st, None), None), None)
-        mark = float(f.z.detach().flatten()[0])  # the fit kept, before the refinement's last steps
-        return f, calls, settle(f, st, None), mark
+        return _scripted_fit(monkeypatch, prior, enc, _dec, seq, s, probe_scores, final_scores, probe_rivals)
 
     # probe (calls 1-5), the winner's latent fit and first refinement steps (6, 7), the quarter
     # turn's (8, 9), the reading h + pi's (10, 11), the refinement's last steps (12)
