@@ -209,6 +209,33 @@ def test_local_joint_loss_sees_the_joint_angles_only(anny_decimated):
     assert float(ref) > 1e-4
 
 
+def test_root_weight_adds_the_root_rotation_error():
+    """``LossWeights.root``: the root's 6D squared error (a naive reference) enters the total with
+    that weight, beside the mean over every joint; 0 leaves the total as it was."""
+    from types import SimpleNamespace
+
+    from primocap.train.losses import LossWeights, prior_losses
+
+    g = torch.Generator().manual_seed(7)
+    B, n, J, m = 2, 6, 4, 3
+    gt6, tr = torch.randn(B, n, J, 6, generator=g), torch.randn(B, n, 3, generator=g)
+    dec = SimpleNamespace(
+        pose6d=torch.randn(B, n, J, 6, generator=g),
+        trans=torch.randn(B, n, 3, generator=g),
+        seg_pose6d=torch.randn(B, m, n, J, 6, generator=g),
+        seg_trans=torch.randn(B, m, n, 3, generator=g),
+        masks=torch.rand(B, m, n, generator=g),
+        durations=torch.rand(B, m, generator=g),
+    )
+    mu, lv = torch.randn(B, m, 5, generator=g), torch.randn(B, m, 5, generator=g)
+    off, _ = prior_losses(dec, mu, lv, gt6, tr, LossWeights(), 10)
+    on, weighted = prior_losses(dec, mu, lv, gt6, tr, LossWeights(root=5.0), 10)
+    ref = sum(float(((dec.pose6d[b, t, 0] - gt6[b, t, 0]) ** 2).mean()) for b in range(B) for t in range(n)) / (B * n)
+    assert float(on["rec_root"]) == pytest.approx(ref, rel=1e-5)
+    assert float(on["total"] - off["total"]) == pytest.approx(5.0 * ref, rel=1e-4)
+    assert "rec_root" in weighted and "rec_root" not in prior_losses(dec, mu, lv, gt6, tr, LossWeights(), 10)[1]
+
+
 def test_window_sampler_canonical_and_speed(sample_cache, anny_decimated):
     from primocap.data.prepare import MotionCache
     from primocap.train.data import WindowSampler

@@ -16,6 +16,9 @@ class LossWeights:
 
     trans: float = 1.0
     """Weight of the translation part of the parametric reconstruction."""
+    root: float = 0.0
+    """Extra weight of the root rotation's part of the parametric reconstruction (its 6D squared
+    error, beside the mean over all joints that ``rec_pose`` already holds); 0: off."""
     joints: float = 1.0
     """lambda_3D on joints: squared joint-position error (m^2, forward kinematics) on every frame."""
     local_joints: float = 0.0
@@ -53,6 +56,7 @@ def prior_losses(
     """
     m = dec.durations.shape[1]
     rec_pose = (dec.pose6d - pose6d).pow(2).mean()
+    rec_root = (dec.pose6d[..., 0, :] - pose6d[..., 0, :]).pow(2).mean()
     rec_trans = (dec.trans - trans).pow(2).mean()
     seg_err = (dec.seg_pose6d - pose6d[:, None]).pow(2).mean((-1, -2)) + w.trans * (dec.seg_trans - trans[:, None]).pow(
         2
@@ -61,7 +65,7 @@ def prior_losses(
     kl = kl_standard_normal(mu, logvar)
     reg = (dec.durations - 1.0 / m).pow(2).sum(-1).mean()
     anneal = min(1.0, step / w.kl_anneal_steps) if w.kl_anneal_steps > 0 else 1.0
-    out = {"rec_pose": rec_pose, "rec_trans": rec_trans, "segment": segment, "kl": kl, "reg": reg}
+    out = {"rec_pose": rec_pose, "rec_root": rec_root, "rec_trans": rec_trans, "segment": segment, "kl": kl, "reg": reg}
     weighted = {
         "rec_pose": rec_pose,
         "rec_trans": w.trans * rec_trans,
@@ -69,6 +73,8 @@ def prior_losses(
         "kl": anneal * w.kl * kl,
         "reg": w.reg * reg,
     }
+    if w.root:
+        weighted["rec_root"] = w.root * rec_root
     if vertex_term is not None:
         out["vertex"] = vertex_term
         weighted["vertex"] = w.vertex * vertex_term
