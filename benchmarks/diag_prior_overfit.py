@@ -45,6 +45,8 @@ RECIPES = {
     "new-joints3": ({}, dict(joints=3.0)),
     "new-j1-trans10": ({}, dict(joints=1.0, trans=10.0)),
     "new-m16": (dict(num_primitives=16, latent_dim=32, blend_top_k=4), {}),  # the cpu-m16 preset
+    "new-m16-local1": (dict(num_primitives=16, latent_dim=32, blend_top_k=4), dict(local_joints=1.0)),
+    "new-m16-local1-root5": (dict(num_primitives=16, latent_dim=32, blend_top_k=4), dict(local_joints=1.0, root=5.0)),
 }
 
 
@@ -66,6 +68,8 @@ def run(cache, body, name: str, a) -> list[dict]:
         lr=defaults.lr,
         clip=defaults.grad_clip,
         trans=LossWeights().trans,
+        local_joints=LossWeights().local_joints,
+        root=LossWeights().root,
     )
     tr.update(train_over)
     torch.manual_seed(0)
@@ -74,7 +78,11 @@ def run(cache, body, name: str, a) -> list[dict]:
     model = MotionPrior(preset("cpu", num_joints=len(mod), shape_dim=body.shape_dim, dropout=0.0, **model_over))
     opt = torch.optim.AdamW(model.parameters(), lr=tr["lr"])
     b = WindowSampler(cache, "train", mod, norm, mirror=False, seed=5).batch(0, a.batch)
-    w = LossWeights(kl=1e-4 if a.vae else 0.0, kl_anneal_steps=0, joints=tr["joints"], trans=tr["trans"])
+    w = LossWeights(
+        kl=1e-4 if a.vae else 0.0,
+        kl_anneal_steps=0,
+        **{k: tr[k] for k in ("joints", "trans", "local_joints", "root")},
+    )
     gen = torch.Generator().manual_seed(0)
     net = lambda *x: model(*x, sample=a.vae)  # noqa: E731
     rows, t0 = [], time.time()
