@@ -25,6 +25,10 @@ from types import SimpleNamespace
 
 import torch
 
+from primocap.model.config import PRESETS
+
+# the cpu-m16 preset's differences from cpu, applied through the script's cpu base
+M16 = {k: getattr(PRESETS["cpu-m16"], k) for k in ("num_primitives", "latent_dim", "blend_top_k")}
 # name -> (preset overrides, training overrides), applied on top of the new recipe
 SHIPPED_MODEL = dict(
     query_time_bias=False, encoder_norm=False, encoder_time_frequencies=None, segment_time=False, time_frequencies=8
@@ -44,9 +48,9 @@ RECIPES = {
     "new-clip10": ({}, dict(clip=10.0)),
     "new-joints3": ({}, dict(joints=3.0)),
     "new-j1-trans10": ({}, dict(joints=1.0, trans=10.0)),
-    "new-m16": (dict(num_primitives=16, latent_dim=32, blend_top_k=4), {}),  # the cpu-m16 preset
-    "new-m16-local1": (dict(num_primitives=16, latent_dim=32, blend_top_k=4), dict(local_joints=1.0)),
-    "new-m16-local1-root5": (dict(num_primitives=16, latent_dim=32, blend_top_k=4), dict(local_joints=1.0, root=5.0)),
+    "new-m16": (M16, {}),
+    "new-m16-local1": (M16, dict(local_joints=1.0)),
+    "new-m16-local1-root5": (M16, dict(local_joints=1.0, root=5.0)),
 }
 
 

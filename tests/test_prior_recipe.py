@@ -228,12 +228,12 @@ def test_root_weight_adds_the_root_rotation_error():
         durations=torch.rand(B, m, generator=g),
     )
     mu, lv = torch.randn(B, m, 5, generator=g), torch.randn(B, m, 5, generator=g)
-    off, _ = prior_losses(dec, mu, lv, gt6, tr, LossWeights(), 10)
+    off, weighted_off = prior_losses(dec, mu, lv, gt6, tr, LossWeights(), 10)
     on, weighted = prior_losses(dec, mu, lv, gt6, tr, LossWeights(root=5.0), 10)
     ref = sum(float(((dec.pose6d[b, t, 0] - gt6[b, t, 0]) ** 2).mean()) for b in range(B) for t in range(n)) / (B * n)
     assert float(on["rec_root"]) == pytest.approx(ref, rel=1e-5)
     assert float(on["total"] - off["total"]) == pytest.approx(5.0 * ref, rel=1e-4)
-    assert "rec_root" in weighted and "rec_root" not in prior_losses(dec, mu, lv, gt6, tr, LossWeights(), 10)[1]
+    assert "rec_root" in weighted and "rec_root" not in weighted_off
 
 
 def test_window_sampler_canonical_and_speed(sample_cache, anny_decimated):
