@@ -3,11 +3,28 @@
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+
+def _run_group(cmd, env, timeout):
+    """Run ``cmd`` in its own process group -> ``(CompletedProcess, "")``, or ``(None, tails of
+    its output)`` with the whole group (torchrun and its ranks) killed when it runs past
+    ``timeout`` seconds."""
+    proc = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        return None, f"stdout: {out[-1500:]!r} stderr: {err[-1500:]!r}"
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err), ""
 
 
 @pytest.mark.slow
@@ -18,7 +35,6 @@ def test_torchrun_two_processes(sample_cache, tmp_path):
     cache = sample_cache
     torchrun = shutil.which("torchrun") or str(Path(sys.executable).parent / "torchrun")
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    out = tmp_path / "run"
     cmd = [
         torchrun,
         "--nproc_per_node",
@@ -31,7 +47,7 @@ def test_torchrun_two_processes(sample_cache, tmp_path):
         "--data",
         str(cache),
         "--out",
-        str(out),
+        "OUT",
         "--preset",
         "tiny",
         "--steps",
@@ -49,11 +65,19 @@ def test_torchrun_two_processes(sample_cache, tmp_path):
         "--val-every",
         "100",
     ]
-    try:
-        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
-    except subprocess.TimeoutExpired as e:  # fail with what the ranks printed, not a bare timeout
-        tail = (e.stderr or b"")[-3000:]
-        pytest.fail(f"torchrun did not finish in 240 s; stderr tail:\n{tail!r}")
+    # gloo on the loopback device: no dependence on how the host name resolves. A run that hangs
+    # (seen once in CI, before any rank printed) is killed with its ranks and tried once more, in
+    # a fresh folder; a second hang fails with what both tries printed.
+    env["GLOO_SOCKET_IFNAME"] = "lo"
+    tails = []
+    for attempt in range(2):
+        out = tmp_path / f"run{attempt}"
+        r, tail = _run_group([str(out) if c == "OUT" else c for c in cmd], env, timeout=150)
+        if r is not None:
+            break
+        tails.append(tail)
+    else:
+        pytest.fail(f"torchrun hung twice (150 s each); output tails: {tails!r}")
     assert r.returncode == 0, r.stderr[-2000:]
     steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert steps == [2, 4]
