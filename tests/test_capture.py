@@ -937,6 +937,82 @@ def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
     assert err(right, bent) < 5, "the bent right forearm that matches the clouds was not kept"
 
 
+@pytest.mark.parametrize("swap", [True, False])
+def test_swap_legs_probe_exchanges_a_gait_fitted_with_its_legs_swapped(_dec, swap):
+    """Clouds of a body with the left thigh raised forward and the right leg straight; the fit
+    starts with the legs the other way round (through the residual). With ``swap_legs`` the
+    probe exchanges them (each leg joint takes its twin's mirrored rotation); without, the start
+    stays."""
+    from dataclasses import replace
+
+    import roma
+
+    from primocap.capture.capture import WindowFit, leg_twins
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_axis_angle
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    for p in prior.parameters():
+        p.requires_grad_(False)
+    motion = _static_motion(_dec, 0.0)
+    norm = Normalisation()
+    seq0, _ = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
+    start = capture(
+        seq0,
+        prior,
+        None,
+        norm,
+        _dec,
+        _dec,
+        CaptureSettings(iters=0, refine_iters=0, headings=1),
+        motion.timestamps,
+        progress=False,
+    )
+    at = {lab: _dec.joint_names.index(n) for n, lab in _dec.semantic.items()}
+    left, right = at["l_thigh"], at["r_thigh"]
+    raised = axis_angle_to_rotmat(torch.tensor([-1.2, 0.0, 0.0]))
+    R = start.rotations.copy()
+    R[:, left], R[:, right] = raised.numpy(), np.eye(3, dtype=np.float32)
+    seq, gt = synthesize(
+        replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32)),
+        _dec,
+        SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1),
+    )
+    s = CaptureSettings(surface_samples=600, fit_points=300, headings=1, unfold=False, swap_legs=swap)
+    f = WindowFit(
+        prior, None, _dec, norm, seq, np.arange(seq.num_frames), float(seq.timestamps[0]), float(seq.timestamps[-1]), s
+    )
+    mod = _dec.modelled_indices
+    legs, twins = leg_twins(_dec)
+    assert mod.index(left) in legs and twins[legs.index(mod.index(left))] == mod.index(right)
+    assert all(twins[legs.index(t)] == j for j, t in zip(legs, twins))  # every twin's twin is itself
+    with torch.no_grad():  # the fit's start: every leg joint as its twin in the clouds
+        tk = torch.linspace(0, 1, len(f.dpose))
+        Rk = prior.decoder(f.z[None], f.beta[None], tk[None]).rotations[0]
+        Rgt = torch.as_tensor(R[:1, mod])[0]
+        M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
+        for j, t in zip(legs, twins):
+            f.dpose[:, j] = rotmat_to_axis_angle(Rk[:, j].transpose(-1, -2) @ (M @ Rgt[t] @ M))
+    f.use_residual = True
+
+    def err(j, target):
+        with torch.no_grad():
+            Rf, _ = f.decode(f.t_in)
+        return float(roma.rotmat_geodesic_distance(Rf[:, j], target.expand_as(Rf[:, j])).max()) * 57.2958
+
+    assert err(left, torch.eye(3)) < 5 and err(right, raised) < 5  # the start is as described
+    groups = [{"params": [f.z], "lr": 0.0}, {"params": [f.dpose, f.dtrans], "lr": 0.0}]
+    hist, _ = f._probe_unfold(groups, 0, torch.Generator().manual_seed(0), None)
+    assert hist == []
+    if swap:
+        assert err(left, raised) < 5 and err(right, torch.eye(3)) < 5, "the swapped legs were not exchanged"
+    else:
+        assert err(left, torch.eye(3)) < 5 and err(right, raised) < 5, "without swap_legs the legs must stay"
+
+
 def test_unfold_settings_refused(models, seq, _dec, _full):
     prior, enc, norm, _ = models
     with pytest.raises(PrimocapError, match="unfold_probe_iters must be >= 0"):

@@ -367,22 +367,28 @@ class WindowFit:
         stretch of ``unfold_group_s`` seconds, the residual of the combination with the lowest
         Chamfer over its frames. -> (history of the best combination overall, a fresh optimiser)."""
         joints = unfold_joints(self.body, self.s.unfold_labels)
-        if not joints:
+        legs, twins = leg_twins(self.body) if self.s.swap_legs else ([], [])
+        if not joints and not legs:
             return [], torch.optim.Adam(groups)
         with torch.no_grad():
             tk = torch.linspace(0, 1, len(self.dpose))
             R = sixd_to_rotmat(self.prior.decoder(self.z[None], self.beta[None], tk[None]).pose6d[0])  # (K, J, 3, 3)
             straight = rotmat_to_axis_angle(R[:, joints].transpose(-1, -2))  # R @ exp(straight) = I
+            M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))  # the sagittal mirror (left side at +X)
+            fitted = R[:, twins] @ axis_angle_to_rotmat(self.dpose[:, twins])  # the twins as fitted so far
+            swapped = rotmat_to_axis_angle(R[:, legs].transpose(-1, -2) @ (M @ fitted @ M))
         start = [v.detach().clone() for v in (self.dpose, self.dtrans)]
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))
         tried = []
-        for combo in range(2 ** len(joints)):
+        for combo in range(probe_combinations(self.body, self.s)):
             with torch.no_grad():
                 self.dpose.copy_(start[0])
                 self.dtrans.copy_(start[1])
                 for b, j in enumerate(joints):
                     if combo >> b & 1:
                         self.dpose[:, j] = straight[:, b]
+                if combo >> len(joints) & 1:
+                    self.dpose[:, legs] = swapped
             # only the residual moves, so the combinations share everything else and can be merged
             opt = torch.optim.Adam([{"params": [self.dpose, self.dtrans], "lr": self.s.lr_residual}])
             with self.coarse():
@@ -630,7 +636,7 @@ def confirm_orientation(f: WindowFit, st: FitState, bar) -> FitState:
     fits = [(f.fit_score(), f._full_state(), st)]
     for k, rival in rivals:
         if bar is not None:  # the runner-up's steps are beyond the planned total
-            steps = stage_steps(s, 1, 2 ** len(unfold_joints(f.body, s.unfold_labels)))
+            steps = stage_steps(s, 1, probe_combinations(f.body, s))
             bar.total += max(s.iters - len(rival.history), 0) + steps["refine"]
         f.start(k)
         f._set_variables(rival.values)
@@ -690,6 +696,31 @@ def unfold_joints(body, labels) -> list[int]:
     labels = set(labels)
     names = [body.joint_names[i] for i in body.modelled_indices]
     return [k for k, n in enumerate(names) if body.semantic.get(n) in labels]
+
+
+LEG_LABELS = ("hipjoint", "thigh", "shin", "foot", "toe")
+"""The limb labels (:data:`primocap.data.jointmaps.LIMB_LABELS`) of a leg, from the hip down."""
+
+
+def leg_twins(body) -> tuple[list[int], list[int]]:
+    """-> (the modelled joints of both legs, each one's twin on the other side), indices into
+    the body's modelled joints; pairs with a side missing are left out."""
+    names = [body.joint_names[i] for i in body.modelled_indices]
+    at = {body.semantic.get(n): k for k, n in enumerate(names)}
+    legs, twins = [], []
+    for a, b in (("l", "r"), ("r", "l")):
+        for part in LEG_LABELS:
+            if f"{a}_{part}" in at and f"{b}_{part}" in at:
+                legs.append(at[f"{a}_{part}"])
+                twins.append(at[f"{b}_{part}"])
+    return legs, twins
+
+
+def probe_combinations(body, s: CaptureSettings) -> int:
+    """How many combinations the refinement's probe tries: each ``unfold`` joint kept or
+    straightened, and with ``swap_legs`` each of them with the legs as fitted and exchanged."""
+    n = 2 ** len(unfold_joints(body, s.unfold_labels))
+    return 2 * n if s.swap_legs and leg_twins(body)[0] else n
 
 
 def knot_interp(values: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -790,7 +821,7 @@ def capture(
                 f"window [{a:.2f}, {b:.2f}] s holds fewer than 2 frames; the input is too sparse in time"
             )
     total_iters = s.iters + s.refine_iters
-    steps = stage_steps(s, start_count(encoder, s), 2 ** len(unfold_joints(body, s.unfold_labels)))
+    steps = stage_steps(s, start_count(encoder, s), probe_combinations(body, s))
     bar_iters = sum(steps.values())
     bar = tqdm(
         total=len(windows) * bar_iters,
