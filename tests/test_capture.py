@@ -1135,6 +1135,8 @@ def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
         {"refine_iters": 0},
         {"iters": 1, "flip_probe_iters": 5},
         {"unfold": False},
+        {"swap_legs": False},
+        {"unfold": False, "swap_legs": False},
         {"flip_recheck_margin": 1e9},
         {"flip_recheck_margin": 1e9, "flip_recheck_iters": 0},
         {"flip_recheck_margin": 1e9, "iters": 3},
@@ -1147,7 +1149,7 @@ def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
     stages run, plus the runner-up's steps when the front/back margin is small enough for a
     recheck (the bar's total grows by them); the history has one entry per step of the kept
     hypothesis."""
-    from primocap.capture.capture import STAGES, WindowFit, stage_steps, start_count, unfold_joints
+    from primocap.capture.capture import STAGES, WindowFit, probe_combinations, stage_steps, start_count
 
     prior, enc, norm, _ = models
     base = {
@@ -1160,7 +1162,7 @@ def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
     }
     s = replace(CaptureSettings(**{**base, **kw}), surface_samples=200, fit_points=100)
     f = WindowFit(prior, enc, _dec, norm, seq, np.arange(seq.num_frames), seq.timestamps[0], seq.timestamps[-1], s)
-    steps = stage_steps(s, start_count(enc, s), 2 ** len(unfold_joints(_dec, s.unfold_labels)))
+    steps = stage_steps(s, start_count(enc, s), probe_combinations(_dec, s))
 
     class Bar:
         n, total = 0, sum(steps.values())

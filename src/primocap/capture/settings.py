@@ -133,12 +133,12 @@ class CaptureSettings:
     unfold_joints: tuple[str, ...] = ("l_forearm", "r_forearm")
     """The joints ``unfold`` tries straightened (semantic labels, see
     :class:`primocap.body.base.BodyModel`; labels the body lacks are skipped; at most 4)."""
-    swap_legs: bool = False
+    swap_legs: bool = True
     """Beyond the paper: the unfold probe also tries the legs exchanged (each leg joint, hip to
     toe, given its twin's rotation mirrored through the body's sagittal plane, through the
     residual), every combination with and without, per stretch: guards against a gait fitted
-    with the left and right legs swapped, which Chamfer tells apart only once the legs move
-    again (twice the probe's combinations)."""
+    with the left and right legs swapped (twice the probe's combinations; chosen on validation
+    clips, docs/experiments.md)."""
     unfold_probe_iters: int = 6
     """Steps each unfold combination runs (on the residual alone) before they are compared."""
     unfold_group_s: float = 0.5
