@@ -937,17 +937,17 @@ def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
     assert err(right, bent) < 5, "the bent right forearm that matches the clouds was not kept"
 
 
-@pytest.mark.parametrize("swap", [True, False])
-def test_swap_legs_probe_exchanges_a_gait_fitted_with_its_legs_swapped(_dec, swap):
+@pytest.mark.parametrize("limbs", [("legs",), ("arms", "legs"), (), ("arms",)])
+def test_swap_probe_exchanges_a_gait_fitted_with_its_legs_swapped(_dec, limbs):
     """Clouds of a body with the left thigh raised forward and the right leg straight; the fit
-    starts with the legs the other way round (through the residual). With ``swap_legs`` the
-    probe exchanges them (each leg joint takes its twin's mirrored rotation); without, the start
-    stays."""
+    starts with the legs the other way round (through the residual). With the legs in
+    ``swap_limbs`` the probe exchanges them (each leg joint takes its twin's mirrored rotation);
+    without, the start stays."""
     from dataclasses import replace
 
     import roma
 
-    from primocap.capture.capture import WindowFit, leg_twins
+    from primocap.capture.capture import WindowFit, limb_twins
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_axis_angle
     from primocap.model.config import preset
@@ -981,12 +981,12 @@ def test_swap_legs_probe_exchanges_a_gait_fitted_with_its_legs_swapped(_dec, swa
         _dec,
         SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1),
     )
-    s = CaptureSettings(surface_samples=600, fit_points=300, headings=1, unfold=False, swap_legs=swap)
+    s = CaptureSettings(surface_samples=600, fit_points=300, headings=1, unfold=False, swap_limbs=limbs)
     f = WindowFit(
         prior, None, _dec, norm, seq, np.arange(seq.num_frames), float(seq.timestamps[0]), float(seq.timestamps[-1]), s
     )
     mod = _dec.modelled_indices
-    legs, twins = leg_twins(_dec)
+    legs, twins = limb_twins(_dec, "legs")
     assert mod.index(left) in legs and twins[legs.index(mod.index(left))] == mod.index(right)
     assert all(twins[legs.index(t)] == j for j, t in zip(legs, twins))  # every twin's twin is itself
     with torch.no_grad():  # the fit's start: every leg joint as its twin in the clouds
@@ -1007,10 +1007,10 @@ def test_swap_legs_probe_exchanges_a_gait_fitted_with_its_legs_swapped(_dec, swa
     groups = [{"params": [f.z], "lr": 0.0}, {"params": [f.dpose, f.dtrans], "lr": 0.0}]
     hist, _ = f._probe_unfold(groups, 0, torch.Generator().manual_seed(0), None)
     assert hist == []
-    if swap:
+    if "legs" in limbs:
         assert err(left, raised) < 5 and err(right, torch.eye(3)) < 5, "the swapped legs were not exchanged"
     else:
-        assert err(left, torch.eye(3)) < 5 and err(right, raised) < 5, "without swap_legs the legs must stay"
+        assert err(left, torch.eye(3)) < 5 and err(right, raised) < 5, "without the legs in swap_limbs they must stay"
 
 
 def test_unfold_settings_refused(models, seq, _dec, _full):
@@ -1021,6 +1021,10 @@ def test_unfold_settings_refused(models, seq, _dec, _full):
         )
     with pytest.raises(PrimocapError, match="unfold_group_s must be > 0"):
         capture(seq, prior, enc, norm, _dec, _full, CaptureSettings(unfold_group_s=0.0), seq.timestamps, progress=False)
+    with pytest.raises(PrimocapError, match="unknown swap_limbs entry 'hands'"):
+        capture(
+            seq, prior, enc, norm, _dec, _full, CaptureSettings(swap_limbs=("hands",)), seq.timestamps, progress=False
+        )
     with pytest.raises(PrimocapError, match="at most 4 unfold joints"):
         capture(
             seq,
@@ -1135,8 +1139,9 @@ def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
         {"refine_iters": 0},
         {"iters": 1, "flip_probe_iters": 5},
         {"unfold": False},
-        {"swap_legs": False},
-        {"unfold": False, "swap_legs": False},
+        {"swap_limbs": ()},
+        {"unfold": False, "swap_limbs": ()},
+        {"swap_limbs": ("legs", "arms")},
         {"flip_recheck_margin": 1e9},
         {"flip_recheck_margin": 1e9, "flip_recheck_iters": 0},
         {"flip_recheck_margin": 1e9, "iters": 3},

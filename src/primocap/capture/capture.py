@@ -367,16 +367,18 @@ class WindowFit:
         stretch of ``unfold_group_s`` seconds, the residual of the combination with the lowest
         Chamfer over its frames. -> (history of the best combination overall, a fresh optimiser)."""
         joints = unfold_joints(self.body, self.s.unfold_labels)
-        legs, twins = leg_twins(self.body) if self.s.swap_legs else ([], [])
-        if not joints and not legs:
+        swaps = swap_sets(self.body, self.s.swap_limbs)
+        if not joints and not swaps:
             return [], torch.optim.Adam(groups)
         with torch.no_grad():
             tk = torch.linspace(0, 1, len(self.dpose))
             R = sixd_to_rotmat(self.prior.decoder(self.z[None], self.beta[None], tk[None]).pose6d[0])  # (K, J, 3, 3)
             straight = rotmat_to_axis_angle(R[:, joints].transpose(-1, -2))  # R @ exp(straight) = I
             M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))  # the sagittal mirror (left side at +X)
-            fitted = R[:, twins] @ axis_angle_to_rotmat(self.dpose[:, twins])  # the twins as fitted so far
-            swapped = rotmat_to_axis_angle(R[:, legs].transpose(-1, -2) @ (M @ fitted @ M))
+            swapped = []  # per limb pair: the residual that gives each joint its twin's mirrored rotation
+            for limb, twins in swaps:
+                fitted = R[:, twins] @ axis_angle_to_rotmat(self.dpose[:, twins])  # the twins as fitted so far
+                swapped.append(rotmat_to_axis_angle(R[:, limb].transpose(-1, -2) @ (M @ fitted @ M)))
         start = [v.detach().clone() for v in (self.dpose, self.dtrans)]
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))
         tried = []
@@ -387,8 +389,9 @@ class WindowFit:
                 for b, j in enumerate(joints):
                     if combo >> b & 1:
                         self.dpose[:, j] = straight[:, b]
-                if combo >> len(joints) & 1:
-                    self.dpose[:, legs] = swapped
+                for b, ((limb, _), value) in enumerate(zip(swaps, swapped)):
+                    if combo >> (len(joints) + b) & 1:
+                        self.dpose[:, limb] = value
             # only the residual moves, so the combinations share everything else and can be merged
             opt = torch.optim.Adam([{"params": [self.dpose, self.dtrans], "lr": self.s.lr_residual}])
             with self.coarse():
@@ -698,29 +701,33 @@ def unfold_joints(body, labels) -> list[int]:
     return [k for k, n in enumerate(names) if body.semantic.get(n) in labels]
 
 
-LEG_LABELS = ("hipjoint", "thigh", "shin", "foot", "toe")
-"""The limb labels (:data:`primocap.data.jointmaps.LIMB_LABELS`) of a leg, from the hip down."""
+SWAP_LIMBS = {"legs": ("hipjoint", "thigh", "shin", "foot", "toe"), "arms": ("collar", "upperarm", "forearm", "hand")}
+"""The limb pairs ``swap_limbs`` may name, and their limb labels (:data:`primocap.data.jointmaps.LIMB_LABELS`)."""
 
 
-def leg_twins(body) -> tuple[list[int], list[int]]:
-    """-> (the modelled joints of both legs, each one's twin on the other side), indices into
-    the body's modelled joints; pairs with a side missing are left out."""
+def limb_twins(body, limb: str) -> tuple[list[int], list[int]]:
+    """-> (the modelled joints of both limbs of a pair of :data:`SWAP_LIMBS`, each one's twin on
+    the other side), indices into the body's modelled joints; joints without a twin are left out."""
     names = [body.joint_names[i] for i in body.modelled_indices]
     at = {body.semantic.get(n): k for k, n in enumerate(names)}
-    legs, twins = [], []
+    joints, twins = [], []
     for a, b in (("l", "r"), ("r", "l")):
-        for part in LEG_LABELS:
+        for part in SWAP_LIMBS[limb]:
             if f"{a}_{part}" in at and f"{b}_{part}" in at:
-                legs.append(at[f"{a}_{part}"])
+                joints.append(at[f"{a}_{part}"])
                 twins.append(at[f"{b}_{part}"])
-    return legs, twins
+    return joints, twins
+
+
+def swap_sets(body, limbs) -> list[tuple[list[int], list[int]]]:
+    """:func:`limb_twins` of each limb pair named (those the body has)."""
+    return [jt for jt in (limb_twins(body, limb) for limb in limbs) if jt[0]]
 
 
 def probe_combinations(body, s: CaptureSettings) -> int:
     """How many combinations the refinement's probe tries: each ``unfold`` joint kept or
-    straightened, and with ``swap_legs`` each of them with the legs as fitted and exchanged."""
-    n = 2 ** len(unfold_joints(body, s.unfold_labels))
-    return 2 * n if s.swap_legs and leg_twins(body)[0] else n
+    straightened, and each pair of ``swap_limbs`` as fitted or exchanged."""
+    return 2 ** (len(unfold_joints(body, s.unfold_labels)) + len(swap_sets(body, s.swap_limbs)))
 
 
 def knot_interp(values: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -808,6 +815,9 @@ def capture(
     for lab in s.unfold_joints:  # a body without one of these joints just has nothing to unfold there
         if lab not in SEMANTIC_LABELS:
             raise PrimocapError(f"unknown unfold label {lab!r}; the semantic labels are {', '.join(SEMANTIC_LABELS)}")
+    for limb in s.swap_limbs:
+        if limb not in SWAP_LIMBS:
+            raise PrimocapError(f"unknown swap_limbs entry {limb!r}; the limb pairs are {', '.join(SWAP_LIMBS)}")
     if len(set(s.unfold_joints)) > 4:
         raise PrimocapError(f"at most 4 unfold joints (2^k combinations are tried), got {len(set(s.unfold_joints))}")
     torch.manual_seed(s.seed)

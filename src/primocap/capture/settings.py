@@ -133,12 +133,13 @@ class CaptureSettings:
     unfold_joints: tuple[str, ...] = ("l_forearm", "r_forearm")
     """The joints ``unfold`` tries straightened (semantic labels, see
     :class:`primocap.body.base.BodyModel`; labels the body lacks are skipped; at most 4)."""
-    swap_legs: bool = True
-    """Beyond the paper: the unfold probe also tries the legs exchanged (each leg joint, hip to
-    toe, given its twin's rotation mirrored through the body's sagittal plane, through the
-    residual), every combination with and without, per stretch: guards against a gait fitted
-    with the left and right legs swapped (twice the probe's combinations; chosen on validation
-    clips, docs/experiments.md)."""
+    swap_limbs: tuple[str, ...] = ("legs",)
+    """Beyond the paper: the unfold probe also tries each of these limb pairs (``legs``, hip to
+    toe; ``arms``, collar to hand) exchanged, each joint given its twin's rotation mirrored
+    through the body's sagittal plane (through the residual), every combination with and
+    without, per stretch: guards against a gait fitted with the left and right legs swapped.
+    Each pair doubles the probe's combinations (chosen on validation clips,
+    docs/experiments.md; empty: off)."""
     unfold_probe_iters: int = 6
     """Steps each unfold combination runs (on the residual alone) before they are compared."""
     unfold_group_s: float = 0.5
