@@ -868,52 +868,64 @@ def test_output_timestamps_explicit():
             output_timestamps(s, 30.0, bad)
 
 
-def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
-    """Clouds of a body with the left forearm straight and the right one bent; the fit starts
-    with the left forearm folded back (through the residual) and the right one as in the clouds:
-    the unfold probe straightens the left and keeps the right."""
+def _window_of_posed_clouds(body, pose: dict, s: CaptureSettings):
+    """A tiny untrained prior, and the window fit (``s``, no encoder) of 1 s of clouds of the
+    prior's decoded static body with the joints of ``pose`` (joint index -> (3, 3) rotation) set
+    -> (prior, WindowFit, the clouds' rotations (T, J, 3, 3))."""
     from dataclasses import replace
 
-    import roma
-
-    from primocap.capture.capture import WindowFit, unfold_joints
+    from primocap.capture.capture import WindowFit
     from primocap.data.synth import SynthSettings, synthesize
-    from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_axis_angle
     from primocap.model.config import preset
     from primocap.model.prior import MotionPrior
 
     torch.manual_seed(0)
-    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    prior = MotionPrior(preset("tiny", num_joints=len(body.modelled_indices), shape_dim=body.shape_dim)).eval()
     for p in prior.parameters():
         p.requires_grad_(False)
-    motion = _static_motion(_dec, 0.0)
+    motion = _static_motion(body, 0.0)
     norm = Normalisation()
-    seq0, _ = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
+    seq0, _ = synthesize(motion, body, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
     start = capture(
         seq0,
         prior,
         None,
         norm,
-        _dec,
-        _dec,
+        body,
+        body,
         CaptureSettings(iters=0, refine_iters=0, headings=1),
         motion.timestamps,
         progress=False,
     )
+    R = start.rotations.copy()
+    for j, rot in pose.items():
+        R[:, j] = rot.numpy()
+    seq, _ = synthesize(
+        replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32)),
+        body,
+        SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1),
+    )
+    f = WindowFit(
+        prior, None, body, norm, seq, np.arange(seq.num_frames), float(seq.timestamps[0]), float(seq.timestamps[-1]), s
+    )
+    return prior, f, R
+
+
+def test_unfold_probe_straightens_a_folded_forearm_and_keeps_a_bent_one(_dec):
+    """Clouds of a body with the left forearm straight and the right one bent; the fit starts
+    with the left forearm folded back (through the residual) and the right one as in the clouds:
+    the unfold probe straightens the left and keeps the right."""
+
+    import roma
+
+    from primocap.capture.capture import unfold_joints
+    from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_axis_angle
+
     left, right = _dec.joint_names.index("LeftForeArm"), _dec.joint_names.index("RightForeArm")
     bent = axis_angle_to_rotmat(torch.tensor([0.0, 1.4, 0.0]))
     fold = axis_angle_to_rotmat(torch.tensor([0.0, 0.0, 2.8]))
-    R = start.rotations.copy()
-    R[:, left], R[:, right] = np.eye(3, dtype=np.float32), bent.numpy()
-    seq, gt = synthesize(
-        replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32)),
-        _dec,
-        SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1),
-    )
     s = CaptureSettings(surface_samples=600, fit_points=300, headings=1)
-    f = WindowFit(
-        prior, None, _dec, norm, seq, np.arange(seq.num_frames), float(seq.timestamps[0]), float(seq.timestamps[-1]), s
-    )
+    prior, f, _ = _window_of_posed_clouds(_dec, {left: torch.eye(3), right: bent}, s)
     mod = _dec.modelled_indices
     jl, jr = mod.index(left), mod.index(right)
     assert unfold_joints(_dec, s.unfold_labels) == sorted([jl, jr])
@@ -943,48 +955,17 @@ def test_swap_probe_exchanges_a_gait_fitted_with_its_legs_swapped(_dec, limbs):
     starts with the legs the other way round (through the residual). With the legs in
     ``swap_limbs`` the probe exchanges them (each leg joint takes its twin's mirrored rotation);
     without, the start stays."""
-    from dataclasses import replace
 
     import roma
 
-    from primocap.capture.capture import WindowFit, limb_twins
-    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.capture.capture import limb_twins
     from primocap.geometry.rotations import axis_angle_to_rotmat, rotmat_to_axis_angle
-    from primocap.model.config import preset
-    from primocap.model.prior import MotionPrior
 
-    torch.manual_seed(0)
-    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
-    for p in prior.parameters():
-        p.requires_grad_(False)
-    motion = _static_motion(_dec, 0.0)
-    norm = Normalisation()
-    seq0, _ = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
-    start = capture(
-        seq0,
-        prior,
-        None,
-        norm,
-        _dec,
-        _dec,
-        CaptureSettings(iters=0, refine_iters=0, headings=1),
-        motion.timestamps,
-        progress=False,
-    )
     at = {lab: _dec.joint_names.index(n) for n, lab in _dec.semantic.items()}
     left, right = at["l_thigh"], at["r_thigh"]
     raised = axis_angle_to_rotmat(torch.tensor([-1.2, 0.0, 0.0]))
-    R = start.rotations.copy()
-    R[:, left], R[:, right] = raised.numpy(), np.eye(3, dtype=np.float32)
-    seq, gt = synthesize(
-        replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32)),
-        _dec,
-        SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1),
-    )
     s = CaptureSettings(surface_samples=600, fit_points=300, headings=1, unfold=False, swap_limbs=limbs)
-    f = WindowFit(
-        prior, None, _dec, norm, seq, np.arange(seq.num_frames), float(seq.timestamps[0]), float(seq.timestamps[-1]), s
-    )
+    prior, f, R = _window_of_posed_clouds(_dec, {left: raised, right: torch.eye(3)}, s)
     mod = _dec.modelled_indices
     legs, twins = limb_twins(_dec, "legs")
     assert mod.index(left) in legs and twins[legs.index(mod.index(left))] == mod.index(right)
