@@ -346,7 +346,7 @@ def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec
     )
     for refine, want in ((0, [(8, 0.2, 0.0, None)]), (5, [(8, 1.0, 0.0, None)])):
         decays.clear()
-        s = replace(f.s, iters=8, refine_iters=refine, unfold=False, lr_final=0.2, average_last=0.4)
+        s = replace(f.s, iters=8, refine_iters=refine, unfold=False, swap_limbs=(), lr_final=0.2, average_last=0.4)
         g = _window(models, seq, _dec, surface_samples=100)
         g.s = s
         st = cap.FitState(gen=torch.Generator().manual_seed(0), groups=[{"params": [g.z], "lr": 0.03}])
@@ -1300,7 +1300,9 @@ def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec,
     enc = _encoder_reading(prior, 0.5, (0.0, 0.0))
 
     def fit(probe_scores, final_scores, **kw):
-        s = CaptureSettings(headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, **kw)
+        s = CaptureSettings(
+            headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, swap_limbs=(), **kw
+        )
         return _scripted_fit(monkeypatch, prior, enc, _dec, seq, s, probe_scores, final_scores)
 
     # starts: reading 1 (facing h), reading 2 (h + pi), reading 1 turned round (h + pi); the
@@ -1346,7 +1348,7 @@ def test_quarter_turn_readings_carry_every_close_facing_through_the_confirmation
 
     def fit(final_scores):
         s = CaptureSettings(
-            headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, heading_readings=4
+            headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, swap_limbs=(), heading_readings=4
         )
         return _scripted_fit(monkeypatch, prior, enc, _dec, seq, s, probe_scores, final_scores, probe_rivals)
 
