@@ -973,8 +973,8 @@ def test_swap_probe_exchanges_a_gait_fitted_with_its_legs_swapped(_dec, limbs):
     with torch.no_grad():  # the fit's start: every leg joint as its twin in the clouds
         tk = torch.linspace(0, 1, len(f.dpose))
         Rk = prior.decoder(f.z[None], f.beta[None], tk[None]).rotations[0]
-        Rgt = torch.as_tensor(R[:1, mod])[0]
-        M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
+        Rgt = torch.as_tensor(R[0, mod])
+        M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))  # the sagittal mirror, written out
         for j, t in zip(legs, twins):
             f.dpose[:, j] = rotmat_to_axis_angle(Rk[:, j].transpose(-1, -2) @ (M @ Rgt[t] @ M))
     f.use_residual = True

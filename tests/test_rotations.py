@@ -13,6 +13,7 @@ import torch
 from primocap.geometry.rotations import (
     axis_angle_to_rotmat,
     euler_to_rotmat,
+    mirror_x,
     rotation_between,
     rotmat_to_6d,
     rotmat_to_axis_angle,
@@ -25,6 +26,19 @@ def _assert_rotation(R: torch.Tensor, atol: float = 1e-5):
     eye = torch.eye(3, dtype=R.dtype).expand_as(R)
     torch.testing.assert_close(R @ R.transpose(-1, -2), eye, atol=atol, rtol=0)
     torch.testing.assert_close(torch.linalg.det(R), torch.ones(R.shape[:-2], dtype=R.dtype), atol=atol, rtol=0)
+
+
+def test_mirror_x_is_the_rotation_seen_in_the_sagittal_mirror():
+    """mirror_x(R) = M R M (M = diag(-1, 1, 1), written out): a rotation still, its own inverse,
+    and it turns the mirror image of a point into the mirror image of the turned point."""
+    g = torch.Generator().manual_seed(0)
+    R = axis_angle_to_rotmat(torch.randn(4, 5, 3, generator=g, dtype=torch.float64))
+    M = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(mirror_x(R), M @ R @ M, atol=0, rtol=0)
+    _assert_rotation(mirror_x(R))
+    torch.testing.assert_close(mirror_x(mirror_x(R)), R, atol=0, rtol=0)
+    x = torch.randn(4, 5, 3, 1, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(mirror_x(R) @ (M @ x), M @ (R @ x))
 
 
 # -- 6D --------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ from primocap.errors import PrimocapError
 from primocap.geometry.chamfer import PointTrees, chamfer_distance, nearest_pairs
 from primocap.geometry.rotations import (
     axis_angle_to_rotmat,
+    mirror_x,
     rotation_z,
     rotmat_to_6d,
     rotmat_to_axis_angle,
@@ -374,15 +375,14 @@ class WindowFit:
             tk = torch.linspace(0, 1, len(self.dpose))
             R = sixd_to_rotmat(self.prior.decoder(self.z[None], self.beta[None], tk[None]).pose6d[0])  # (K, J, 3, 3)
             straight = rotmat_to_axis_angle(R[:, joints].transpose(-1, -2))  # R @ exp(straight) = I
-            M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))  # the sagittal mirror (left side at +X)
             swapped = []  # per limb pair: the residual that gives each joint its twin's mirrored rotation
             for limb, twins in swaps:
                 fitted = R[:, twins] @ axis_angle_to_rotmat(self.dpose[:, twins])  # the twins as fitted so far
-                swapped.append(rotmat_to_axis_angle(R[:, limb].transpose(-1, -2) @ (M @ fitted @ M)))
+                swapped.append(rotmat_to_axis_angle(R[:, limb].transpose(-1, -2) @ mirror_x(fitted)))
         start = [v.detach().clone() for v in (self.dpose, self.dtrans)]
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))
         tried = []
-        for combo in range(probe_combinations(self.body, self.s)):
+        for combo in range(2 ** (len(joints) + len(swaps))):  # probe_combinations
             with torch.no_grad():
                 self.dpose.copy_(start[0])
                 self.dtrans.copy_(start[1])

@@ -110,6 +110,14 @@ def rotation_z(angle: torch.Tensor) -> torch.Tensor:
     return torch.stack([c, -s, z, s, c, z, z, z, o], dim=-1).reshape(*angle.shape, 3, 3)
 
 
+def mirror_x(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations as seen in the mirror x = 0 (the body's sagittal plane: a body at
+    rest has its left side at +x): ``M @ R @ M`` with ``M = diag(-1, 1, 1)``. A left joint's
+    rotation mirrored is its right twin's in the mirrored pose."""
+    m = torch.tensor([-1.0, 1.0, 1.0], dtype=R.dtype, device=R.device)
+    return R * m[:, None] * m[None, :]
+
+
 def turn_about_z(x: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Points or vectors (B, ..., 3) turned about the vertical by ``angle`` (B,) radians, one angle
     per leading index: x @ rotation_z(angle)^T."""

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from primocap.data.motion import nearest_times
-from primocap.geometry.rotations import axis_angle_to_rotmat, rotation_z, rotmat_to_6d, sixd_to_rotmat
+from primocap.geometry.rotations import axis_angle_to_rotmat, mirror_x, rotation_z, rotmat_to_6d, sixd_to_rotmat
 from primocap.model.config import Normalisation
 
 
@@ -261,8 +261,7 @@ class WindowSampler:
         beta = torch.from_numpy(np.array(self.cache.shapes[c], dtype=np.float32))
         R = sixd_to_rotmat(r6)
         if self.mirror and rng.random() < 0.5:
-            M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
-            R = (M @ R @ M)[:, self.mirror_mod]
+            R = mirror_x(R)[:, self.mirror_mod]
             tr = tr * torch.tensor([-1.0, 1.0, 1.0])
         Ry = rotation_z(torch.tensor(rng.uniform(-np.pi, np.pi), dtype=torch.float32))
         R[:, 0], trn, center, h = norm.window(Ry @ R[:, 0], tr @ Ry.T)

@@ -12,7 +12,7 @@ import torch
 from tqdm import tqdm
 
 from primocap.errors import PrimocapError
-from primocap.geometry.rotations import rotmat_to_6d, sixd_to_rotmat
+from primocap.geometry.rotations import mirror_x, rotmat_to_6d, sixd_to_rotmat
 from primocap.model.checkpoint import read_checkpoint, save_checkpoint
 from primocap.model.pose_vae import PoseVAE, PoseVAEConfig
 from primocap.model.prior import kl_standard_normal
@@ -62,8 +62,7 @@ def train_pose_vae(cfg: TrainPoseVAEConfig) -> Path:
 
             perm = mirror_permutation(body.joint_names)
             sub = [joints.index(perm[j]) for j in joints]
-            M = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
-            R = (M @ R @ M)[:, sub]
+            R = mirror_x(R)[:, sub]
         x = rotmat_to_6d(R)
         mu, lv = model.encode(x)
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * lv)
