@@ -119,6 +119,26 @@ def test_rest_frame_z_up_facing_minus_y(anny_decimated):
     assert 1.5 < height < 1.9
 
 
+@pytest.mark.parametrize("shape", [None, torch.tensor([0.5, -0.3, 0.2, -0.4, 0.7, 0.1])])
+def test_t_pose_puts_the_arms_straight_out_and_level(anny_decimated, shape):
+    """Each arm straight out sideways, level (elbow and wrist on the shoulder's horizontal lateral
+    line, the rest-pose bone lengths kept), every other joint at rest."""
+    b = anny_decimated
+    R = b.t_pose(shape)
+    s = torch.zeros(6) if shape is None else shape
+    J = b(s, R[None], torch.zeros(1, 3)).joints[0]
+    J0 = b.rest_joints(s[None])[0]
+    for side, sign in (("Left", 1.0), ("Right", -1.0)):
+        sh, el, wr = idx(b, f"{side}Arm", f"{side}ForeArm", f"{side}Hand")
+        for a, c in ((sh, el), (el, wr)):
+            d = J[c] - J[a]
+            torch.testing.assert_close(d.norm(), (J0[c] - J0[a]).norm(), atol=1e-5, rtol=0)
+            assert float(d[0]) * sign > 0.99 * float(d.norm())  # along +X for the left arm, -X for the right
+    arms = {i for n in ("Arm", "ForeArm", "Hand") for i in idx(b, f"Left{n}", f"Right{n}")}
+    others = [j for j in range(b.num_joints) if j not in arms]
+    torch.testing.assert_close(R[others], torch.eye(3).expand(len(others), 3, 3))
+
+
 def test_unknown_resolution():
     with pytest.raises(PrimocapError, match="resolution"):
         AnnyBody("medium")

@@ -213,6 +213,37 @@ def test_train_prior_window_range(cache_val, tmp_path, monkeypatch):
         P.train_prior(_tiny_prior_cfg(cache_val, out, vertex_frames=0, window_s=(1.0, 2.0), steps=3, resume=True))
 
 
+@pytest.mark.parametrize("value", [-0.1, 1.5])
+def test_augmentation_probabilities_outside_0_1_are_refused(prior_run, cache_val, tmp_path, value):
+    from primocap.train.mapping import train_mapping
+    from primocap.train.prior import train_prior
+
+    with pytest.raises(PrimocapError, match=r"--tpose must lie in \[0, 1\]"):
+        train_prior(_tiny_prior_cfg(cache_val, tmp_path / "prior", tpose=value))
+    for name in ("tpose", "static_prob"):
+        flag = name.replace("_", "-")
+        with pytest.raises(PrimocapError, match=rf"--{flag} must lie in \[0, 1\]"):
+            train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, tmp_path / "map", **{name: value}))
+
+
+def test_tpose_openings_reach_the_training_sampler(cache_val, tmp_path, monkeypatch):
+    """``--tpose`` goes, with the body's T-pose, to the prior's training windows (not validation's)."""
+    import primocap.train.prior as P
+
+    seen, real = {}, P.WindowSampler
+
+    def spy(cache, split, modelled, norm, *a, **k):
+        s = real(cache, split, modelled, norm, *a, **k)
+        seen[split] = s.tpose
+        return s
+
+    monkeypatch.setattr(P, "WindowSampler", spy)
+    P.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "run", vertex_frames=0, tpose=0.5))
+    assert seen == {"train": 0.5, "val": 0.0}
+    _, meta = load_prior(tmp_path / "run" / "last.safetensors")
+    assert meta["extra"]["train"]["tpose"] == 0.5
+
+
 def test_load_prior_strict(prior_run, body):
     model, meta = load_prior(prior_run / "last.safetensors", body)
     assert not model.training
@@ -588,6 +619,47 @@ def test_reversed_windows_play_the_same_poses_backwards(cache, body):
     torch.testing.assert_close(b[2].diff(), f[2].diff().flip(0))
     assert bool((b[2].diff() >= 0).all()) and 0 <= float(b[2][0]) and float(b[2][-1]) <= 1 + 1e-6
     assert not torch.allclose(b[0][:, 1:], f[0][:, 1:])
+
+
+def test_tpose_windows_open_with_the_arms_out_then_turn_into_the_motion(cache, body):
+    """``tpose`` 1: each window holds one frame with its arm joints in the body's T-pose until its
+    transition, then goes on with the motion of the window drawn without the option (the same
+    clip, stretch and frames), its arms turning into the motion's."""
+    from primocap.data.prepare import MotionCache
+    from primocap.geometry.rotations import sixd_to_rotmat
+
+    c = MotionCache.load(cache)
+    norm = Normalisation(frames=32)
+    mod = body.modelled_indices
+    T = body.t_pose()[mod]
+    arms = [
+        i
+        for i, j in enumerate(mod)
+        if body.semantic.get(body.joint_names[j], "")[2:] in ("upperarm", "forearm", "hand")
+    ]
+    rest = [i for i in range(1, len(mod)) if i not in arms]
+    plain = WindowSampler(c, "train", mod, norm, seed=0, mirror=False)
+    opened = WindowSampler(c, "train", mod, norm, seed=0, mirror=False, tpose=1.0, tpose_rotations=body.t_pose())
+    assert sorted(opened.tpose_mod.tolist()) == sorted(arms)  # the joints the T-pose moves: both arms
+    seen_tpose = seen_motion = 0
+    for k in range(12):
+        f, o = plain.window(np.random.default_rng(k)), opened.window(np.random.default_rng(k))
+        Rf, Ro = sixd_to_rotmat(f[0][:, arms]), sixd_to_rotmat(o[0][:, arms])
+        at_tpose = (Ro - T[arms]).abs().flatten(1).amax(1) < 1e-4  # (n,) frames in the T-pose
+        at_motion = (Ro - Rf).abs().flatten(1).amax(1) < 1e-4
+        assert bool((at_tpose | at_motion).any())
+        # in the T-pose first, the motion last: no frame goes back
+        first_motion = int(at_motion.float().argmax()) if bool(at_motion.any()) else len(at_motion)
+        assert not bool(at_tpose[first_motion:].any())
+        held = int((~at_tpose).float().argmax()) if not bool(at_tpose.all()) else len(at_tpose)
+        if 0 < held < len(at_tpose):  # the T-pose held still, then the other joints go on with the motion
+            torch.testing.assert_close(o[0][:held, rest], o[0][held - 1 : held, rest].expand(held, -1, -1))
+            torch.testing.assert_close(o[0][held:, rest], f[0][held:, rest])
+        seen_tpose += int(at_tpose[0])
+        seen_motion += int(at_motion[-1])
+    assert seen_tpose >= 6 and seen_motion >= 3  # windows that open in the T-pose, that end in the motion
+    with pytest.raises(PrimocapError, match="tpose needs"):
+        WindowSampler(c, "train", mod, norm, tpose=0.5)
 
 
 def test_sample_clouds_shapes(cache, body):

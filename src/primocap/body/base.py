@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from primocap.errors import PrimocapError
+from primocap.geometry.rotations import rotation_between
 
 
 @dataclass
@@ -136,6 +137,33 @@ class BodyModel(nn.Module):
         if shape.ndim != 2 or shape.shape[1] != self.shape_dim:
             raise PrimocapError(f"{self.body_id}: shape must be (B, {self.shape_dim}), got {tuple(shape.shape)}")
         return shape
+
+    def t_pose(self, shape: torch.Tensor | None = None) -> torch.Tensor:
+        """(J, 3, 3) local rotations of the T-pose of ``shape`` (S,) (default: the mean body):
+        each arm straight out sideways and level (upper arm, forearm and hand along the lateral
+        axis, x), every other joint at rest; the pose mocap sessions start and end in."""
+        shape = torch.zeros(self.shape_dim) if shape is None else shape
+        J = self.rest_joints(self._shape_batch(shape))[0]
+        inv = {lab: self.joint_names.index(n) for n, lab in self.semantic.items()}
+        R = self.identity_pose(1, dtype=J.dtype)[0]
+        for side in ("l", "r"):
+            chain = [inv.get(f"{side}_{part}") for part in ("upperarm", "forearm", "hand")]
+            if None in chain:
+                continue
+            size = [1] * self.num_joints  # subtree sizes: the hand points to its largest child
+            for c in range(self.num_joints - 1, 0, -1):
+                size[self.parents[c]] += size[c]
+            kids = [c for c, p in enumerate(self.parents) if p == chain[-1] and c != chain[-1]]
+            ends = chain[1:] + [max(kids, key=lambda c: size[c]) if kids else None]
+            parent_world = torch.eye(3, dtype=J.dtype)  # the collar and the spine stay at rest
+            for j, end in zip(chain, ends):
+                if end is None:
+                    break
+                d = J[end] - J[j]
+                world = rotation_between(d, torch.sign(d[0]) * torch.tensor([1.0, 0.0, 0.0], dtype=J.dtype))
+                R[j] = parent_world.T @ world
+                parent_world = world
+        return R
 
     def identity_pose(self, batch: int = 1, dtype=torch.float32, device=None) -> torch.Tensor:
         """(batch, J, 3, 3) identity rotations (the rest pose)."""

@@ -21,7 +21,14 @@ import numpy as np
 import torch
 
 from primocap.data.motion import nearest_times
-from primocap.geometry.rotations import axis_angle_to_rotmat, mirror_x, rotation_z, rotmat_to_6d, sixd_to_rotmat
+from primocap.geometry.rotations import (
+    axis_angle_to_rotmat,
+    mirror_x,
+    rotation_z,
+    rotmat_to_6d,
+    sixd_to_rotmat,
+    slerp_rotmat,
+)
 from primocap.model.config import Normalisation
 
 
@@ -144,6 +151,8 @@ class WindowSampler:
         mix_limbs: float = 0.0,
         parents: list[int] | None = None,
         reverse: float = 0.0,
+        tpose: float = 0.0,
+        tpose_rotations: torch.Tensor | None = None,
     ):
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
@@ -162,6 +171,21 @@ class WindowSampler:
         self.reverse = reverse
         """Probability that a window plays its stretch of clip backwards in time (the same poses,
         the last first: walking backwards, sitting down from standing up)."""
+        self.tpose = tpose
+        """Probability that a window opens standing in a T-pose, as mocap takes start: until a
+        time drawn uniformly over 1.2 times the window's length (about one window in six stays so
+        throughout) the body holds that time's frame with its arms as in ``tpose_rotations``
+        ((J, 3, 3) over all the body's joints: :meth:`~primocap.body.base.BodyModel.t_pose`), then
+        the motion goes on and the arms turn into its own over 0.3-1 s."""
+        if tpose > 0:
+            if tpose_rotations is None:
+                from primocap.errors import PrimocapError
+
+                raise PrimocapError("tpose needs the T-pose's rotations (tpose_rotations=...)")
+            rest = torch.eye(3).expand_as(tpose_rotations)
+            posed = (tpose_rotations - rest).abs().flatten(1).amax(1) > 1e-6
+            self.tpose_mod = torch.as_tensor([i for i, j in enumerate(modelled) if bool(posed[j])])
+            self.tpose_R = tpose_rotations[torch.as_tensor(modelled)][self.tpose_mod].float()
         self.mix_upper = mix_upper
         """Probability that a window takes its upper body (``upper``) from another window of the batch."""
         if mix_upper > 0:
@@ -238,6 +262,13 @@ class WindowSampler:
                     j = torch.from_numpy(nearest_times(b.t[d].numpy(), b.t[i].numpy()))
                     b.pose6d[i][:, limb] = src[d][j][:, limb]
 
+    def _open_in_tpose(self, R: torch.Tensor, t: torch.Tensor, start: float, span: float) -> None:
+        """In place: the arms of the window's rotations R (n, J, 3, 3), at normalised times t (n,),
+        in the T-pose until ``start``, then turning (slerp) into the motion's over ``span``."""
+        w = ((t - start) / span).clamp(0.0, 1.0)  # 0: T-pose, 1: the motion
+        T = self.tpose_R.expand(len(t), -1, -1, -1)
+        R[:, self.tpose_mod] = slerp_rotmat(T, R[:, self.tpose_mod], w[:, None].expand(-1, len(self.tpose_mod)))
+
     def window(self, rng, duration: float | None = None, clip: int | None = None, frames: int | None = None):
         norm = self.norm
         c = self.clips[rng.choice(len(self.clips), p=self.p)] if clip is None else clip
@@ -255,11 +286,19 @@ class WindowSampler:
         at = times[pick] - times[idx[0]]  # seconds into the window
         if self.reverse > 0 and rng.random() < self.reverse:  # frame k shows frame n - 1 - k at its mirrored time
             shown, at = shown[::-1].copy(), times[idx[-1]] - times[pick[::-1]]
+        t = torch.from_numpy((at / max(dur, 1e-6)).astype(np.float32))
+        opening = None  # (start, span) in normalised time of a T-pose opening
+        if self.tpose > 0 and rng.random() < self.tpose:
+            opening = (rng.uniform(0.0, 1.2), rng.uniform(0.3, 1.0) / max(float(dur / speed), 1e-6))
+            moving = np.nonzero(t.numpy() >= opening[0])[0]
+            shown = shown.copy()
+            shown[: moving[0] if len(moving) else len(shown)] = shown[moving[0] if len(moving) else -1]
         r6 = torch.from_numpy(np.asarray(self.cache.rot6d[a + shown], dtype=np.float32))[:, self.modelled]  # (n, J, 6)
         tr = torch.from_numpy(np.asarray(self.cache.trans[a + shown], dtype=np.float32))
-        t = torch.from_numpy((at / max(dur, 1e-6)).astype(np.float32))
         beta = torch.from_numpy(np.array(self.cache.shapes[c], dtype=np.float32))
         R = sixd_to_rotmat(r6)
+        if opening is not None:
+            self._open_in_tpose(R, t, *opening)
         if self.mirror and rng.random() < 0.5:
             R = mirror_x(R)[:, self.mirror_mod]
             tr = tr * torch.tensor([-1.0, 1.0, 1.0])

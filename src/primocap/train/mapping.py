@@ -79,6 +79,8 @@ class TrainMappingConfig(RunConfig, BodyArgs):
     by leg length) instead of the motion's own body (Anny bodies only)."""
     static_prob: float = 0.05
     """Probability that a window is replaced by its first frame held still."""
+    tpose: float = 0.0
+    """Probability that a window opens standing in a T-pose, as ``train prior --tpose``."""
     balance: float = 0.0
     """Content balancing of the training clips, as ``train prior --balance``."""
     heading: bool = True
@@ -228,8 +230,9 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1:
         raise PrimocapError("--steps and --batch-size must be >= 1")
-    if not 0.0 <= cfg.balance <= 1.0:
-        raise PrimocapError(f"--balance must lie in [0, 1], got {cfg.balance}")
+    for name in ("balance", "tpose", "static_prob"):
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            raise PrimocapError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(cfg, name)}")
     if not cfg.joints_weight >= 0:
         raise PrimocapError(f"--joints-weight must be >= 0, got {cfg.joints_weight}")
     if out.exists() and not (cfg.resume or cfg.force):
@@ -276,7 +279,16 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
             init_from_parametric(enc, prior)
         clear_run(out)
     sampler = WindowSampler(
-        cache, "train", modelled, norm, mirror=True, seed=cfg.seed, still=cfg.static_prob, balance=cfg.balance
+        cache,
+        "train",
+        modelled,
+        norm,
+        mirror=True,
+        seed=cfg.seed,
+        still=cfg.static_prob,
+        balance=cfg.balance,
+        tpose=cfg.tpose,
+        tpose_rotations=body.t_pose() if cfg.tpose > 0 else None,
     )
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)

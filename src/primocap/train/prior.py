@@ -70,6 +70,10 @@ class TrainPriorConfig(RunConfig, BodyArgs):
     Anny). None: absolute heights, as priors trained before this option."""
     still: float = 0.0
     """Probability that a training window is its first frame held still (a person standing still)."""
+    tpose: float = 0.0
+    """Probability that a training window opens in a T-pose, the arms turning into the motion's
+    at a random time (or never): clips from other mocap sources start so
+    (:class:`~primocap.train.data.WindowSampler`)."""
     reverse: float = 0.0
     """Probability that a training window plays backwards in time (the same poses, the last
     first: a person walking backwards, sitting down played as standing up)."""
@@ -160,7 +164,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     out = Path(cfg.out)
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.frames < 2:
         raise PrimocapError("--steps and --batch-size must be >= 1 and --frames >= 2")
-    for name in ("still", "reverse", "mix_upper", "mix_limbs", "balance"):
+    for name in ("still", "tpose", "reverse", "mix_upper", "mix_limbs", "balance"):
         if not 0.0 <= getattr(cfg, name) <= 1.0:
             raise PrimocapError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(cfg, name)}")
     if cfg.dropout is not None and not 0.0 <= cfg.dropout < 1.0:
@@ -233,6 +237,8 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         mix_limbs=cfg.mix_limbs,
         parents=body.parents,
         reverse=cfg.reverse,
+        tpose=cfg.tpose,
+        tpose_rotations=body.t_pose() if cfg.tpose > 0 else None,
     )
     val = (
         WindowSampler(cache, "val", modelled, val_norm, mirror=False, seed=cfg.seed + 1)
