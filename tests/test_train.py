@@ -223,7 +223,9 @@ def test_augmentation_probabilities_outside_0_1_are_refused(prior_run, cache_val
     for name in ("tpose", "static_prob"):
         flag = name.replace("_", "-")
         with pytest.raises(PrimocapError, match=rf"--{flag} must lie in \[0, 1\]"):
-            train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, tmp_path / "map", **{name: value}))
+            train_mapping(
+                _tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, tmp_path / "map", **{name: value})
+            )
 
 
 def test_tpose_openings_reach_the_training_sampler(cache_val, tmp_path, monkeypatch):
