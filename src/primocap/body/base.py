@@ -105,10 +105,14 @@ class BodyModel(nn.Module):
             raise PrimocapError(f"{self.body_id}: shape must be ({B} or 1, {self.shape_dim}), got {tuple(shape.shape)}")
         return shape.expand(B, -1), rotations, trans
 
+    def label_indices(self) -> dict[str, int]:
+        """Semantic label -> index of the joint that carries it."""
+        return {lab: self.joint_names.index(n) for n, lab in self.semantic.items()}
+
     def leg_length(self, shape: torch.Tensor) -> torch.Tensor:
         """(B, S) -> (B,) rest length hip->knee->ankle (metres), averaged over both legs."""
         J = self.rest_joints(shape)
-        inv = {lab: self.joint_names.index(n) for n, lab in self.semantic.items()}
+        inv = self.label_indices()
         total = 0.0
         for s in ("l", "r"):
             a, b, c = (J[:, inv[f"{s}_{p}"]] for p in ("thigh", "shin", "foot"))
@@ -144,15 +148,15 @@ class BodyModel(nn.Module):
         axis, x), every other joint at rest; the pose mocap sessions start and end in."""
         shape = torch.zeros(self.shape_dim) if shape is None else shape
         J = self.rest_joints(self._shape_batch(shape))[0]
-        inv = {lab: self.joint_names.index(n) for n, lab in self.semantic.items()}
+        inv = self.label_indices()
         R = self.identity_pose(1, dtype=J.dtype)[0]
+        size = [1] * self.num_joints  # subtree sizes: the hand points to its largest child
+        for c in range(self.num_joints - 1, 0, -1):
+            size[self.parents[c]] += size[c]
         for side in ("l", "r"):
             chain = [inv.get(f"{side}_{part}") for part in ("upperarm", "forearm", "hand")]
             if None in chain:
                 continue
-            size = [1] * self.num_joints  # subtree sizes: the hand points to its largest child
-            for c in range(self.num_joints - 1, 0, -1):
-                size[self.parents[c]] += size[c]
             kids = [c for c, p in enumerate(self.parents) if p == chain[-1] and c != chain[-1]]
             ends = chain[1:] + [max(kids, key=lambda c: size[c]) if kids else None]
             parent_world = torch.eye(3, dtype=J.dtype)  # the collar and the spine stay at rest

@@ -291,8 +291,9 @@ class WindowSampler:
         if self.tpose > 0 and rng.random() < self.tpose:
             opening = (rng.uniform(0.0, 1.2), rng.uniform(0.3, 1.0) / max(float(dur / speed), 1e-6))
             moving = np.nonzero(t.numpy() >= opening[0])[0]
+            first = moving[0] if len(moving) else len(shown) - 1  # the frame held until then
             shown = shown.copy()
-            shown[: moving[0] if len(moving) else len(shown)] = shown[moving[0] if len(moving) else -1]
+            shown[:first] = shown[first]
         r6 = torch.from_numpy(np.asarray(self.cache.rot6d[a + shown], dtype=np.float32))[:, self.modelled]  # (n, J, 6)
         tr = torch.from_numpy(np.asarray(self.cache.trans[a + shown], dtype=np.float32))
         beta = torch.from_numpy(np.array(self.cache.shapes[c], dtype=np.float32))

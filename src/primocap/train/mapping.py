@@ -288,7 +288,7 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         still=cfg.static_prob,
         balance=cfg.balance,
         tpose=cfg.tpose,
-        tpose_rotations=body.t_pose() if cfg.tpose > 0 else None,
+        tpose_rotations=body.t_pose(),
     )
     val = (
         WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)

@@ -238,7 +238,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         parents=body.parents,
         reverse=cfg.reverse,
         tpose=cfg.tpose,
-        tpose_rotations=body.t_pose() if cfg.tpose > 0 else None,
+        tpose_rotations=body.t_pose(),
     )
     val = (
         WindowSampler(cache, "val", modelled, val_norm, mirror=False, seed=cfg.seed + 1)
