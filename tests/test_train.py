@@ -428,6 +428,60 @@ def test_resume_is_exact(cache, tmp_path, monkeypatch):
     assert totals(tmp_path / "run") == pytest.approx(totals(tmp_path / "ref"), rel=1e-6)
 
 
+def test_weight_average_is_the_exponential_mean_and_gives_the_weights_back():
+    from primocap.train.runstate import WeightAverage
+
+    torch.manual_seed(0)
+    net = torch.nn.BatchNorm1d(3)  # float weights and buffers, and an integer buffer
+    w0 = net.weight.detach().clone()
+    avg = WeightAverage(net, 0.75)
+    steps = [torch.randn(3) for _ in range(3)]
+    for w in steps:
+        with torch.no_grad():
+            net.weight.copy_(w)
+        avg.update(net)
+    naive = w0
+    for w in steps:
+        naive = 0.75 * naive + 0.25 * w
+    assert "num_batches_tracked" not in avg.values
+    with avg.applied(net):
+        assert torch.allclose(net.weight, naive)
+    assert torch.equal(net.weight.detach(), steps[-1])  # the step's weights are back
+    for bad in (0.0, 1.0, -0.5):
+        with pytest.raises(PrimocapError, match="--ema"):
+            WeightAverage(net, bad)
+
+
+def test_ema_run_keeps_the_average_and_resumes_it_exactly(cache_val, tmp_path, monkeypatch):
+    """With --ema, best.safetensors holds the average the validation scored (not the step's
+    weights), and a run interrupted and resumed ends with the same average as one that was not."""
+    from primocap.train import prior as tp
+
+    kw = dict(steps=4, ckpt_every=2, vertex_frames=0, val_every=4, ema=0.5)
+    tp.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "ref", **kw))
+    _, best = read_checkpoint(tmp_path / "ref" / "best.safetensors")
+    _, last = read_checkpoint(tmp_path / "ref" / "last.safetensors")
+    _, avg = read_checkpoint(tmp_path / "ref" / "ckpt" / "average.safetensors")
+    assert all(torch.equal(best[k], avg[k]) for k in best)
+    assert not all(torch.equal(best[k], last[k]) for k in best)
+    rows = [json.loads(l) for l in (tmp_path / "ref" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["val_mpjpe_mm"] != rows[-1]["step_val_mpjpe_mm"]  # the average and the step scored
+    real = WindowSampler.batch
+
+    def batch(self, step, batch_size):
+        if step == 3:
+            raise _Killed()
+        return real(self, step, batch_size)
+
+    monkeypatch.setattr(WindowSampler, "batch", batch)
+    with pytest.raises(_Killed):
+        tp.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "run", **kw))
+    monkeypatch.setattr(WindowSampler, "batch", real)
+    tp.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "run", resume=True, **kw))
+    _, resumed = read_checkpoint(tmp_path / "run" / "best.safetensors")
+    assert all(torch.allclose(resumed[k], best[k], rtol=1e-5, atol=1e-7) for k in best)
+
+
 def test_resume_with_other_preset_refused(cache, tmp_path):
     from primocap.train.prior import train_prior
 
@@ -546,6 +600,20 @@ def test_train_mapping_smoke(prior_run, cache_val, tmp_path, body):
         load_encoder(prior_run / "last.safetensors")
     # resume to step 3
     train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, out, steps=3, resume=True))
+    assert _steps(out) == [1, 2, 3]
+
+
+def test_train_mapping_with_ema_keeps_the_average(prior_run, cache_val, tmp_path):
+    from primocap.train.mapping import train_mapping
+
+    out = tmp_path / "map"
+    train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, out, ema=0.5))
+    _, best = read_checkpoint(out / "best.safetensors")
+    _, last = read_checkpoint(out / "last.safetensors")
+    _, avg = read_checkpoint(out / "ckpt" / "average.safetensors")
+    assert all(torch.equal(best[k], avg[k]) for k in best)
+    assert not all(torch.equal(best[k], last[k]) for k in best)
+    train_mapping(_tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, out, steps=3, ema=0.5, resume=True))
     assert _steps(out) == [1, 2, 3]
 
 

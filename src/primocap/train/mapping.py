@@ -40,6 +40,8 @@ from primocap.train.data import WindowSampler
 from primocap.train.losses import decoded_float, joint_loss
 from primocap.train.runstate import (
     RunConfig,
+    WeightAverage,
+    averaged,
     clear_run,
     jsonable,
     load_run_state,
@@ -268,8 +270,9 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         m["prior_sha256"] = prior_sha
         return m
 
+    average = WeightAverage(enc, cfg.ema) if cfg.ema else None
     if cfg.resume and (out / "ckpt").exists():
-        step, best, _ = load_run_state(out, enc, opt)
+        step, best, _ = load_run_state(out, enc, opt, average)
         truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
     else:
@@ -277,6 +280,7 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
             init_encoder(enc, cfg.init, body)
         elif cfg.init_from_prior:
             init_from_parametric(enc, prior)
+        average = WeightAverage(enc, cfg.ema) if cfg.ema else None
         clear_run(out)
     sampler = WindowSampler(
         cache,
@@ -311,6 +315,8 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(enc.parameters(), 1.0)
         opt.step()
+        if average is not None:
+            average.update(enc)
         step += 1
         bar.update()
         if step % cfg.log_every == 0 or step % cfg.val_every == 0 or step == cfg.steps:
@@ -323,26 +329,28 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
             rec |= {k: float(v.detach()) for k, v in terms.items()}
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 enc.eval()
-                vals = [
-                    validate(enc, prior, make_batch(val, body, faces, norm, modelled, cfg, 10_000_000 + i), norm)
-                    for i in range(4)
-                ]
+                with averaged(enc, average):
+                    vals = [
+                        validate(enc, prior, make_batch(val, body, faces, norm, modelled, cfg, 10_000_000 + i), norm)
+                        for i in range(4)
+                    ]
+                    rec |= {f"val_{k}": float(np.mean([v[k] for v in vals])) for k in vals[0]}
+                    if rec["val_kl"] < best:
+                        best = rec["val_kl"]
+                        save_checkpoint(out / "best.safetensors", enc, meta_for())
                 enc.train()
-                rec |= {f"val_{k}": float(np.mean([v[k] for v in vals])) for k in vals[0]}
-                if rec["val_kl"] < best:
-                    best = rec["val_kl"]
-                    save_checkpoint(out / "best.safetensors", enc, meta_for())
             with open(metrics_path, "a") as f:
                 f.write(json.dumps(rec) + "\n")
             bar.set_postfix(kl=f"{rec['total']:.2f}")
         stop = cfg.max_minutes is not None and (time.time() - t0) / 60 > cfg.max_minutes
         if step % cfg.ckpt_every == 0 or step == cfg.steps or stop:
-            save_run_state(out, enc, meta_for(), opt, step, best)
+            save_run_state(out, enc, meta_for(), opt, step, best, average)
         if stop:
             break
     bar.close()
     if not (out / "best.safetensors").exists():
-        save_checkpoint(out / "best.safetensors", enc, meta_for())
+        with averaged(enc, average):
+            save_checkpoint(out / "best.safetensors", enc, meta_for())
     plot_metrics(metrics_path, out / "loss.png")
     return out
 

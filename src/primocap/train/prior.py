@@ -31,6 +31,8 @@ from primocap.train.data import Batch, WindowSampler, upper_body_joints
 from primocap.train.losses import LossWeights, decoded_float, joint_loss, prior_losses
 from primocap.train.runstate import (
     RunConfig,
+    WeightAverage,
+    averaged,
     clear_run,
     jsonable,
     load_run_state,
@@ -197,6 +199,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     model = MotionPrior(mcfg)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best = 0, float("inf")
+    average = WeightAverage(model, cfg.ema) if cfg.ema else None
     metrics_path = out / "metrics.jsonl"
     if cfg.resume and (out / "ckpt").exists():
         meta, _ = read_checkpoint(out / "ckpt" / "last.safetensors")
@@ -210,12 +213,13 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
                 out,
                 hint="resume with its --frames, --canonical-heading, --height-ref (None before that option) and --window-s",
             )
-        step, best, _ = load_run_state(out, model, opt)
+        step, best, _ = load_run_state(out, model, opt, average)
         truncate_metrics(metrics_path, step)
         print(f"resuming {out} at step {step}")
     else:
         if cfg.init is not None:
             init_weights(model, cfg.init, asdict(mcfg), body)
+            average = WeightAverage(model, cfg.ema) if cfg.ema else None
         if info.main:
             clear_run(out)
             write_text_atomic(out / "config.json", json.dumps(jsonable(asdict(cfg)), indent=1))
@@ -279,30 +283,37 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
             grad_clip=cfg.grad_clip,
             grad_shares=shares,
         )
+        if average is not None:
+            average.update(model)
         step += 1
         bar.update()
         if info.main and (step % cfg.log_every == 0 or step % cfg.val_every == 0 or step == cfg.steps):
             rec = {"step": step, "lr": opt.param_groups[0]["lr"], "time_s": round(time.time() - t_start, 1)}
             rec.update({k: float(v.detach()) for k, v in losses.items()})
             if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
-                rec.update(validate(model, val, body, modelled, norm, cfg))
-                if rec["val_mpjpe_mm"] < best:
-                    best = rec["val_mpjpe_mm"]
-                    checkpoint("best")
+                if average is not None:  # the step's own weights too, beside the average's
+                    scores = validate(model, val, body, modelled, norm, cfg)
+                    rec.update({k.replace("val_", "step_val_", 1): v for k, v in scores.items()})
+                with averaged(model, average):
+                    rec.update(validate(model, val, body, modelled, norm, cfg))
+                    if rec["val_mpjpe_mm"] < best:
+                        best = rec["val_mpjpe_mm"]
+                        checkpoint("best")
             with open(metrics_path, "a") as f:
                 f.write(json.dumps(rec) + "\n")
             last_log = rec
             bar.set_postfix(loss=f"{rec['total']:.4f}", rec=f"{rec['rec_pose']:.4f}", kl=f"{rec['kl']:.1f}")
         stop = D.any_flag(cfg.max_minutes is not None and (time.time() - t_start) / 60 > cfg.max_minutes, info)
         if info.main and (step % cfg.ckpt_every == 0 or step == cfg.steps or stop):
-            save_run_state(out, model, meta_now(), opt, step, best)
+            save_run_state(out, model, meta_now(), opt, step, best, average)
         if stop:
             print(f"stopping after {cfg.max_minutes} minutes at step {step}")
             break
     bar.close()
     if info.main:
         if not (out / "best.safetensors").exists():
-            checkpoint("best")
+            with averaged(model, average):
+                checkpoint("best")
         plot_metrics(metrics_path, out / "loss.png")
         if last_log:
             print(json.dumps(last_log))

@@ -1,7 +1,8 @@
 """Run-folder state shared by the training loops: an atomic checkpoint and its resume.
 
 ``RUN/ckpt/`` holds ``last.safetensors`` (model + metadata), ``optim.pt`` (optimiser state,
-loaded with ``weights_only=True``) and ``state.json`` (step, best score); the folder is written
+loaded with ``weights_only=True``), ``state.json`` (step, best score) and, with ``--ema``,
+``average.safetensors`` (the moving average of the weights); the folder is written
 as a whole and renamed into place, so a kill at any moment leaves the previous complete
 checkpoint or the new one, never a mix. ``RUN/last.safetensors`` and ``RUN/state.json`` are
 copies for people and tools.
@@ -12,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,6 +51,11 @@ class RunConfig:
     """Start afresh in an existing --out."""
     threads: int | None = None
     """Torch threads (None: torch's default)."""
+    ema: float = 0.0
+    """Decay per step of an exponential moving average of the weights (e.g. 0.999: a memory of
+    about 1,000 steps), which validation scores and ``best.safetensors`` holds instead of the
+    weights of the step (0: off; ``train prior`` also logs the step's own scores, ``step_val_*``).
+    Averaging the last steps of a noisy run lands nearer the minimum than any one step."""
 
 
 RUN_FILES = ("metrics.jsonl", "last.safetensors", "best.safetensors", "optim.pt", "state.json", "ckpt")
@@ -64,20 +71,64 @@ def clear_run(out: Path) -> None:
             p.unlink(missing_ok=True)
 
 
-def save_run_state(out: Path, module, meta: dict, opt, step: int, best: float) -> None:
+class WeightAverage:
+    """Exponential moving average of a module's floating-point weights and buffers:
+    ``avg <- decay * avg + (1 - decay) * w`` after each step (:meth:`update`), starting from the
+    weights it is built with; :meth:`applied` puts the average into the module for a while
+    (validation, a checkpoint), then the step's weights back."""
+
+    def __init__(self, module: torch.nn.Module, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise PrimocapError(f"--ema is a decay per step in (0, 1), got {decay}")
+        self.decay = decay
+        self.values = {k: v.detach().clone() for k, v in module.state_dict().items() if v.is_floating_point()}
+
+    @torch.no_grad()
+    def update(self, module: torch.nn.Module) -> None:
+        state = module.state_dict()
+        for k, avg in self.values.items():
+            avg.lerp_(state[k].detach().to(avg.dtype), 1.0 - self.decay)
+
+    @contextmanager
+    def applied(self, module: torch.nn.Module):
+        step_weights = {k: v.detach().clone() for k, v in module.state_dict().items() if k in self.values}
+        module.load_state_dict(self.values, strict=False)
+        try:
+            yield module
+        finally:
+            module.load_state_dict(step_weights, strict=False)
+
+
+@contextmanager
+def averaged(module: torch.nn.Module, average: WeightAverage | None):
+    """``module`` with ``average`` applied (as it is without one)."""
+    if average is None:
+        yield module
+    else:
+        with average.applied(module):
+            yield module
+
+
+def save_run_state(
+    out: Path, module, meta: dict, opt, step: int, best: float, average: WeightAverage | None = None
+) -> None:
     state = {"step": step, "best": None if not math.isfinite(best) else best}
     with atomic_path(out / "ckpt") as tmp:
         tmp.mkdir()
         save_checkpoint(tmp / "last.safetensors", module, meta)
         torch.save(opt.state_dict(), tmp / "optim.pt")
+        if average is not None:
+            with average.applied(module):
+                save_checkpoint(tmp / "average.safetensors", module, meta)
         (tmp / "state.json").write_text(json.dumps(state))
     for name in ("last.safetensors", "state.json"):
         with atomic_path(out / name) as tmp:
             shutil.copyfile(out / "ckpt" / name, tmp)
 
 
-def load_run_state(out: Path, module, opt) -> tuple[int, float, dict]:
-    """Restore module and optimiser from ``RUN/ckpt``; -> (step, best, checkpoint metadata)."""
+def load_run_state(out: Path, module, opt, average: WeightAverage | None = None) -> tuple[int, float, dict]:
+    """Restore module, optimiser and ``average`` (from the step's weights when the run had none)
+    from ``RUN/ckpt``; -> (step, best, checkpoint metadata)."""
     ck = out / "ckpt"
     if not (ck / "state.json").exists():
         raise PrimocapError("no complete checkpoint to resume from (RUN/ckpt/state.json is missing)", out)
@@ -94,6 +145,10 @@ def load_run_state(out: Path, module, opt) -> tuple[int, float, dict]:
     except RuntimeError as e:
         raise PrimocapError(f"checkpoint does not match the model ({str(e).splitlines()[0]})", ck) from None
     opt.load_state_dict(opt_state)
+    if average is not None:
+        saved = read_checkpoint(ck / "average.safetensors")[1] if (ck / "average.safetensors").exists() else weights
+        for k, avg in average.values.items():
+            avg.copy_(saved[k])
     best = st["best"] if st.get("best") is not None else float("inf")
     return int(st["step"]), best, meta
 
