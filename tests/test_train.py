@@ -379,24 +379,32 @@ class _Killed(BaseException):
     pass
 
 
-def test_resume_after_interruption_drops_unsaved_steps(cache, tmp_path, monkeypatch):
-    """Interrupted after step 3 (last checkpoint at 2): the resumed log has no gap or duplicate."""
-    from primocap.train import prior as tp
-
-    out = tmp_path / "run"
+def _killed_at(monkeypatch, kill_step: int, run) -> None:
+    """``run()`` with the training sampler killed when asked for the batch of ``kill_step``."""
     real = WindowSampler.batch
 
     def batch(self, step, batch_size):
-        if step == 3:  # steps 1..3 are done and logged, the checkpoint is at step 2
+        if step == kill_step:
             raise _Killed()
         return real(self, step, batch_size)
 
     monkeypatch.setattr(WindowSampler, "batch", batch)
     with pytest.raises(_Killed):
-        tp.train_prior(_tiny_prior_cfg(cache, out, steps=6, ckpt_every=2, vertex_frames=0))
+        run()
+    monkeypatch.setattr(WindowSampler, "batch", real)
+
+
+def test_resume_after_interruption_drops_unsaved_steps(cache, tmp_path, monkeypatch):
+    """Interrupted after step 3 (last checkpoint at 2): the resumed log has no gap or duplicate."""
+    from primocap.train import prior as tp
+
+    out = tmp_path / "run"
+    # steps 1..3 are done and logged, the checkpoint is at step 2
+    _killed_at(
+        monkeypatch, 3, lambda: tp.train_prior(_tiny_prior_cfg(cache, out, steps=6, ckpt_every=2, vertex_frames=0))
+    )
     assert _steps(out) == [1, 2, 3]
     assert json.loads((out / "state.json").read_text())["step"] == 2
-    monkeypatch.setattr(WindowSampler, "batch", real)
     tp.train_prior(_tiny_prior_cfg(cache, out, steps=6, ckpt_every=2, vertex_frames=0, resume=True))
     assert _steps(out) == [1, 2, 3, 4, 5, 6]
     assert json.loads((out / "state.json").read_text())["step"] == 6
@@ -409,17 +417,7 @@ def test_resume_is_exact(cache, tmp_path, monkeypatch):
 
     kw = dict(steps=6, ckpt_every=2, vertex_frames=0)
     tp.train_prior(_tiny_prior_cfg(cache, tmp_path / "ref", **kw))
-    real = WindowSampler.batch
-
-    def batch(self, step, batch_size):
-        if step == 4:
-            raise _Killed()
-        return real(self, step, batch_size)
-
-    monkeypatch.setattr(WindowSampler, "batch", batch)
-    with pytest.raises(_Killed):
-        tp.train_prior(_tiny_prior_cfg(cache, tmp_path / "run", **kw))
-    monkeypatch.setattr(WindowSampler, "batch", real)
+    _killed_at(monkeypatch, 4, lambda: tp.train_prior(_tiny_prior_cfg(cache, tmp_path / "run", **kw)))
     tp.train_prior(_tiny_prior_cfg(cache, tmp_path / "run", resume=True, **kw))
 
     def totals(run):
@@ -466,17 +464,7 @@ def test_ema_run_keeps_the_average_and_resumes_it_exactly(cache_val, tmp_path, m
     assert not all(torch.equal(best[k], last[k]) for k in best)
     rows = [json.loads(l) for l in (tmp_path / "ref" / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["val_mpjpe_mm"] != rows[-1]["step_val_mpjpe_mm"]  # the average and the step scored
-    real = WindowSampler.batch
-
-    def batch(self, step, batch_size):
-        if step == 3:
-            raise _Killed()
-        return real(self, step, batch_size)
-
-    monkeypatch.setattr(WindowSampler, "batch", batch)
-    with pytest.raises(_Killed):
-        tp.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "run", **kw))
-    monkeypatch.setattr(WindowSampler, "batch", real)
+    _killed_at(monkeypatch, 3, lambda: tp.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "run", **kw)))
     tp.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "run", resume=True, **kw))
     _, resumed = read_checkpoint(tmp_path / "run" / "best.safetensors")
     assert all(torch.allclose(resumed[k], best[k], rtol=1e-5, atol=1e-7) for k in best)
