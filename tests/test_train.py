@@ -605,6 +605,37 @@ def test_train_mapping_with_ema_keeps_the_average(prior_run, cache_val, tmp_path
     assert _steps(out) == [1, 2, 3]
 
 
+def test_train_mapping_windows_the_prior_s_and_validates_on_3_to_5_s(prior_run, cache_val, tmp_path, monkeypatch):
+    """Training windows come from the prior's normalisation (or --window-s), validation windows
+    from Normalisation's 3-5 s whatever the prior was trained on, so that legs compare."""
+    from primocap.train import mapping as tm
+
+    meta, weights = read_checkpoint(prior_run / "last.safetensors")
+    meta["normalisation"] = dict(meta["normalisation"], window_min_s=1.0, window_max_s=1.5)
+    from safetensors.torch import save_file
+
+    save_file(weights, str(tmp_path / "prior.safetensors"), metadata={"primocap": json.dumps(meta)})
+    seen = []
+    real = tm.make_batch
+
+    def spy(sampler, body, faces, norm, modelled, cfg, step):
+        seen.append((step >= 10_000_000, norm.window_min_s, norm.window_max_s))
+        return real(sampler, body, faces, norm, modelled, cfg, step)
+
+    monkeypatch.setattr(tm, "make_batch", spy)
+    tm.train_mapping(_tiny_mapping_cfg(tmp_path / "prior.safetensors", cache_val, tmp_path / "a", max_frames=64))
+    assert {(s[1], s[2]) for s in seen if not s[0]} == {(1.0, 1.5)}
+    assert {(s[1], s[2]) for s in seen if s[0]} == {(3.0, 5.0)}
+    seen.clear()
+    cfg = _tiny_mapping_cfg(tmp_path / "prior.safetensors", cache_val, tmp_path / "b", window_s=(2.0, 2.5))
+    tm.train_mapping(cfg)
+    assert {(s[1], s[2]) for s in seen if not s[0]} == {(2.0, 2.5)}
+    with pytest.raises(PrimocapError, match="--window-s"):
+        tm.train_mapping(
+            _tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, tmp_path / "c", window_s=(3.0, 1.0))
+        )
+
+
 def test_train_mapping_joint_term_enters_the_loss(prior_run, cache_val, tmp_path):
     """``joints_weight``: the decoded codes' joint error is logged and weighted into the total
     beside eq. 5's KL and the heading and centre terms; off by default."""

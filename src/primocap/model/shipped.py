@@ -13,10 +13,11 @@ PRIOR = "prior_anny.safetensors"
 ENCODER = "pointcloud_encoder_anny.safetensors"
 """The point-cloud encoder (stage 2), trained into :data:`CAPTURE_PRIOR`'s latent space; it also
 reads each window's heading, horizontal centre and root height."""
-CAPTURE_PRIOR = PRIOR
+CAPTURE_PRIOR = "prior_anny_capture.safetensors"
 """The prior whose latent space the shipped encoder maps into: capture, the benchmark and the demo
-decode the encoder's codes with it. The shipped prior itself; while an encoder is being trained
-into a newer prior, a copy of the older one may ship under its own name."""
+decode the encoder's codes with it. While an encoder is being trained into a newer prior (now: the
+capture prior is run 30 of ``cpu-m16``, the shipped prior run 33), a copy of the older one ships
+under this name; otherwise :data:`PRIOR` itself."""
 
 
 def asset_path(name: str) -> Path:

@@ -83,6 +83,10 @@ class TrainMappingConfig(RunConfig, BodyArgs):
     """Probability that a window is replaced by its first frame held still."""
     tpose: float = 0.0
     """Probability that a window opens standing in a T-pose, as ``train prior --tpose``."""
+    window_s: tuple[float, float] | None = None
+    """Duration range of the training windows, seconds (None: the prior's, as in its
+    normalisation). Validation keeps :class:`Normalisation`'s range (3-5 s) whatever the prior's,
+    so that legs into priors trained on other windows compare."""
     balance: float = 0.0
     """Content balancing of the training clips, as ``train prior --balance``."""
     heading: bool = True
@@ -245,6 +249,13 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
     for p in prior.parameters():
         p.requires_grad_(False)
     norm = Normalisation(**pmeta["normalisation"])
+    if cfg.window_s is not None and not 0.0 < cfg.window_s[0] <= cfg.window_s[1]:
+        raise PrimocapError(f"--window-s must be MIN MAX seconds with 0 < MIN <= MAX, got {cfg.window_s}")
+    windows = (
+        norm if cfg.window_s is None else replace(norm, window_min_s=cfg.window_s[0], window_max_s=cfg.window_s[1])
+    )
+    default = Normalisation()
+    val_norm = replace(norm, window_min_s=default.window_min_s, window_max_s=default.window_max_s)
     cache = MotionCache.load(cfg.data)
     if cache.meta["body_model"] != body.body_id:
         raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
@@ -286,7 +297,7 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         cache,
         "train",
         modelled,
-        norm,
+        windows,
         mirror=True,
         seed=cfg.seed,
         still=cfg.static_prob,
@@ -295,14 +306,14 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         tpose_rotations=body.t_pose(),
     )
     val = (
-        WindowSampler(cache, "val", modelled, norm, mirror=False, seed=cfg.seed + 1)
+        WindowSampler(cache, "val", modelled, val_norm, mirror=False, seed=cfg.seed + 1)
         if cache.clip_indices("val")
         else None
     )
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=step, desc="train mapping", unit="step", disable=None)
     while step < cfg.steps:
-        batch, pts, mask, centre = make_batch(sampler, body, faces, norm, modelled, cfg, step)
+        batch, pts, mask, centre = make_batch(sampler, body, faces, windows, modelled, cfg, step)
         with torch.no_grad():
             mu, lv = prior.encoder(batch.pose6d, batch.trans, batch.t)
         for g in opt.param_groups:
@@ -331,7 +342,9 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
                 enc.eval()
                 with averaged(enc, average):
                     vals = [
-                        validate(enc, prior, make_batch(val, body, faces, norm, modelled, cfg, 10_000_000 + i), norm)
+                        validate(
+                            enc, prior, make_batch(val, body, faces, val_norm, modelled, cfg, 10_000_000 + i), norm
+                        )
                         for i in range(4)
                     ]
                     rec |= {f"val_{k}": float(np.mean([v[k] for v in vals])) for k in vals[0]}
