@@ -354,6 +354,7 @@ def test_bad_train_arguments(cache, tmp_path):
         ({"mix_upper": -0.1}, "--mix-upper"),
         ({"mix_limbs": 1.5}, "--mix-limbs"),
         ({"jitter_deg": 120.0}, "--jitter-deg"),
+        ({"window_s": (3.0, 1.0)}, "--window-s"),
     ):
         with pytest.raises(PrimocapError, match=match):
             train_prior(_tiny_prior_cfg(cache, tmp_path / "d", **bad))

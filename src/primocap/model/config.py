@@ -151,6 +151,16 @@ class Normalisation:
     height_ref: float | None = None
     extra: dict = field(default_factory=dict)
 
+    def with_windows(self, window_s: tuple[float, float] | None) -> Normalisation:
+        """This normalisation with windows of ``window_s`` = (MIN, MAX) seconds (None: as it is)."""
+        if window_s is None:
+            return self
+        if not 0.0 < window_s[0] <= window_s[1]:
+            from primocap.errors import PrimocapError
+
+            raise PrimocapError(f"--window-s must be MIN MAX seconds with 0 < MIN <= MAX, got {window_s}")
+        return replace(self, window_min_s=window_s[0], window_max_s=window_s[1])
+
     def window(self, root: torch.Tensor, trans: torch.Tensor):
         """Normalise one window: root rotations (n, 3, 3) and translations (n, 3) metres ->
         (root (n, 3, 3), normalised translations (n, 3), centre (3,), heading ()) with

@@ -249,13 +249,9 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
     for p in prior.parameters():
         p.requires_grad_(False)
     norm = Normalisation(**pmeta["normalisation"])
-    if cfg.window_s is not None and not 0.0 < cfg.window_s[0] <= cfg.window_s[1]:
-        raise PrimocapError(f"--window-s must be MIN MAX seconds with 0 < MIN <= MAX, got {cfg.window_s}")
-    windows = (
-        norm if cfg.window_s is None else replace(norm, window_min_s=cfg.window_s[0], window_max_s=cfg.window_s[1])
-    )
+    windows = norm.with_windows(cfg.window_s)
     default = Normalisation()
-    val_norm = replace(norm, window_min_s=default.window_min_s, window_max_s=default.window_max_s)
+    val_norm = norm.with_windows((default.window_min_s, default.window_max_s))
     cache = MotionCache.load(cfg.data)
     if cache.meta["body_model"] != body.body_id:
         raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)

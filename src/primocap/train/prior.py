@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -171,8 +171,8 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
             raise PrimocapError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(cfg, name)}")
     if cfg.dropout is not None and not 0.0 <= cfg.dropout < 1.0:
         raise PrimocapError(f"--dropout must lie in [0, 1), got {cfg.dropout}")
-    if cfg.window_s is not None and not 0.0 < cfg.window_s[0] <= cfg.window_s[1]:
-        raise PrimocapError(f"--window-s must be MIN MAX seconds with 0 < MIN <= MAX, got {cfg.window_s}")
+    val_norm = Normalisation(frames=cfg.frames, canonical_heading=cfg.canonical_heading, height_ref=cfg.height_ref)
+    norm = val_norm.with_windows(cfg.window_s)
     if not 0.0 <= cfg.jitter_deg <= 90.0:
         raise PrimocapError(f"--jitter-deg is an angle in [0, 90] degrees, got {cfg.jitter_deg}")
     from primocap.train import distributed as D
@@ -188,12 +188,6 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     modelled = body.modelled_indices
     drop = {} if cfg.dropout is None else {"dropout": cfg.dropout}
     mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim, **drop)
-    val_norm = Normalisation(frames=cfg.frames, canonical_heading=cfg.canonical_heading, height_ref=cfg.height_ref)
-    norm = (
-        val_norm
-        if cfg.window_s is None
-        else replace(val_norm, window_min_s=cfg.window_s[0], window_max_s=cfg.window_s[1])
-    )
     licence = "; ".join(cache.meta["licence"])
     torch.manual_seed(cfg.seed)
     model = MotionPrior(mcfg)
