@@ -928,6 +928,55 @@ def test_window_sampler_empty_split(cache, body):
         WindowSampler(MotionCache.load(cache), "test", body.modelled_indices, Normalisation())
 
 
+def test_widen_mlp_keeps_the_function_and_trains_the_new_units():
+    """Growing an MLP's hidden widths: the same outputs (naive reference: the narrow MLP), the old
+    block kept, zero columns into kept units, and gradients on those columns at once."""
+    from primocap.model.checkpoint import widen_mlp
+    from primocap.model.layers import mlp
+
+    torch.manual_seed(0)
+    narrow, wide = mlp([5, 8, 8, 3], 0.1), mlp([5, 16, 16, 3], 0.1)
+    narrow[-1].weight.data.normal_()  # a non-trivial output layer
+    state = {f"net.{k}": v for k, v in narrow.state_dict().items()}
+    holder = torch.nn.Module()
+    holder.net = wide
+    grown = widen_mlp(state, holder, "net.")
+    holder.load_state_dict(grown)
+    x = torch.randn(7, 5, dtype=torch.float64)
+    torch.testing.assert_close(wide.double()(x), narrow.double()(x))
+    torch.testing.assert_close(wide[2].weight[:8, :8], narrow[2].weight)
+    assert (wide[2].weight[:8, 8:] == 0).all() and (wide[4].weight[:, 8:] == 0).all()
+    wide(x).pow(2).sum().backward()
+    assert wide[4].weight.grad[:, 8:].abs().sum() > 0 and wide[2].weight.grad[:8, 8:].abs().sum() > 0
+    with pytest.raises(PrimocapError, match="cannot grow net.0.weight"):
+        widen_mlp({f"net.{k}": v for k, v in mlp([5, 32, 32, 3]).state_dict().items()}, holder, "net.")
+
+
+def test_init_grows_the_primitive_mlp_of_a_narrower_prior(prior_run, cache_val, tmp_path, body):
+    """train prior --init with a wider --primitive-hidden decodes as the checkpoint at step 0;
+    a narrower one is refused."""
+    from primocap.model.checkpoint import load_prior, read_checkpoint
+    from primocap.train.prior import train_prior
+
+    src = prior_run / "last.safetensors"
+    width = read_checkpoint(src)[0]["config"]["primitive_hidden"]
+    out = tmp_path / "wide"
+    train_prior(_tiny_prior_cfg(cache_val, out, steps=1, lr=0.0, warmup_steps=1, init=src, primitive_hidden=2 * width))
+    wide, _ = load_prior(out / "last.safetensors", body)
+    narrow, _ = load_prior(src, body)
+    assert wide.cfg.primitive_hidden == 2 * width
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(2, narrow.cfg.num_primitives, narrow.cfg.latent_dim, generator=g)
+    beta, t = torch.randn(2, narrow.cfg.shape_dim, generator=g), torch.rand(2, 9, generator=g)
+    a, b = narrow.eval().decoder(z, beta, t), wide.eval().decoder(z, beta, t)
+    torch.testing.assert_close(b.pose6d, a.pose6d, atol=1e-5, rtol=0)
+    torch.testing.assert_close(b.trans, a.trans, atol=1e-5, rtol=0)
+    with pytest.raises(PrimocapError, match="may grow it, not shrink it"):
+        train_prior(_tiny_prior_cfg(cache_val, tmp_path / "thin", init=src, primitive_hidden=width // 2))
+    with pytest.raises(PrimocapError, match="--primitive-hidden must be >= 1"):
+        train_prior(_tiny_prior_cfg(cache_val, tmp_path / "none", primitive_hidden=0))
+
+
 def test_init_fine_tunes_from_a_checkpoint(prior_run, cache_val, tmp_path, body):
     """--init starts from a checkpoint's weights (step 0, fresh optimiser); a mismatched preset or
     a checkpoint of another kind is refused."""

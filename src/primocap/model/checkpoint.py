@@ -30,6 +30,42 @@ def save_checkpoint(path, module: torch.nn.Module, meta: dict, force: bool = Tru
     return path
 
 
+def widen_mlp(state: dict, model: torch.nn.Module, prefix: str) -> dict:
+    """``state`` with the :func:`~primocap.model.layers.mlp` under ``prefix`` grown to ``model``'s widths.
+
+    Every ``Linear`` of the MLP keeps its old block ``W[:o, :i]`` (and bias ``b[:o]``); the new
+    rows (new hidden units) keep ``model``'s own random initialisation, and the new columns of the
+    old rows (what the new units feed into kept units and the output) are zero. The grown MLP
+    computes exactly the old function, and the zero columns get gradients at once (the new units'
+    activations are not zero). Entries outside ``prefix`` are returned unchanged.
+
+    Args:
+        state: a checkpoint's state dict (the narrower MLP).
+        model: the module to load, holding the wider MLP under ``prefix``.
+        prefix: e.g. ``"decoder.primitive."``.
+
+    Raises:
+        PrimocapError: an MLP tensor that is not 1-D / 2-D or would shrink.
+    """
+    target = model.state_dict()
+    out = dict(state)
+    for key, new in target.items():
+        if not key.startswith(prefix) or key not in state or state[key].shape == new.shape:
+            continue
+        old = state[key]
+        if old.dim() != new.dim() or old.dim() > 2 or any(a > b for a, b in zip(old.shape, new.shape)):
+            raise PrimocapError(f"cannot grow {key} from {tuple(old.shape)} to {tuple(new.shape)}")
+        grown = new.detach().clone().to(old.dtype)
+        if old.dim() == 1:
+            grown[: old.shape[0]] = old
+        else:
+            o, i = old.shape
+            grown[:o, :i] = old
+            grown[:o, i:] = 0.0
+        out[key] = grown
+    return out
+
+
 def read_checkpoint(path) -> tuple[dict, dict]:
     """-> (metadata dict, state dict)."""
     path = Path(path)

@@ -68,6 +68,10 @@ may change them)."""
 TRAINING_FIELDS = ("dropout",)
 """PriorConfig fields that change training only, not the weights (``train prior --init`` may
 change them)."""
+GROWABLE_FIELDS = ("primitive_hidden",)
+"""PriorConfig widths that ``train prior --init`` may grow (never shrink): the checkpoint's units
+are kept and the new ones enter with zero outgoing weights (:func:`primocap.model.checkpoint.widen_mlp`),
+so the grown model starts from the checkpoint's function."""
 
 # primitives anchored in time (the recipe of the trained presets; all off reproduces the first prior)
 ANCHORED = dict(

@@ -23,8 +23,8 @@ from primocap.body.metrics import full_rotations, motion_errors
 from primocap.body.registry import BodyArgs
 from primocap.errors import PrimocapError
 from primocap.io.atomic import write_text_atomic
-from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint
-from primocap.model.config import DECODING_FIELDS, TRAINING_FIELDS, Normalisation, preset
+from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint, widen_mlp
+from primocap.model.config import DECODING_FIELDS, GROWABLE_FIELDS, TRAINING_FIELDS, Normalisation, preset
 from primocap.model.prior import MotionPrior
 from primocap.runtime import denormals_flushed, native_bf16
 from primocap.train.data import Batch, WindowSampler, upper_body_joints
@@ -56,6 +56,10 @@ class TrainPriorConfig(RunConfig, BodyArgs):
     dropout: float | None = None
     """Dropout of the prior's layers (None: the preset's). The weights do not depend on it, so a
     run started with --init may change it (a regulariser for a warm restart)."""
+    primitive_hidden: int | None = None
+    """Hidden width of the primitive MLP (None: the preset's). With --init from a narrower prior
+    the MLP is grown: its units kept, the new ones entering with zero outgoing weights, so the
+    run starts from the checkpoint's function with more capacity."""
     frames: int = 64
     """n: frames drawn per training window (the paper uses 100)."""
     weight_decay: float = 0.0
@@ -134,16 +138,30 @@ def init_weights(
 ) -> None:
     """Load a checkpoint's weights into ``model`` strictly (same architecture and body model).
 
-    ``expect``: further metadata entries the checkpoint must hold (else "--init is not a WHAT")."""
+    A prior's widths in ``GROWABLE_FIELDS`` may be larger in ``config`` than in the checkpoint:
+    the checkpoint's MLP is then grown into the model's (:func:`widen_mlp`), starting from the
+    same function. ``expect``: further metadata entries the checkpoint must hold (else "--init is
+    not a WHAT")."""
     meta, state = read_checkpoint(path)
     if any(meta.get(k) != v for k, v in (expect or {}).items()):
         raise PrimocapError(f"--init is not a {what}", path)
+    old = meta.get("config") or {}
+    grow = meta.get("kind") == "motion-prior" and isinstance(model, MotionPrior)
 
     def weights_of(c):
-        return {k: v for k, v in c.items() if k not in DECODING_FIELDS + TRAINING_FIELDS}
+        skip = DECODING_FIELDS + TRAINING_FIELDS + (GROWABLE_FIELDS if grow else ())
+        return {k: v for k, v in c.items() if k not in skip}
 
-    if weights_of(meta.get("config") or {}) != weights_of(config):
+    if weights_of(old) != weights_of(config):
         raise PrimocapError("--init checkpoint has another model config than this run (check --preset)", path)
+    if grow:
+        for k in GROWABLE_FIELDS:
+            if not isinstance(old.get(k), int) or old[k] > config[k]:
+                raise PrimocapError(
+                    f"--init checkpoint's {k} is {old.get(k)}: this run's {config[k]} may grow it, not shrink it", path
+                )
+        if any(old[k] != config[k] for k in GROWABLE_FIELDS):
+            state = widen_mlp(state, model, "decoder.primitive.")
     if meta.get("body_model") != body.body_id:
         raise PrimocapError(f"--init checkpoint is for body {meta.get('body_model')}, not {body.body_id}", path)
     try:
@@ -187,6 +205,10 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
     modelled = body.modelled_indices
     drop = {} if cfg.dropout is None else {"dropout": cfg.dropout}
+    if cfg.primitive_hidden is not None:
+        if cfg.primitive_hidden < 1:
+            raise PrimocapError(f"--primitive-hidden must be >= 1, got {cfg.primitive_hidden}")
+        drop["primitive_hidden"] = cfg.primitive_hidden
     mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim, **drop)
     licence = "; ".join(cache.meta["licence"])
     torch.manual_seed(cfg.seed)
