@@ -808,8 +808,9 @@ def test_sample_clouds_at_world_height(cache, body):
 
 def test_init_encoder_adds_the_height_output(tmp_path, body):
     """An encoder without the height output warm-starts one with it: the same codes and frame
-    outputs, the height output 0; the same architecture loads exactly."""
-    from dataclasses import asdict
+    outputs, the height output 0; the same architecture loads exactly, also into a prior with a
+    wider decoder."""
+    from dataclasses import asdict, replace
 
     from primocap.model.checkpoint import prior_meta
     from primocap.model.config import preset
@@ -848,6 +849,17 @@ def test_init_encoder_adds_the_height_output(tmp_path, body):
         torch.testing.assert_close(same.state_dict()[k], v)
     with pytest.raises(PrimocapError, match="architecture"):
         init_encoder(PointCloudEncoder(cfg, PointEncoderConfig(heading=False)), tmp_path / "old.safetensors", body)
+    # into a prior grown from the encoder's (`train prior --primitive-hidden`): the decoder's width is not the encoder's
+    grown = PointCloudEncoder(replace(cfg, primitive_hidden=2 * cfg.primitive_hidden), PointEncoderConfig(heading=True))
+    init_encoder(grown, tmp_path / "old.safetensors", body)
+    for k, v in old.state_dict().items():
+        torch.testing.assert_close(grown.state_dict()[k], v)
+    with pytest.raises(PrimocapError, match="another model config"):
+        init_encoder(
+            PointCloudEncoder(replace(cfg, d_model=2 * cfg.d_model), PointEncoderConfig(heading=True)),
+            tmp_path / "old.safetensors",
+            body,
+        )
 
 
 # -- data ------------------------------------------------------------------------------------

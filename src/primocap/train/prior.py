@@ -140,7 +140,7 @@ def init_weights(
 
     A prior's widths in ``GROWABLE_FIELDS`` may be larger in ``config`` than in the checkpoint:
     the checkpoint's MLP is then grown into the model's (:func:`widen_mlp`), starting from the
-    same function. ``expect``: further metadata entries the checkpoint must hold (else "--init is
+    same function; for a point-cloud encoder (which has no decoder) they may differ either way. ``expect``: further metadata entries the checkpoint must hold (else "--init is
     not a WHAT")."""
     meta, state = read_checkpoint(path)
     if any(meta.get(k) != v for k, v in (expect or {}).items()):
@@ -148,9 +148,8 @@ def init_weights(
     old = meta.get("config") or {}
     grow = meta.get("kind") == "motion-prior" and isinstance(model, MotionPrior)
 
-    def weights_of(c):
-        skip = DECODING_FIELDS + TRAINING_FIELDS + (GROWABLE_FIELDS if grow else ())
-        return {k: v for k, v in c.items() if k not in skip}
+    def weights_of(c):  # the growable widths are the decoder's: an encoder's weights never hold them
+        return {k: v for k, v in c.items() if k not in DECODING_FIELDS + TRAINING_FIELDS + GROWABLE_FIELDS}
 
     if weights_of(old) != weights_of(config):
         raise PrimocapError("--init checkpoint has another model config than this run (check --preset)", path)
