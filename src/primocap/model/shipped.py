@@ -8,7 +8,8 @@ from primocap.errors import PrimocapError
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 PRIOR = "prior_anny.safetensors"
-"""The motion prior (``cpu-m16``: 16 primitives, canonical heading, time-anchored primitives):
+"""The motion prior (``cpu-m16`` with a 512-wide primitive MLP: 16 primitives, canonical heading,
+time-anchored primitives):
 ``evaluate prior``, ``train --init``."""
 ENCODER = "pointcloud_encoder_anny.safetensors"
 """The point-cloud encoder (stage 2), trained into :data:`CAPTURE_PRIOR`'s latent space; it also
@@ -16,7 +17,7 @@ reads each window's heading, horizontal centre and root height."""
 CAPTURE_PRIOR = "prior_anny_capture.safetensors"
 """The prior whose latent space the shipped encoder maps into: capture, the benchmark and the demo
 decode the encoder's codes with it. While an encoder is being trained into a newer prior (now: the
-capture prior is run 30 of ``cpu-m16``, the shipped prior run 33), a copy of the older one ships
+capture prior is run 30 of ``cpu-m16``, the shipped prior run 35, its primitive MLP grown to 512), a copy of the older one ships
 under this name; otherwise :data:`PRIOR` itself."""
 
 
