@@ -967,7 +967,6 @@ def test_widen_mlp_keeps_the_function_and_trains_the_new_units():
 def test_init_grows_the_primitive_mlp_of_a_narrower_prior(prior_run, cache_val, tmp_path, body):
     """train prior --init with a wider --primitive-hidden decodes as the checkpoint at step 0;
     a narrower one is refused."""
-    from primocap.model.checkpoint import load_prior, read_checkpoint
     from primocap.train.prior import train_prior
 
     src = prior_run / "last.safetensors"

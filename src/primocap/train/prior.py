@@ -140,8 +140,8 @@ def init_weights(
 
     A prior's widths in ``GROWABLE_FIELDS`` may be larger in ``config`` than in the checkpoint:
     the checkpoint's MLP is then grown into the model's (:func:`widen_mlp`), starting from the
-    same function; for a point-cloud encoder (which has no decoder) they may differ either way. ``expect``: further metadata entries the checkpoint must hold (else "--init is
-    not a WHAT")."""
+    same function; for a point-cloud encoder (which has no decoder) they may differ either way.
+    ``expect``: further metadata entries the checkpoint must hold (else "--init is not a WHAT")."""
     meta, state = read_checkpoint(path)
     if any(meta.get(k) != v for k, v in (expect or {}).items()):
         raise PrimocapError(f"--init is not a {what}", path)
@@ -188,6 +188,8 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
             raise PrimocapError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(cfg, name)}")
     if cfg.dropout is not None and not 0.0 <= cfg.dropout < 1.0:
         raise PrimocapError(f"--dropout must lie in [0, 1), got {cfg.dropout}")
+    if cfg.primitive_hidden is not None and cfg.primitive_hidden < 1:
+        raise PrimocapError(f"--primitive-hidden must be >= 1, got {cfg.primitive_hidden}")
     val_norm = Normalisation(frames=cfg.frames, canonical_heading=cfg.canonical_heading, height_ref=cfg.height_ref)
     norm = val_norm.with_windows(cfg.window_s)
     if not 0.0 <= cfg.jitter_deg <= 90.0:
@@ -203,12 +205,8 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     if cache.meta["body_model"] != body.body_id:
         raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
     modelled = body.modelled_indices
-    drop = {} if cfg.dropout is None else {"dropout": cfg.dropout}
-    if cfg.primitive_hidden is not None:
-        if cfg.primitive_hidden < 1:
-            raise PrimocapError(f"--primitive-hidden must be >= 1, got {cfg.primitive_hidden}")
-        drop["primitive_hidden"] = cfg.primitive_hidden
-    mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim, **drop)
+    sizes = {k: v for k, v in (("dropout", cfg.dropout), ("primitive_hidden", cfg.primitive_hidden)) if v is not None}
+    mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim, **sizes)
     licence = "; ".join(cache.meta["licence"])
     torch.manual_seed(cfg.seed)
     model = MotionPrior(mcfg)
