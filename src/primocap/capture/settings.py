@@ -77,10 +77,11 @@ class CaptureSettings:
     """How many of the surface samples (the first, a random subset) enter the body-to-points
     direction of the fitted Chamfer, each a nearest-point query (None, or more than there are:
     all of them). That direction weighs 1 - points_weight (the value: docs/experiments.md)."""
-    probe_points: int | None = None
+    probe_points: int | None = 250
     """The front/back and unfold probes compare their hypotheses on this many of each frame's
-    fitted points (a random subset) and surface samples in proportion: a cheaper ranking
-    (None: the fit's points and samples)."""
+    fitted points (a random subset) and surface samples in proportion: a cheaper
+    ranking; their steps cost a quarter at 1000 points, with the same errors on
+    validation clips (docs/experiments.md). None: the fit's points and samples."""
     match_every: int = 1
     """Each optimiser step draws fresh surface samples and finds their nearest-neighbour pairs
     with the points (most of a step's cost on CPU); with k > 1, the samples and pairs are kept
