@@ -80,7 +80,7 @@ class CaptureSettings:
     probe_points: int | None = 250
     """The front/back and unfold probes compare their hypotheses on this many of each frame's
     fitted points (a random subset) and surface samples in proportion: a cheaper
-    ranking; their steps cost a quarter at 1000 points, with the same errors on
+    ranking (a quarter of the searches at 1000 points), with the same errors on
     validation clips (docs/experiments.md). None: the fit's points and samples."""
     match_every: int = 1
     """Each optimiser step draws fresh surface samples and finds their nearest-neighbour pairs
