@@ -1,12 +1,14 @@
 """Is a prior's error in its encoder or in its decoder? The amortisation gap, per split.
 
     python benchmarks/diag_prior_latent_fit.py CHECKPOINT CACHE [--splits train,val,test] [--batch 32]
-        [--steps 0,50,200] [--lr 0.03]
+        [--steps 0,50,200] [--lr 0.03] [--local-weight 1]
 
 Draws ``--batch`` random 3-5 s windows of each split (the training sampler without mirroring or
 time scaling, seed 1), starts from the encoder's posterior means and fits the latent codes
 alone (Adam, the decoder and shape frozen) to the window's joint positions (the squared error
-of every joint on every frame, as the prior's joint loss). Prints global / local MPJPE (mm) at
+of every joint on every frame, as the prior's joint loss, plus ``--local-weight`` times the
+same with the true root put back, as its local joint loss: without it the codes trade joint
+angles for the root's path and the local error grows). Prints global / local MPJPE (mm) at
 each of ``--steps``: what the encoder gives (step 0) against the best the decoder can do from
 there. A small gap on held-out styles with a large error says the decoder cannot represent
 them (capacity, data); a large gap says the encoder maps them badly (amortisation).
@@ -29,6 +31,7 @@ def main():
     prior_diag_arguments(ap, batch=32)
     ap.add_argument("--steps", default="0,50,200")
     ap.add_argument("--lr", type=float, default=0.03)
+    ap.add_argument("--local-weight", type=float, default=1.0)
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -56,6 +59,10 @@ def main():
             if k == report[-1]:
                 break
             loss = (posed_joints(b, dec.pose6d, dec.trans * s, bt.beta) - gt).pow(2).sum(-1).mean()
+            if a.local_weight:
+                local6d = torch.cat([bt.pose6d[..., :1, :], dec.pose6d[..., 1:, :]], dim=-2)
+                local = (posed_joints(b, local6d, bt.trans * s, bt.beta) - gt).pow(2).sum(-1).mean()
+                loss = loss + a.local_weight * local
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -988,6 +988,38 @@ def test_init_grows_the_primitive_mlp_of_a_narrower_prior(prior_run, cache_val, 
         train_prior(_tiny_prior_cfg(cache_val, tmp_path / "none", primitive_hidden=0))
 
 
+def test_init_deepens_the_motion_encoder_of_a_shallower_prior(prior_run, cache_val, tmp_path, body):
+    """train prior --init with more --motion-encoder-layers encodes as the checkpoint at step 0
+    (the new layers start as the identity, and get gradients); fewer are refused; the point-cloud
+    encoder keeps the preset's depth."""
+    from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
+    from primocap.train.prior import train_prior
+
+    src = prior_run / "last.safetensors"
+    depth = read_checkpoint(src)[0]["config"]["encoder_layers"]
+    out = tmp_path / "deep"
+    train_prior(
+        _tiny_prior_cfg(cache_val, out, steps=1, lr=0.0, warmup_steps=1, init=src, motion_encoder_layers=depth + 2)
+    )
+    deep, _ = load_prior(out / "last.safetensors", body)
+    shallow, _ = load_prior(src, body)
+    assert len(deep.encoder.seq.encoder.layers) == depth + 2 == deep.cfg.motion_layers
+    assert len(PointCloudEncoder(deep.cfg, PointEncoderConfig()).seq.encoder.layers) == depth
+    g = torch.Generator().manual_seed(0)
+    J = shallow.cfg.num_joints
+    p6, tr, t = torch.randn(2, 9, J, 6, generator=g), torch.randn(2, 9, 3, generator=g), torch.rand(2, 9, generator=g)
+    a, b = shallow.eval().encoder(p6, tr, t), deep.eval().encoder(p6, tr, t)
+    for x, y in zip(a, b):
+        torch.testing.assert_close(y, x, atol=1e-5, rtol=0)
+    deep.train().encoder(p6, tr, t)[0].pow(2).sum().backward()
+    new = deep.encoder.seq.encoder.layers[depth]
+    assert new.linear2.weight.grad.abs().sum() > 0 and new.self_attn.out_proj.weight.grad.abs().sum() > 0
+    with pytest.raises(PrimocapError, match="may grow it, not shrink it"):
+        train_prior(_tiny_prior_cfg(cache_val, tmp_path / "thin", init=out / "last.safetensors"))
+    with pytest.raises(PrimocapError, match="--motion-encoder-layers must be >= 1"):
+        train_prior(_tiny_prior_cfg(cache_val, tmp_path / "none", motion_encoder_layers=0))
+
+
 def test_init_fine_tunes_from_a_checkpoint(prior_run, cache_val, tmp_path, body):
     """--init starts from a checkpoint's weights (step 0, fresh optimiser); a mismatched preset or
     a checkpoint of another kind is refused."""
@@ -1049,3 +1081,31 @@ def test_window_sampler_still_windows_hold_one_frame(cache, body):
     torch.testing.assert_close(still.trans, still.trans[:, :1].expand_as(still.trans))
     assert (still.t[:, -1] > 0.5).all()  # the timestamps still span the window
     assert not torch.allclose(moving.pose6d, moving.pose6d[:, :1].expand_as(moving.pose6d))
+
+
+def test_bounce_scales_each_windows_root_height_about_its_mean(cache, body):
+    """``bounce`` (2, 2): the window drawn without the option (the same clip, stretch and frames),
+    its root height's deviation from the window's mean doubled, its joint angles unchanged."""
+    from primocap.data.prepare import MotionCache
+
+    c = MotionCache.load(cache)
+    norm = Normalisation(frames=16)
+    plain, bouncy = (
+        WindowSampler(c, "train", body.modelled_indices, norm, seed=0, mirror=False, bounce=b)
+        for b in ((1.0, 1.0), (2.0, 2.0))
+    )
+    f = plain.window(np.random.default_rng(3))
+    b = bouncy.window(np.random.default_rng(3))
+    dz_f, dz_b = f[1][:, 2] - f[1][:, 2].mean(), b[1][:, 2] - b[1][:, 2].mean()
+    assert float(dz_f.abs().max()) > 1e-3  # the clip's root moves up and down
+    torch.testing.assert_close(dz_b, 2 * dz_f, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(b[0][:, 1:], f[0][:, 1:])
+    torch.testing.assert_close(b[2], f[2])
+
+
+@pytest.mark.parametrize("bad", [(1.5, 0.5), (0.0, 2.0)])
+def test_train_prior_refuses_a_bad_bounce(cache_val, tmp_path, bad):
+    from primocap.train.prior import train_prior
+
+    with pytest.raises(PrimocapError, match="--bounce"):
+        train_prior(_tiny_prior_cfg(cache_val, tmp_path / "p", bounce=bad))

@@ -121,6 +121,33 @@ def load_prior(path, body=None, map_location="cpu"):
     return model.to(map_location).eval(), meta
 
 
+def deepen_encoder(state: dict, model: torch.nn.Module, prefix: str) -> dict:
+    """``state`` with the transformer encoder under ``prefix`` (``...encoder.layers.``) deepened
+    to ``model``'s layers.
+
+    The checkpoint's layers keep their weights; each new layer (after them, before any final
+    norm) takes ``model``'s own initialisation with its attention output projection and its
+    feed-forward output layer zeroed: a pre-norm layer adds both to its input, so it starts as
+    the identity and the deeper encoder computes the checkpoint's function. The zeroed layers
+    get gradients at once (their inputs are not zero). Entries outside ``prefix`` are returned
+    unchanged.
+    """
+    out = dict(state)
+    for key, new in model.state_dict().items():
+        if not key.startswith(prefix) or key in state:
+            continue
+        init = new.detach().clone()
+        if key.split(".", len(prefix.split(".")))[-1] in (
+            "self_attn.out_proj.weight",
+            "self_attn.out_proj.bias",
+            "linear2.weight",
+            "linear2.bias",
+        ):
+            init.zero_()
+        out[key] = init
+    return out
+
+
 def config_from_meta(meta: dict, path) -> PriorConfig:
     try:
         return PriorConfig(**meta["config"])

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import torch
 
@@ -24,6 +24,9 @@ class PriorConfig:
     """Transformer encoder layers over the input frames."""
     decoder_layers: int = 3
     """Transformer decoder layers producing the m primitive tokens."""
+    motion_encoder_layers: int | None = None
+    """Transformer encoder layers of the prior's own (motion) encoder over its frames (None:
+    ``encoder_layers``; the point-cloud encoder keeps ``encoder_layers``)."""
     ff_dim: int = 512
     dropout: float = 0.0
     primitive_hidden: int = 512
@@ -58,8 +61,18 @@ class PriorConfig:
         return self.num_joints * 6 + 3
 
     @property
+    def motion_layers(self) -> int:
+        return self.encoder_layers if self.motion_encoder_layers is None else self.motion_encoder_layers
+
+    @property
     def absolute_time_frequencies(self) -> int:
         return self.time_frequencies if self.encoder_time_frequencies is None else self.encoder_time_frequencies
+
+
+def with_defaults(config: dict) -> dict:
+    """A checkpoint's config dict with the fields it predates at their defaults (which keep the
+    behaviour of the code that wrote it), so that it compares with ``asdict`` of a config."""
+    return {f.name: f.default for f in fields(PriorConfig)} | config
 
 
 DECODING_FIELDS = ("blend_top_k",)
@@ -68,10 +81,12 @@ may change them)."""
 TRAINING_FIELDS = ("dropout",)
 """PriorConfig fields that change training only, not the weights (``train prior --init`` may
 change them)."""
-GROWABLE_FIELDS = ("primitive_hidden",)
-"""PriorConfig widths that ``train prior --init`` may grow (never shrink): the checkpoint's units
-are kept and the new ones enter with zero outgoing weights (:func:`primocap.model.checkpoint.widen_mlp`),
-so the grown model starts from the checkpoint's function."""
+GROWABLE_FIELDS = ("primitive_hidden", "motion_encoder_layers")
+"""PriorConfig sizes that ``train prior --init`` may grow (never shrink), so that the grown model
+starts from the checkpoint's function: the primitive MLP's width (the checkpoint's units kept, the
+new ones entering with zero outgoing weights: :func:`primocap.model.checkpoint.widen_mlp`) and the
+motion encoder's depth (new layers after the checkpoint's, each starting as the identity:
+:func:`primocap.model.checkpoint.deepen_encoder`)."""
 
 # primitives anchored in time (the recipe of the trained presets; all off reproduces the first prior)
 ANCHORED = dict(

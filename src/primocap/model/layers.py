@@ -47,10 +47,11 @@ class SequenceToPrimitives(nn.Module):
     transformer decoder with m learned queries cross-attends to them; each output token is read
     as (mu_i, log sigma_i^2) of a D-dimensional Gaussian. Sizes and options come from a
     :class:`primocap.model.config.PriorConfig` (``query_time_bias``, ``encoder_norm``,
-    ``absolute_time_frequencies``).
+    ``absolute_time_frequencies``); ``layers``: the transformer encoder's depth (None:
+    ``cfg.encoder_layers``).
     """
 
-    def __init__(self, d_in: int, cfg):
+    def __init__(self, d_in: int, cfg, layers: int | None = None):
         super().__init__()
         self.num_freq = cfg.absolute_time_frequencies
         self.m, self.heads, self.time_bias = cfg.num_primitives, cfg.num_heads, cfg.query_time_bias
@@ -58,7 +59,8 @@ class SequenceToPrimitives(nn.Module):
         self.embed = nn.Linear(d_in + 1 + 2 * self.num_freq, d)
         enc = nn.TransformerEncoderLayer(d, cfg.num_heads, cfg.ff_dim, cfg.dropout, batch_first=True, norm_first=True)
         norm = nn.LayerNorm(d) if cfg.encoder_norm else None
-        self.encoder = nn.TransformerEncoder(enc, cfg.encoder_layers, norm=norm, enable_nested_tensor=False)
+        layers = cfg.encoder_layers if layers is None else layers
+        self.encoder = nn.TransformerEncoder(enc, layers, norm=norm, enable_nested_tensor=False)
         dec = nn.TransformerDecoderLayer(d, cfg.num_heads, cfg.ff_dim, cfg.dropout, batch_first=True, norm_first=True)
         self.decoder = nn.TransformerDecoder(dec, cfg.decoder_layers)
         self.queries = nn.Parameter(torch.randn(cfg.num_primitives, d) * 0.02)

@@ -54,7 +54,7 @@ class ParametricEncoder(nn.Module):
     def __init__(self, cfg: PriorConfig):
         super().__init__()
         self.frame = nn.Sequential(nn.Linear(cfg.frame_dim, cfg.d_model), nn.GELU())
-        self.seq = SequenceToPrimitives(cfg.d_model, cfg)
+        self.seq = SequenceToPrimitives(cfg.d_model, cfg, layers=cfg.motion_layers)
 
     def forward(self, pose6d: torch.Tensor, trans: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None):
         """pose6d (B, n, J, 6), trans (B, n, 3) normalised, t (B, n) in [0, 1] -> mu, logvar (B, m, D)."""

@@ -3,7 +3,8 @@
 Each sample is a random window of 3-5 s (configurable) of one clip, ``n`` frames drawn at
 random (sorted, irregular timestamps), optionally played faster or slower (``speed``), with
 optional left/right mirroring, optionally played backwards (``reverse``), a random yaw, horizontal centring, translation and time
-normalisation, and (``Normalisation.canonical_heading``) its heading turned to zero. With
+normalisation, and (``Normalisation.canonical_heading``) its heading turned to zero; with
+``bounce``, its root height's variation about the window's mean scaled. With
 ``mix_upper``, some windows take their upper body's joint rotations from another window of the
 batch (sampled at the same normalised times), so that joint-angle combinations the clips never
 show together appear in training; with ``mix_limbs``, some windows take each limb
@@ -153,6 +154,7 @@ class WindowSampler:
         reverse: float = 0.0,
         tpose: float = 0.0,
         tpose_rotations: torch.Tensor | None = None,
+        bounce: tuple[float, float] = (1.0, 1.0),
     ):
         self.cache = cache
         self.clips = [c for c in cache.clip_indices(split) if cache.clips[c]["frames"] >= 8]
@@ -166,6 +168,9 @@ class WindowSampler:
         self.seed = seed
         self.speed = speed
         """(lo, hi): each window plays its clip at a speed drawn log-uniformly in [lo, hi]."""
+        self.bounce = bounce
+        """(lo, hi): each window's root height moves about its mean by a factor drawn
+        log-uniformly in [lo, hi] (a bouncier or flatter gait, a deeper or shallower crouch)."""
         self.still = still
         """Probability that a window holds its first frame still over its timestamps (a person standing still)."""
         self.reverse = reverse
@@ -297,6 +302,10 @@ class WindowSampler:
         r6 = torch.from_numpy(np.asarray(self.cache.rot6d[a + shown], dtype=np.float32))[:, self.modelled]  # (n, J, 6)
         tr = torch.from_numpy(np.asarray(self.cache.trans[a + shown], dtype=np.float32))
         beta = torch.from_numpy(np.array(self.cache.shapes[c], dtype=np.float32))
+        if self.bounce[0] != 1.0 or self.bounce[1] != 1.0:
+            z = tr[:, 2]
+            s = float(np.exp(rng.uniform(*np.log(self.bounce))))
+            tr = torch.cat([tr[:, :2], (z.mean() + s * (z - z.mean()))[:, None]], dim=1)
         R = sixd_to_rotmat(r6)
         if opening is not None:
             self._open_in_tpose(R, t, *opening)

@@ -23,8 +23,15 @@ from primocap.body.metrics import full_rotations, motion_errors
 from primocap.body.registry import BodyArgs
 from primocap.errors import PrimocapError
 from primocap.io.atomic import write_text_atomic
-from primocap.model.checkpoint import prior_meta, read_checkpoint, save_checkpoint, widen_mlp
-from primocap.model.config import DECODING_FIELDS, GROWABLE_FIELDS, TRAINING_FIELDS, Normalisation, preset
+from primocap.model.checkpoint import deepen_encoder, prior_meta, read_checkpoint, save_checkpoint, widen_mlp
+from primocap.model.config import (
+    DECODING_FIELDS,
+    GROWABLE_FIELDS,
+    TRAINING_FIELDS,
+    Normalisation,
+    preset,
+    with_defaults,
+)
 from primocap.model.prior import MotionPrior
 from primocap.runtime import denormals_flushed, native_bf16
 from primocap.train.data import Batch, WindowSampler, upper_body_joints
@@ -60,6 +67,10 @@ class TrainPriorConfig(RunConfig, BodyArgs):
     """Hidden width of the primitive MLP (None: the preset's). With --init from a narrower prior
     the MLP is grown: its units kept, the new ones entering with zero outgoing weights, so the
     run starts from the checkpoint's function with more capacity."""
+    motion_encoder_layers: int | None = None
+    """Transformer layers of the prior's motion encoder (None: the preset's).
+    With --init from a shallower prior the new layers come after the
+    checkpoint's, each starting as the identity."""
     frames: int = 64
     """n: frames drawn per training window (the paper uses 100)."""
     weight_decay: float = 0.0
@@ -103,6 +114,11 @@ class TrainPriorConfig(RunConfig, BodyArgs):
     speed: tuple[float, float] = (0.7, 1.6)
     """Time-scaling augmentation: each training window plays its clip at a speed drawn
     log-uniformly in this range."""
+    bounce: tuple[float, float] = (1.0, 1.0)
+    """Vertical augmentation: each training window's root height varies about
+    its mean by a factor drawn log-uniformly in this range (a bouncier or
+    flatter gait, a deeper crouch; the joint angles are kept, so the feet may
+    leave or enter the floor). (1, 1): off."""
     grad_share_every: int = 250
     """Every this many steps, log each loss term's share of the gradient norm (0: never)."""
     val_batches: int = 4
@@ -133,34 +149,44 @@ def vertex_loss(body, dec, batch: Batch, modelled, norm: Normalisation, k: int, 
     return (pr - gt).pow(2).sum(-1).mean()
 
 
+def _motion_layers(c: dict) -> int:
+    """The motion encoder's depth in a config dict (``PriorConfig.motion_layers``)."""
+    return c["encoder_layers"] if c.get("motion_encoder_layers") is None else c["motion_encoder_layers"]
+
+
 def init_weights(
     model: torch.nn.Module, path: Path, config: dict, body, expect: dict | None = None, what: str = "checkpoint"
 ) -> None:
     """Load a checkpoint's weights into ``model`` strictly (same architecture and body model).
 
-    A prior's widths in ``GROWABLE_FIELDS`` may be larger in ``config`` than in the checkpoint:
-    the checkpoint's MLP is then grown into the model's (:func:`widen_mlp`), starting from the
-    same function; for a point-cloud encoder (which has no decoder) they may differ either way.
+    A prior's sizes in ``GROWABLE_FIELDS`` may be larger in ``config`` than in the checkpoint:
+    the checkpoint's primitive MLP is then widened (:func:`widen_mlp`) and its motion encoder
+    deepened (:func:`deepen_encoder`) into the model's, starting from the same function; for a
+    point-cloud encoder (which has neither) they may differ either way.
     ``expect``: further metadata entries the checkpoint must hold (else "--init is not a WHAT")."""
     meta, state = read_checkpoint(path)
     if any(meta.get(k) != v for k, v in (expect or {}).items()):
         raise PrimocapError(f"--init is not a {what}", path)
-    old = meta.get("config") or {}
+    old = with_defaults(meta.get("config") or {})
     grow = meta.get("kind") == "motion-prior" and isinstance(model, MotionPrior)
 
-    def weights_of(c):  # the growable widths are the decoder's: an encoder's weights never hold them
+    def weights_of(c):  # the growable sizes are the prior's own: an encoder's weights never hold them
         return {k: v for k, v in c.items() if k not in DECODING_FIELDS + TRAINING_FIELDS + GROWABLE_FIELDS}
 
     if weights_of(old) != weights_of(config):
         raise PrimocapError("--init checkpoint has another model config than this run (check --preset)", path)
     if grow:
-        for k in GROWABLE_FIELDS:
-            if not isinstance(old.get(k), int) or old[k] > config[k]:
+        sizes = {"primitive_hidden": lambda c: c["primitive_hidden"], "motion_encoder_layers": _motion_layers}
+        for k, size in sizes.items():
+            if not isinstance(size(old), int) or size(old) > size(config):
                 raise PrimocapError(
-                    f"--init checkpoint's {k} is {old.get(k)}: this run's {config[k]} may grow it, not shrink it", path
+                    f"--init checkpoint's {k} is {size(old)}: this run's {size(config)} may grow it, not shrink it",
+                    path,
                 )
-        if any(old[k] != config[k] for k in GROWABLE_FIELDS):
+        if old["primitive_hidden"] != config["primitive_hidden"]:
             state = widen_mlp(state, model, "decoder.primitive.")
+        if _motion_layers(old) != _motion_layers(config):
+            state = deepen_encoder(state, model, "encoder.seq.encoder.layers.")
     if meta.get("body_model") != body.body_id:
         raise PrimocapError(f"--init checkpoint is for body {meta.get('body_model')}, not {body.body_id}", path)
     try:
@@ -186,10 +212,14 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     for name in ("still", "tpose", "reverse", "mix_upper", "mix_limbs", "balance"):
         if not 0.0 <= getattr(cfg, name) <= 1.0:
             raise PrimocapError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(cfg, name)}")
+    if not 0.0 < cfg.bounce[0] <= cfg.bounce[1]:
+        raise PrimocapError(f"--bounce must be two factors 0 < LO <= HI, got {cfg.bounce}")
     if cfg.dropout is not None and not 0.0 <= cfg.dropout < 1.0:
         raise PrimocapError(f"--dropout must lie in [0, 1), got {cfg.dropout}")
     if cfg.primitive_hidden is not None and cfg.primitive_hidden < 1:
         raise PrimocapError(f"--primitive-hidden must be >= 1, got {cfg.primitive_hidden}")
+    if cfg.motion_encoder_layers is not None and cfg.motion_encoder_layers < 1:
+        raise PrimocapError(f"--motion-encoder-layers must be >= 1, got {cfg.motion_encoder_layers}")
     val_norm = Normalisation(frames=cfg.frames, canonical_heading=cfg.canonical_heading, height_ref=cfg.height_ref)
     norm = val_norm.with_windows(cfg.window_s)
     if not 0.0 <= cfg.jitter_deg <= 90.0:
@@ -205,7 +235,15 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     if cache.meta["body_model"] != body.body_id:
         raise PrimocapError(f"cache is for body {cache.meta['body_model']}, training uses {body.body_id}", cfg.data)
     modelled = body.modelled_indices
-    sizes = {k: v for k, v in (("dropout", cfg.dropout), ("primitive_hidden", cfg.primitive_hidden)) if v is not None}
+    sizes = {
+        k: v
+        for k, v in (
+            ("dropout", cfg.dropout),
+            ("primitive_hidden", cfg.primitive_hidden),
+            ("motion_encoder_layers", cfg.motion_encoder_layers),
+        )
+        if v is not None
+    }
     mcfg = preset(cfg.preset, num_joints=len(modelled), shape_dim=body.shape_dim, **sizes)
     licence = "; ".join(cache.meta["licence"])
     torch.manual_seed(cfg.seed)
@@ -216,7 +254,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     metrics_path = out / "metrics.jsonl"
     if cfg.resume and (out / "ckpt").exists():
         meta, _ = read_checkpoint(out / "ckpt" / "last.safetensors")
-        if meta["config"] != asdict(mcfg):
+        if with_defaults(meta["config"]) != asdict(mcfg):
             raise PrimocapError(
                 "the run was started with another model config; use the same --preset and --dropout", out
             )
@@ -256,6 +294,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         reverse=cfg.reverse,
         tpose=cfg.tpose,
         tpose_rotations=body.t_pose(),
+        bounce=cfg.bounce,
     )
     val = (
         WindowSampler(cache, "val", modelled, val_norm, mirror=False, seed=cfg.seed + 1)
