@@ -157,13 +157,27 @@ open(out, "w").write(json.dumps(res))
 """
 
 
+def _blender_missing() -> str | None:
+    """Why Blender cannot run the import check here (None: it can): not installed, or its
+    Python lacks numpy, which its glTF importer needs."""
+    import shutil
+    import subprocess
+
+    if shutil.which("blender") is None:
+        return "blender not installed (apt-get install blender)"
+    cmd = ["blender", "-b", "--factory-startup", "--python-exit-code", "3", "--python-expr", "import numpy"]
+    if subprocess.run(cmd, capture_output=True, timeout=120).returncode == 3:
+        return "Blender's Python has no numpy, which its glTF importer needs (apt-get install python3-numpy)"
+    return None
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(
-    __import__("shutil").which("blender") is None, reason="blender not installed (apt-get install blender)"
-)
 def test_blender_imports_glb_and_bvh(motion, anny_full, tmp_path):
     """Blender (headless) opens the animated GLB (armature, skinned mesh, action) and the BVH."""
     import subprocess
+
+    if (why := _blender_missing()) is not None:
+        pytest.skip(why)
 
     glb = export_motion(motion, anny_full, "glb", tmp_path / "m.glb")
     bvh = export_motion(motion, anny_full, "bvh", tmp_path / "m.bvh")

@@ -161,6 +161,25 @@ def test_decoder_batch_independent(prior):
     torch.testing.assert_close(full.pose6d[1:2], one.pose6d, atol=1e-6, rtol=0)
 
 
+def test_fixed_shape_decodes_every_beta_as_the_training_shape():
+    """With ``fixed_shape`` set, the decoder's output does not depend on beta (no gradient
+    reaches it) and is its output for the fixed shape; unset, beta matters."""
+    torch.manual_seed(0)
+    m = MotionPrior(_cfg()).eval()
+    z, t = _z(2, m.cfg), torch.rand(2, 7)
+    beta = torch.randn(2, S, requires_grad=True)
+    shape = torch.randn(S)
+    with torch.no_grad():
+        free = m.decoder(z, beta, t)
+        ref = m.decoder(z, shape.expand(2, -1), t)
+    assert not torch.allclose(free.pose6d, ref.pose6d)
+    m.decoder.fixed_shape = shape
+    fixed = m.decoder(z, beta, t)
+    torch.testing.assert_close(fixed.pose6d, ref.pose6d)
+    torch.testing.assert_close(fixed.trans, ref.trans)
+    assert not fixed.trans.requires_grad or torch.autograd.grad(fixed.trans.sum(), beta, allow_unused=True)[0] is None
+
+
 def test_blending_weights_formula(prior):
     dec_mod = prior.decoder
     cfg = prior.cfg

@@ -988,6 +988,31 @@ def test_init_grows_the_primitive_mlp_of_a_narrower_prior(prior_run, cache_val, 
         train_prior(_tiny_prior_cfg(cache_val, tmp_path / "none", primitive_hidden=0))
 
 
+def test_a_prior_trained_on_one_shape_decodes_with_it(prior_run, tmp_path, body):
+    """The tiny run's cache has one body shape: the checkpoint records it and loads with the
+    decoder fixed to it; a checkpoint without the entry (written before it) decodes with the
+    given shape, as it did when it was written, and so does null; a malformed entry is refused."""
+    from primocap.data.prepare import MotionCache
+    from primocap.train.prior import training_shape
+
+    cfg_path = json.loads((prior_run / "config.json").read_text())["data"]
+    shape = training_shape(MotionCache.load(Path(cfg_path)))
+    assert shape is not None
+    model, meta = load_prior(prior_run / "last.safetensors", body)
+    assert meta["decoder_shape"] == pytest.approx(shape.tolist())
+    torch.testing.assert_close(model.decoder.fixed_shape, shape)
+    for entry, want in (("missing", None), (None, None)):
+        m2 = {k: v for k, v in meta.items() if k != "decoder_shape"} | (
+            {} if entry == "missing" else {"decoder_shape": entry}
+        )
+        save_checkpoint(tmp_path / "p.safetensors", model, m2)
+        got = load_prior(tmp_path / "p.safetensors", body)[0].decoder.fixed_shape
+        assert (got is None) if want is None else torch.equal(got, want)
+    save_checkpoint(tmp_path / "bad.safetensors", model, meta | {"decoder_shape": [1.0]})
+    with pytest.raises(PrimocapError, match="decoder_shape"):
+        load_prior(tmp_path / "bad.safetensors", body)
+
+
 def test_init_deepens_the_motion_encoder_of_a_shallower_prior(prior_run, cache_val, tmp_path, body):
     """train prior --init with more --motion-encoder-layers encodes as the checkpoint at step 0
     (the new layers start as the identity, and get gradients); fewer are refused; the point-cloud

@@ -22,9 +22,11 @@ from primocap.io.atomic import atomic_path
 from primocap.model.config import Normalisation, PriorConfig
 
 
-def save_checkpoint(path, module: torch.nn.Module, meta: dict, force: bool = True) -> Path:
+def save_checkpoint(path, module: torch.nn.Module | dict, meta: dict, force: bool = True) -> Path:
+    """Write ``module``'s state dict (or a state dict) and ``meta`` to ``path`` atomically."""
     path = Path(path)
-    tensors = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
+    state = module.state_dict() if isinstance(module, torch.nn.Module) else module
+    tensors = {k: v.detach().contiguous().cpu() for k, v in state.items()}
     with atomic_path(path, force=force) as tmp:
         save_file(tensors, str(tmp), metadata={"primocap": json.dumps(meta)})
     return path
@@ -118,7 +120,20 @@ def load_prior(path, body=None, map_location="cpu"):
         model.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise PrimocapError(f"checkpoint weights do not match its config ({str(e).splitlines()[0]})", path) from None
+    model.decoder.fixed_shape = decoder_shape(meta, cfg, path)
     return model.to(map_location).eval(), meta
+
+
+def decoder_shape(meta: dict, cfg: PriorConfig, path=None) -> torch.Tensor | None:
+    """The prior's ``fixed_shape`` from its metadata: ``decoder_shape``, the one body shape of
+    its training motions (null: they had several, and it decodes with the shape it is given).
+    A checkpoint written before the entry decodes as it did then, with the shape it is given."""
+    shape = meta.get("decoder_shape")
+    if shape is None:
+        return None
+    if not isinstance(shape, list) or len(shape) != cfg.shape_dim:
+        raise PrimocapError(f"checkpoint decoder_shape must be null or {cfg.shape_dim} numbers, got {shape!r}", path)
+    return torch.tensor(shape, dtype=torch.float32)
 
 
 def deepen_encoder(state: dict, model: torch.nn.Module, prefix: str) -> dict:

@@ -80,10 +80,15 @@ class ImplicitDecoder(nn.Module):
         with torch.no_grad():  # start at d_i = 1/m, R_i = identity
             self.segment[-1].bias.copy_(torch.tensor([math.log(math.expm1(1.0 / m)), 1.0, 0.0, 0.0, 0.0, 0.0]))
         self.register_buffer("identity6d", torch.tensor(IDENTITY_6D), persistent=False)
+        self.register_buffer("fixed_shape", None, persistent=False)
+        """(S,): the one body shape of a prior's training motions, which it then decodes every
+        motion with, whatever ``beta`` is given (the decoder never saw another: fed one, it
+        decodes another motion; the body model still takes the real shape). None: ``beta``."""
 
     def segments(self, z: torch.Tensor, beta: torch.Tensor):
         """-> durations (B, m), starts (B, m), yaw rotations (B, m, 3, 3), translations (B, m, 3)."""
         B, m, _ = z.shape
+        beta = self.shape_input(beta)
         s = self.segment(torch.cat([z, beta[:, None].expand(-1, m, -1)], dim=-1))
         if self.cfg.fixed_segments:
             d = torch.full((B, m), 1.0 / m, dtype=z.dtype, device=z.device)
@@ -96,6 +101,12 @@ class ImplicitDecoder(nn.Module):
         R = torch.stack([c, -si, zero, si, c, zero, zero, zero, one], -1).reshape(B, m, 3, 3)
         return d, tau, R, s[..., 3:6]
 
+    def shape_input(self, beta: torch.Tensor) -> torch.Tensor:
+        """The shape the decoder takes for ``beta`` (B, S): ``fixed_shape`` where set, else ``beta``."""
+        if self.fixed_shape is None:
+            return beta
+        return self.fixed_shape.to(beta).expand(beta.shape[0], -1)
+
     def forward(self, z: torch.Tensor, beta: torch.Tensor, t: torch.Tensor) -> Decoded:
         """
         Args:
@@ -104,6 +115,7 @@ class ImplicitDecoder(nn.Module):
         B, m, _ = z.shape
         n = t.shape[1]
         J = self.cfg.num_joints
+        beta = self.shape_input(beta)
         d, tau, R, offs = self.segments(z, beta)
         center = tau + d / 2
         logits = -(((t[:, None, :] - center[:, :, None]) / (d[:, :, None] / 2)) ** 2)  # (B, m, n)

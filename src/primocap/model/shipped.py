@@ -17,7 +17,7 @@ reads each window's heading, horizontal centre and root height."""
 CAPTURE_PRIOR = "prior_anny_capture.safetensors"
 """The prior whose latent space the shipped encoder maps into: capture, the benchmark and the demo
 decode the encoder's codes with it. While an encoder is being trained into a newer prior (now: the
-capture prior is run 30 of ``cpu-m16``, the shipped prior run 37, its primitive MLP grown to 512),
+capture prior is run 30 of ``cpu-m16``, the shipped prior run 41, its primitive MLP grown to 512),
 a copy of the older one ships under this name; otherwise :data:`PRIOR` itself."""
 
 

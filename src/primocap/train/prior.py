@@ -149,6 +149,16 @@ def vertex_loss(body, dec, batch: Batch, modelled, norm: Normalisation, k: int, 
     return (pr - gt).pow(2).sum(-1).mean()
 
 
+def training_shape(cache) -> torch.Tensor | None:
+    """The one body shape of the cache's training clips (S,), or None when they have several
+    (within 1e-6): a prior trained on one shape decodes with it whatever shape it is given
+    (``ImplicitDecoder.fixed_shape``)."""
+    shapes = np.array([cache.shapes[c] for c in cache.clip_indices("train")], dtype=np.float64)
+    if len(shapes) == 0 or np.abs(shapes - shapes[0]).max() > 1e-6:
+        return None
+    return torch.tensor(shapes[0], dtype=torch.float32)
+
+
 def _motion_layers(c: dict) -> int:
     """The motion encoder's depth in a config dict (``PriorConfig.motion_layers``)."""
     return c["encoder_layers"] if c.get("motion_encoder_layers") is None else c["motion_encoder_layers"]
@@ -248,6 +258,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     licence = "; ".join(cache.meta["licence"])
     torch.manual_seed(cfg.seed)
     model = MotionPrior(mcfg)
+    model.decoder.fixed_shape = training_shape(cache)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best = 0, float("inf")
     average = WeightAverage(model, cfg.ema) if cfg.ema else None
@@ -306,8 +317,11 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
     model.train()
     last_log = None
 
+    shape = model.decoder.fixed_shape
+    shape = None if shape is None else [float(x) for x in shape]
+
     def meta_now():
-        return prior_meta(mcfg, norm, body, licence, step, {"train": jsonable(asdict(cfg))})
+        return prior_meta(mcfg, norm, body, licence, step, {"train": jsonable(asdict(cfg))}) | {"decoder_shape": shape}
 
     def checkpoint(kind):
         save_checkpoint(out / f"{kind}.safetensors", model, meta_now())
