@@ -29,6 +29,7 @@ from primocap.model.config import (
     GROWABLE_FIELDS,
     TRAINING_FIELDS,
     Normalisation,
+    PriorConfig,
     preset,
     with_defaults,
 )
@@ -159,11 +160,6 @@ def training_shape(cache) -> torch.Tensor | None:
     return torch.tensor(shapes[0], dtype=torch.float32)
 
 
-def _motion_layers(c: dict) -> int:
-    """The motion encoder's depth in a config dict (``PriorConfig.motion_layers``)."""
-    return c["encoder_layers"] if c.get("motion_encoder_layers") is None else c["motion_encoder_layers"]
-
-
 def init_weights(
     model: torch.nn.Module, path: Path, config: dict, body, expect: dict | None = None, what: str = "checkpoint"
 ) -> None:
@@ -186,16 +182,15 @@ def init_weights(
     if weights_of(old) != weights_of(config):
         raise PrimocapError("--init checkpoint has another model config than this run (check --preset)", path)
     if grow:
-        sizes = {"primitive_hidden": lambda c: c["primitive_hidden"], "motion_encoder_layers": _motion_layers}
-        for k, size in sizes.items():
-            if not isinstance(size(old), int) or size(old) > size(config):
-                raise PrimocapError(
-                    f"--init checkpoint's {k} is {size(old)}: this run's {size(config)} may grow it, not shrink it",
-                    path,
-                )
-        if old["primitive_hidden"] != config["primitive_hidden"]:
+        was, now = PriorConfig(**old), PriorConfig(**config)
+        sizes = {"primitive_hidden": "primitive_hidden", "motion_encoder_layers": "motion_layers"}
+        for k, attr in sizes.items():
+            a, b = getattr(was, attr), getattr(now, attr)
+            if not isinstance(a, int) or a > b:
+                raise PrimocapError(f"--init checkpoint's {k} is {a}: this run's {b} may grow it, not shrink it", path)
+        if was.primitive_hidden != now.primitive_hidden:
             state = widen_mlp(state, model, "decoder.primitive.")
-        if _motion_layers(old) != _motion_layers(config):
+        if was.motion_layers != now.motion_layers:
             state = deepen_encoder(state, model, "encoder.seq.encoder.layers.")
     if meta.get("body_model") != body.body_id:
         raise PrimocapError(f"--init checkpoint is for body {meta.get('body_model')}, not {body.body_id}", path)
