@@ -273,6 +273,50 @@ def _window(models, seq, body, **kw):
     )
 
 
+def test_read_drift_is_the_slope_of_the_points_median_path(models, seq, _dec):
+    """The drift read is the least-squares slope (per unit of window time) of the points' median
+    minus the body's, horizontal only: points moved by v (t - t_mid) raise it by v exactly."""
+    f = _window(models, seq, _dec, surface_samples=300)
+    f.start(0)
+    f.read_drift()
+    before = f.offset[1].detach().clone()
+    assert before[2] == 0
+    v = torch.tensor([0.4, -0.25, 0.3])
+    with torch.no_grad():
+        for i, m in enumerate(f.fit_len):
+            f.fit_pad[i, :m] += v * (f.t_in[i] - f.t_mid)
+        f.read_drift()
+    torch.testing.assert_close(f.offset[1] - before, torch.tensor([0.4, -0.25, 0.0]), atol=1e-4, rtol=0)
+    # the drift tilts the decoded path about the window's mid time, and nothing else
+    R0, T0 = f.decode(f.t_in)
+    with torch.no_grad():
+        f.offset[1].zero_()
+    R1, T1 = f.decode(f.t_in)
+    torch.testing.assert_close(R0, R1)
+    torch.testing.assert_close(T0 - T1, (f.t_in - f.t_mid)[:, None] * (before + torch.tensor([0.4, -0.25, 0.0])))
+
+
+def test_encoder_alone_follows_a_walk_the_prior_decodes_slower(models, _dec):
+    """A body gliding 1.2 m sideways in 2 s: the encoder's reading decoded by a 2-step prior stays
+    about in place; with the drift read (the default) the captured root's path about its mean
+    follows the body's (where it is on average is the encoder's centre reading, not the drift)."""
+    from dataclasses import replace as dc_replace
+
+    from primocap.data.synth import SynthSettings, synthesize
+
+    prior, enc, norm, _ = models
+    m = _static_motion(_dec, 0.0, T=21)
+    m = dc_replace(m, trans=m.trans + np.outer(np.linspace(0, 1.2, 21), [1.0, 0.0, 0.0]).astype(np.float32))
+    seq, gt = synthesize(m, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=2.0, seed=0))
+    s = CaptureSettings(iters=0, refine_iters=0)
+    err = {}
+    for drift in (False, True):
+        res = capture(seq, prior, enc, norm, _dec, _dec, replace(s, read_drift=drift), gt["timestamps"], progress=False)
+        path = (res.trans - res.trans.mean(0)) - (gt["trans"] - gt["trans"].mean(0))
+        err[drift] = float(np.linalg.norm(path[:, :2], axis=1).mean())
+    assert err[True] < 0.5 * err[False] and err[True] < 0.1, err
+
+
 def test_reverse_samples_fit_the_body_to_points_direction_on_a_subset(models, seq, _dec):
     """reverse_samples k: the body-to-points mean runs over the first k samples only; all
     of them (None, or more than there are) is the plain weighted Chamfer."""
@@ -651,8 +695,8 @@ def _encoder_reading(prior, heading: float, centre_xy: tuple[float, float]):
 
 
 def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
-    """With iters 0 and no front/back probe the result is the encoder's first reading decoded: the prior's motion turned
-    by the predicted heading about the clouds' centre, moved by the predicted root centre."""
+    """With iters 0, no front/back probe and no drift read, the result is the encoder's first reading decoded: the
+    prior's motion turned by the predicted heading about the clouds' centre, moved by the predicted root centre."""
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.geometry.rotations import heading, rotation_z, sixd_to_rotmat
     from primocap.model.config import preset
@@ -666,7 +710,7 @@ def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
     h0, c = 2.0, (0.05, -0.1)
     enc = _encoder_reading(prior, h0, c)
     norm = Normalisation()
-    s = CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0)
+    s = CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0, read_drift=False)
     res = capture(seq, prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
     cents = np.stack([p.mean(0) for p in seq.points])
     centre = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)

@@ -194,7 +194,8 @@ class WindowFit:
         self.rival_cos = math.cos(0.5 * facing_spacing(encoder, s))  # facings further apart are rivals
         self.z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim, requires_grad=True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
-        self.offset = torch.zeros(3, requires_grad=True)
+        self.t_mid = float(self.t_in.mean())
+        self.offset = torch.zeros(2, 3, requires_grad=True)  # the path's shift and its drift over the window (m)
         self.yaw = torch.zeros(1, requires_grad=True)  # global turn about the vertical through the centre
         self.flip = 0.0  # fixed turn (radians) of the body about its own vertical axis (root joint)
         self.start(0)
@@ -239,7 +240,8 @@ class WindowFit:
         self.z0 = z0.detach().clone()
         self.z.copy_(z0)
         self.yaw.fill_(yaw)
-        self.offset.copy_(offset)
+        self.offset.zero_()
+        self.offset[0].copy_(offset)
 
     def release(self) -> None:
         """Drop the window's points and the probe's runner-up (the fitted variables stay, for decoding)."""
@@ -258,7 +260,8 @@ class WindowFit:
         R = torch.cat(
             [(rotation_z(self.yaw[0] + self.flip) @ R[:, 0])[:, None], R[:, 1:]], dim=1
         )  # the flip turns the body only
-        T = (dec.trans[0] * self.norm.trans_scale) @ Ry.T + self.center + self.offset
+        T = (dec.trans[0] * self.norm.trans_scale) @ Ry.T + self.center + self.offset[0]
+        T = T + (t_norm - self.t_mid)[:, None] * self.offset[1]
         if self.use_residual:
             T = T + 0.1 * knot_interp(self.dtrans, t_norm)
         return R, T
@@ -331,6 +334,20 @@ class WindowFit:
     def chamfer_mm(self, body_full, gen) -> float:
         S = self.surface(body_full, self.t_in, gen, self.s.report_points)
         return float(chamfer_distance(self.all_pts, S, workers=torch.get_num_threads())) * 1000
+
+    @torch.no_grad()
+    def read_drift(self) -> None:
+        """Tilt the decoded path in time (the offset's drift, horizontal) so that the body's
+        median follows the points' median over the window: the least-squares line through
+        their differences per frame (medians: robust to outliers and clutter)."""
+        self.offset[1].zero_()
+        w = self.t_in - self.t_mid
+        if len(w) < 3 or float((w * w).sum()) <= 0:
+            return
+        S = self.surface(self.body, self.t_in, torch.Generator().manual_seed(self.s.seed), self.samples)
+        pts = torch.stack([self.fit_pad[i, :m].median(dim=0).values for i, m in enumerate(self.fit_len)])
+        d = (pts - S.median(dim=1).values)[:, :2]  # (n, 2)
+        self.offset[1, :2] = (w[:, None] * (d - d.mean(0))).sum(0) / (w * w).sum()
 
     @torch.no_grad()
     def pick_heading(self, candidates: int, gen) -> float:
@@ -588,6 +605,8 @@ def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
     else:
         f.pick_heading(f.s.headings, st.gen)
         st.opt = torch.optim.Adam(st.groups)
+    if f.s.read_drift:
+        f.read_drift()
     return st
 
 
@@ -647,6 +666,8 @@ def confirm_orientation(f: WindowFit, st: FitState, bar) -> FitState:
             f.dpose.zero_()
             f.dtrans.zero_()
         f.use_residual = False
+        if s.read_drift:
+            f.read_drift()
         alt = FitState(gen=torch.Generator().manual_seed(s.seed + 1), groups=list(st.groups[:4]), opt=rival.opt)
         alt.history = list(rival.history)  # the groups: z, beta, offset, yaw (refine appends the residual's)
         alt = refine(f, fit_latent(f, alt, bar), bar)

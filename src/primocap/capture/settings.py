@@ -34,6 +34,11 @@ class CaptureSettings:
     """With an encoder that reads the heading, also start from its first reading with the body
     turned half-way round about its root and the trajectory kept (a person walking backwards,
     whom the encoder reads as walking forwards the other way)."""
+    read_drift: bool = True
+    """Beyond the paper: once the orientation is chosen (with the encoder alone too), the
+    decoded path is tilted in time so that the body's median follows the points' median over
+    the window (a horizontal drift, a least-squares line; the latent fit then fits it with the
+    offset): the prior decodes a walk at the pace its code holds, which can be slower."""
     heading_readings: int = 2
     """With an encoder that reads the heading: how many of its readings start the front/back
     probe, 2 (the heading read and the opposite one) or 4 (also the two quarter turns between
