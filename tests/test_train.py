@@ -1134,3 +1134,31 @@ def test_train_prior_refuses_a_bad_bounce(cache_val, tmp_path, bad):
 
     with pytest.raises(PrimocapError, match="--bounce"):
         train_prior(_tiny_prior_cfg(cache_val, tmp_path / "p", bounce=bad))
+
+
+def test_init_with_another_height_gain_starts_from_the_same_function(prior_run, cache_val, tmp_path, body):
+    """train prior --init with --height-gain g encodes as the checkpoint at step 0 (the first
+    layer's height column divided by g), while the model reads heights g times larger (naive
+    reference: a gain-1 encoder fed heights times g); the gain is refused unless > 0."""
+    from primocap.train.prior import train_prior
+
+    src = prior_run / "last.safetensors"
+    out = tmp_path / "gain"
+    train_prior(_tiny_prior_cfg(cache_val, out, steps=1, lr=0.0, warmup_steps=1, init=src, height_gain=8.0))
+    gained, _ = load_prior(out / "last.safetensors", body)
+    plain, _ = load_prior(src, body)
+    assert gained.cfg.height_gain == 8.0 and plain.cfg.height_gain == 1.0
+    g = torch.Generator().manual_seed(0)
+    J = plain.cfg.num_joints
+    p6, tr, t = torch.randn(2, 9, J, 6, generator=g), torch.randn(2, 9, 3, generator=g), torch.rand(2, 9, generator=g)
+    for x, y in zip(plain.eval().encoder(p6, tr, t), gained.eval().encoder(p6, tr, t)):
+        torch.testing.assert_close(y, x, atol=1e-5, rtol=0)
+    w = gained.encoder.frame[0].weight
+    torch.testing.assert_close(w[:, -1] * 8.0, plain.encoder.frame[0].weight[:, -1])
+    with torch.no_grad():
+        w[:, -1] = plain.encoder.frame[0].weight[:, -1]  # the gain alone: heights read 8 times larger
+    up = torch.cat([tr[..., :2], tr[..., 2:] * 8.0], dim=-1)
+    for x, y in zip(plain.encoder(p6, up, t), gained.encoder(p6, tr, t)):
+        torch.testing.assert_close(y, x, atol=1e-5, rtol=0)
+    with pytest.raises(PrimocapError, match="--height-gain must be > 0"):
+        train_prior(_tiny_prior_cfg(cache_val, tmp_path / "zero", height_gain=0.0))

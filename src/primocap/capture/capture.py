@@ -5,8 +5,9 @@ whose results are cross-faded, so the cost is linear in the length):
 
 1. normalise time to [0, 1] and centre the clouds horizontally;
 2. initialise the latent primitives z from the point-cloud encoder (posterior mean) and the
-   shape beta = 0 (the mean body);
-3. optimise z, beta and a small global offset with Adam to minimise the Chamfer distance
+   shape beta = 0 (the mean body); the decoded path's horizontal drift is read from the points
+   (``read_drift``);
+3. optimise z, beta and a small global offset (and drift) with Adam to minimise the Chamfer distance
    (:mod:`primocap.geometry.chamfer`) between the decoded decimated meshes (area-uniform
    surface samples) at the input timestamps and the input clouds (eq. 6);
 4. decode at any output timestamps.

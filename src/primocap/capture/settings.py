@@ -37,8 +37,9 @@ class CaptureSettings:
     read_drift: bool = True
     """Beyond the paper: once the orientation is chosen (with the encoder alone too), the
     decoded path is tilted in time so that the body's median follows the points' median over
-    the window (a horizontal drift, a least-squares line; the latent fit then fits it with the
-    offset): the prior decodes a walk at the pace its code holds, which can be slower."""
+    the window (a horizontal drift, a least-squares line): the prior decodes a walk at the pace
+    its code holds, which can be slower. The fits fit the drift with the offset either way (off:
+    it starts at 0)."""
     heading_readings: int = 2
     """With an encoder that reads the heading: how many of its readings start the front/back
     probe, 2 (the heading read and the opposite one) or 4 (also the two quarter turns between

@@ -163,6 +163,18 @@ def deepen_encoder(state: dict, model: torch.nn.Module, prefix: str) -> dict:
     return out
 
 
+def regain_height(state: dict, was: float, now: float, key: str = "encoder.frame.0.weight") -> dict:
+    """``state`` with the motion encoder's first layer (``key``, ``(d_model, frame_dim)``) taking
+    root heights multiplied by ``now`` instead of ``was`` (:attr:`PriorConfig.height_gain`): the
+    height's column (the last input) divided by ``now / was``, so the encoder computes the same
+    function. Other entries are returned unchanged."""
+    out = dict(state)
+    w = state[key].clone()
+    w[:, -1] *= was / now
+    out[key] = w
+    return out
+
+
 def config_from_meta(meta: dict, path) -> PriorConfig:
     try:
         return PriorConfig(**meta["config"])

@@ -51,6 +51,11 @@ class PriorConfig:
     paper). The others' weights are dropped: with segments of the default length, the primitives
     beyond a frame's 4 of largest mask weigh less than 1e-6 together (``tests/test_model.py``),
     and the decoder's cost falls by about m / k."""
+    height_gain: float = 1.0
+    """Gain on the normalised root height the motion encoder reads: a window's vertical swing
+    is a few hundredths of the 2 m translation scale, a feature its first layer barely weighs
+    (``train prior --init`` may change it, the layer's weights divided by the ratio: the same
+    function, a faster-moving feature)."""
     num_joints: int = 21
     """Modelled joints (set from the body model)."""
     shape_dim: int = 6
@@ -81,6 +86,9 @@ may change them)."""
 TRAINING_FIELDS = ("dropout",)
 """PriorConfig fields that change training only, not the weights (``train prior --init`` may
 change them)."""
+RESCALABLE_FIELDS = ("height_gain",)
+"""PriorConfig fields that ``train prior --init`` may change, the weights rescaled so that the
+model starts from the checkpoint's function (:func:`primocap.model.checkpoint.regain_height`)."""
 GROWABLE_FIELDS = ("primitive_hidden", "motion_encoder_layers")
 """PriorConfig sizes that ``train prior --init`` may grow (never shrink), so that the grown model
 starts from the checkpoint's function: the primitive MLP's width (the checkpoint's units kept, the

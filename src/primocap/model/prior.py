@@ -55,10 +55,13 @@ class ParametricEncoder(nn.Module):
         super().__init__()
         self.frame = nn.Sequential(nn.Linear(cfg.frame_dim, cfg.d_model), nn.GELU())
         self.seq = SequenceToPrimitives(cfg.d_model, cfg, layers=cfg.motion_layers)
+        self.height_gain = cfg.height_gain
 
     def forward(self, pose6d: torch.Tensor, trans: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None):
         """pose6d (B, n, J, 6), trans (B, n, 3) normalised, t (B, n) in [0, 1] -> mu, logvar (B, m, D)."""
         B, n = pose6d.shape[:2]
+        if self.height_gain != 1.0:
+            trans = torch.cat([trans[..., :2], trans[..., 2:] * self.height_gain], dim=-1)
         x = torch.cat([pose6d.reshape(B, n, -1), trans], dim=-1)
         return self.seq(self.frame(x), t, mask)
 

@@ -23,10 +23,18 @@ from primocap.body.metrics import full_rotations, motion_errors
 from primocap.body.registry import BodyArgs
 from primocap.errors import PrimocapError
 from primocap.io.atomic import write_text_atomic
-from primocap.model.checkpoint import deepen_encoder, prior_meta, read_checkpoint, save_checkpoint, widen_mlp
+from primocap.model.checkpoint import (
+    deepen_encoder,
+    prior_meta,
+    read_checkpoint,
+    regain_height,
+    save_checkpoint,
+    widen_mlp,
+)
 from primocap.model.config import (
     DECODING_FIELDS,
     GROWABLE_FIELDS,
+    RESCALABLE_FIELDS,
     TRAINING_FIELDS,
     Normalisation,
     PriorConfig,
@@ -72,6 +80,10 @@ class TrainPriorConfig(RunConfig, BodyArgs):
     """Transformer layers of the prior's motion encoder (None: the preset's).
     With --init from a shallower prior the new layers come after the
     checkpoint's, each starting as the identity."""
+    height_gain: float | None = None
+    """Gain on the root height the motion encoder reads (None: the preset's,
+    1). With --init from another gain, the encoder's first layer is rescaled
+    so the run starts from the checkpoint's function."""
     frames: int = 64
     """n: frames drawn per training window (the paper uses 100)."""
     weight_decay: float = 0.0
@@ -167,8 +179,9 @@ def init_weights(
 
     A prior's sizes in ``GROWABLE_FIELDS`` may be larger in ``config`` than in the checkpoint:
     the checkpoint's primitive MLP is then widened (:func:`widen_mlp`) and its motion encoder
-    deepened (:func:`deepen_encoder`) into the model's, starting from the same function; for a
-    point-cloud encoder (which has neither) they may differ either way.
+    deepened (:func:`deepen_encoder`) into the model's, starting from the same function; its
+    ``height_gain`` may differ either way (the encoder's first layer rescaled: :func:`regain_height`);
+    for a point-cloud encoder (which has none of them) they may differ either way.
     ``expect``: further metadata entries the checkpoint must hold (else "--init is not a WHAT")."""
     meta, state = read_checkpoint(path)
     if any(meta.get(k) != v for k, v in (expect or {}).items()):
@@ -177,7 +190,8 @@ def init_weights(
     grow = meta.get("kind") == "motion-prior" and isinstance(model, MotionPrior)
 
     def weights_of(c):  # the growable sizes are the prior's own: an encoder's weights never hold them
-        return {k: v for k, v in c.items() if k not in DECODING_FIELDS + TRAINING_FIELDS + GROWABLE_FIELDS}
+        free = DECODING_FIELDS + TRAINING_FIELDS + GROWABLE_FIELDS + RESCALABLE_FIELDS
+        return {k: v for k, v in c.items() if k not in free}
 
     if weights_of(old) != weights_of(config):
         raise PrimocapError("--init checkpoint has another model config than this run (check --preset)", path)
@@ -192,6 +206,8 @@ def init_weights(
             state = widen_mlp(state, model, "decoder.primitive.")
         if was.motion_layers != now.motion_layers:
             state = deepen_encoder(state, model, "encoder.seq.encoder.layers.")
+        if was.height_gain != now.height_gain:
+            state = regain_height(state, was.height_gain, now.height_gain)
     if meta.get("body_model") != body.body_id:
         raise PrimocapError(f"--init checkpoint is for body {meta.get('body_model')}, not {body.body_id}", path)
     try:
@@ -225,6 +241,8 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         raise PrimocapError(f"--primitive-hidden must be >= 1, got {cfg.primitive_hidden}")
     if cfg.motion_encoder_layers is not None and cfg.motion_encoder_layers < 1:
         raise PrimocapError(f"--motion-encoder-layers must be >= 1, got {cfg.motion_encoder_layers}")
+    if cfg.height_gain is not None and not cfg.height_gain > 0:
+        raise PrimocapError(f"--height-gain must be > 0, got {cfg.height_gain}")
     val_norm = Normalisation(frames=cfg.frames, canonical_heading=cfg.canonical_heading, height_ref=cfg.height_ref)
     norm = val_norm.with_windows(cfg.window_s)
     if not 0.0 <= cfg.jitter_deg <= 90.0:
@@ -246,6 +264,7 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
             ("dropout", cfg.dropout),
             ("primitive_hidden", cfg.primitive_hidden),
             ("motion_encoder_layers", cfg.motion_encoder_layers),
+            ("height_gain", cfg.height_gain),
         )
         if v is not None
     }
