@@ -17,8 +17,8 @@ reads each window's heading, horizontal centre and root height."""
 CAPTURE_PRIOR = "prior_anny_capture.safetensors"
 """The prior whose latent space the shipped encoder maps into: capture, the benchmark and the demo
 decode the encoder's codes with it. While an encoder is being trained into a newer prior (now: the
-capture prior is run 30 of ``cpu-m16``, the shipped prior run 41, its primitive MLP grown to 512),
-a copy of the older one ships under this name; otherwise :data:`PRIOR` itself."""
+capture prior is run 41 of ``cpu-m16``, the shipped prior run 42), a copy of the older one ships
+under this name; otherwise :data:`PRIOR` itself."""
 
 
 def asset_path(name: str) -> Path:
