@@ -352,6 +352,17 @@ def test_point_trees():
         trees.nearest(Q, workers=0)
 
 
+def test_point_trees_samples_far_from_their_points():
+    """The trees of all frames are one tree with the frames set apart: a sample far from its own
+    frame's points (nearer another frame's) is still paired within its frame."""
+    rng = np.random.default_rng(9)
+    P = [torch.as_tensor(rng.normal(size=(20, 3))) for _ in range(5)]
+    far = [torch.as_tensor(rng.normal(size=(15, 3)) + np.array([40.0 * k, -25.0, 3.0])) for k in range(5)]
+    got = PointTrees(P).nearest(far, workers=2)
+    for t, q in enumerate(far):
+        assert torch.equal(got[t], torch.cdist(q, P[t]).argmin(1))
+
+
 # ---------------------------------------------------------------------------- gradients
 
 
