@@ -390,7 +390,16 @@ def test_last_stage_rates_fall_along_a_cosine_and_are_restored(models, seq, _dec
     )
     for refine, want in ((0, [(8, 0.2, 0.0, None)]), (5, [(8, 1.0, 0.0, None)])):
         decays.clear()
-        s = replace(f.s, iters=8, refine_iters=refine, unfold=False, swap_limbs=(), lr_final=0.2, average_last=0.4)
+        s = replace(
+            f.s,
+            iters=8,
+            refine_iters=refine,
+            unfold=False,
+            swap_limbs=(),
+            lr_final=0.2,
+            average_last=0.4,
+            fine_last=1.0,
+        )
         g = _window(models, seq, _dec, surface_samples=100)
         g.s = s
         st = cap.FitState(gen=torch.Generator().manual_seed(0), groups=[{"params": [g.z], "lr": 0.03}])
@@ -441,6 +450,46 @@ def test_last_steps_average_ends_at_the_mean_of_their_iterates(models, seq, _dec
     assert torch.equal(f.z.detach(), seen[-1][0])
 
 
+def test_fine_last_fits_only_the_last_steps_on_every_point(models, seq, _dec, monkeypatch):
+    """With ``fine_last`` f < 1 the steps before the last ceil(f n) of the last stage (never fewer
+    than its averaged steps) fit the probes' subset, the latent fit before a refinement too; the
+    schedule (``span``) is the whole stage's either way; f = 1 fits every step on all points."""
+    import primocap.capture.capture as cap
+
+    seen, real = [], cap.WindowFit._run
+    monkeypatch.setattr(
+        cap.WindowFit,
+        "_run",
+        lambda self, opt, n, gen, bar, decay=1.0, average=0.0, span=None: (
+            seen.append((self.samples, n, span)) or real(self, opt, n, gen, bar, decay, average, span)
+        ),
+    )
+    base = {"surface_samples": 100, "fit_points": 200, "probe_points": 50, "unfold": False, "swap_limbs": ()}
+    cases = [
+        (
+            {"iters": 8, "refine_iters": 10, "average_last": 0.2, "fine_last": 0.5},
+            [(25, 8, None), (25, 5, (0, 10)), (100, 3, (5, 10)), (100, 2, (8, 10))],
+        ),
+        (
+            {"iters": 8, "refine_iters": 10, "average_last": 0.2, "fine_last": 1.0},
+            [(100, 8, None), (100, 8, (0, 10)), (100, 2, (8, 10))],
+        ),
+        (
+            {"iters": 8, "refine_iters": 10, "average_last": 0.8, "fine_last": 0.1},
+            [(25, 8, None), (25, 2, (0, 10)), (100, 8, (2, 10))],
+        ),
+        ({"iters": 8, "refine_iters": 0, "fine_last": 0.5}, [(25, 4, (0, 8)), (100, 4, (4, 8))]),
+    ]
+    for kw, want in cases:
+        f = _window(models, seq, _dec, **base, **kw)
+        st = cap.FitState(gen=torch.Generator().manual_seed(0), groups=[{"params": [f.z], "lr": 0.03}])
+        st.opt = torch.optim.Adam(st.groups)
+        seen.clear()
+        cap.settle(f, cap.refine(f, cap.fit_latent(f, st, None), None), None)
+        assert seen == want, kw
+        assert f.samples == 100 and f.fit_pad.shape[1] == 200  # the fit's points are back
+
+
 def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
     f = _window(models, seq, _dec, surface_samples=300, fit_points=200, probe_points=50)
     full = (f.fit_pad.clone(), list(f.fit_len), f.samples)
@@ -464,6 +513,8 @@ def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
     [
         ({"probe_points": 0}, "probe-points"),
         ({"match_every": 0}, "match-every"),
+        ({"fine_last": 0.0}, "fine-last"),
+        ({"fine_last": 1.5}, "fine-last"),
         ({"reverse_samples": 0}, "reverse-samples"),
         ({"lr_final": 0.0}, "lr-final"),
         ({"lr_final": 1.5}, "lr-final"),

@@ -496,6 +496,24 @@ class WindowFit:
         gen = torch.Generator().manual_seed(self.s.seed + 7919)
         return float(np.mean([float(self.loss(gen)[0]) for _ in range(draws)])) * 1000
 
+    def _run_staged(
+        self, opt, iters: int, gen, bar, decay: float = 1.0, average: float = 0.0, span: tuple[int, int] | None = None
+    ) -> list[float]:
+        """:meth:`_run` of the last stage's steps ``span`` (``(0, iters)`` if None): the steps
+        before its fine part (``fine_last``, at least the averaged steps) on the probes' subset."""
+        off, total = span if span is not None else (0, iters)
+        fine = total
+        if self.s.fine_last < 1:
+            fine = max(math.ceil(self.s.fine_last * total), min(math.ceil(average * total), total))
+        n_coarse = min(max(total - fine - off, 0), iters)
+        if not n_coarse:
+            return self._run(opt, iters, gen, bar, decay, average, span)
+        with self.coarse():
+            hist = self._run(opt, n_coarse, gen, bar, decay, average, span=(off, total))
+        if iters > n_coarse:
+            hist += self._run(opt, iters - n_coarse, gen, bar, decay, average, span=(off + n_coarse, total))
+        return hist
+
     def _run(
         self, opt, iters: int, gen, bar, decay: float = 1.0, average: float = 0.0, span: tuple[int, int] | None = None
     ) -> list[float]:
@@ -614,8 +632,12 @@ def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
 def fit_latent(f: WindowFit, st: FitState, bar) -> FitState:
     """Stage 2: the paper's fit (eq. 6) of z, beta, offset and yaw, up to ``iters`` steps in all
     (those the orientation probe ran on the start kept, its recheck included, count)."""
-    last = f.s.refine_iters <= 0
-    st.history += f._run(st.opt, f.s.iters - len(st.history), st.gen, bar, decay=f.s.lr_final if last else 1.0)
+    n = max(f.s.iters - len(st.history), 0)
+    if f.s.refine_iters <= 0:  # the last stage
+        st.history += f._run_staged(st.opt, n, st.gen, bar, decay=f.s.lr_final)
+    else:
+        with f.coarse() if f.s.fine_last < 1 else contextlib.nullcontext():
+            st.history += f._run(st.opt, n, st.gen, bar)
     return st
 
 
@@ -637,7 +659,7 @@ def refine(f: WindowFit, st: FitState, bar) -> FitState:
         st.groups.append({"params": [f.dpose, f.dtrans], "lr": f.s.lr_residual})
         h, st.opt = f._probe_unfold(st.groups, min(f.s.unfold_probe_iters, f.s.refine_iters), st.gen, bar)
         first, st.refine_total = refine_split(f.s, len(h))
-        st.history += h + f._run(
+        st.history += h + f._run_staged(
             st.opt, first, st.gen, bar, decay=f.s.lr_final, average=f.s.average_last, span=(0, st.refine_total)
         )
         st.refined = first
@@ -683,7 +705,7 @@ def confirm_orientation(f: WindowFit, st: FitState, bar) -> FitState:
 def settle(f: WindowFit, st: FitState, bar) -> FitState:
     """Stage 5: the rest of the refinement's run, its last ``average_last`` of steps averaged."""
     if st.refine_total > st.refined:
-        st.history += f._run(
+        st.history += f._run_staged(
             st.opt,
             st.refine_total - st.refined,
             st.gen,
@@ -820,6 +842,8 @@ def capture(
         raise PrimocapError(f"--reverse-samples must be >= 1 (or None: all samples), got {s.reverse_samples}")
     if s.probe_points is not None and s.probe_points < 1:
         raise PrimocapError(f"--probe-points must be >= 1 per frame, got {s.probe_points}")
+    if not 0.0 < s.fine_last <= 1.0:
+        raise PrimocapError(f"--fine-last must be in (0, 1] (a fraction of the steps), got {s.fine_last}")
     if s.match_every < 1:
         raise PrimocapError(f"--match-every must be >= 1 step, got {s.match_every}")
     if not 0.0 < s.lr_final <= 1.0:

@@ -88,6 +88,13 @@ class CaptureSettings:
     fitted points (a random subset) and surface samples in proportion: a cheaper
     ranking (a quarter of the searches at 1000 points), with the same errors on
     validation clips (docs/experiments.md). None: the fit's points and samples."""
+    fine_last: float = 1.0
+    """For speed: only this fraction (rounded up, and never fewer than the averaged steps) of the
+    last fitting stage's steps (the refinement's run, or the latent fit without one) fit all of
+    ``fit_points`` and ``surface_samples``; the fitting steps before them (the latent fit's, the
+    refinement's first ones, a runner-up facing's) fit the probes' subset (``probe_points``).
+    1: every fitting step on all the fit's points (the probes excepted). 0.5 took 27 % less time
+    at 1000 points and cost 2 mm per-vertex on validation clips (docs/experiments.md)."""
     match_every: int = 1
     """Each optimiser step draws fresh surface samples and finds their nearest-neighbour pairs
     with the points (most of a step's cost on CPU); with k > 1, the samples and pairs are kept
