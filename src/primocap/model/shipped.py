@@ -14,11 +14,11 @@ time-anchored primitives):
 ENCODER = "pointcloud_encoder_anny.safetensors"
 """The point-cloud encoder (stage 2), trained into :data:`CAPTURE_PRIOR`'s latent space; it also
 reads each window's heading, horizontal centre and root height."""
-CAPTURE_PRIOR = "prior_anny_capture.safetensors"
+CAPTURE_PRIOR = PRIOR
 """The prior whose latent space the shipped encoder maps into: capture, the benchmark and the demo
-decode the encoder's codes with it. While an encoder is being trained into a newer prior (now: the
-capture prior is run 41 of ``cpu-m16``, the shipped prior run 42), a copy of the older one ships
-under this name; otherwise :data:`PRIOR` itself."""
+decode the encoder's codes with it. While an encoder is being trained into a newer prior, a copy
+of the older one ships under its own name here; now (encoder leg 40 into run 42) :data:`PRIOR`
+itself."""
 
 
 def asset_path(name: str) -> Path:
