@@ -1,6 +1,6 @@
 """Capture settings compared on validation clips (the split used for tuning; never the test split).
 
-    python benchmarks/capture_val.py --data CACHE [--clips 3 | --names a,b] [--split val] [--encoder CKPT [--prior CKPT]] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
+    python benchmarks/capture_val.py --data CACHE [--clips 3 | --names a,b] [--split val] [--encoder CKPT [--prior CKPT]] [--shapes SPEC] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
 
 For each named set of :class:`primocap.capture.capture.CaptureSettings` overrides, captures
 4 s of ``--clips`` validation motions (evenly spaced through the split) synthesized at
@@ -35,6 +35,9 @@ def main():
     ap.add_argument("--encoder", default=None, help="point-cloud encoder checkpoint (default: the shipped one)")
     ap.add_argument("--prior", default=None, help="prior checkpoint the encoder maps into (default: the shipped one)")
     ap.add_argument("--cells", default="1000x10,100x5", help="points x fps cells")
+    ap.add_argument(
+        "--shapes", default=None, help="body shape of the inputs (SynthSettings.shape, e.g. weight=0.95,height=0.05)"
+    )
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     import roma
@@ -74,7 +77,9 @@ def main():
         rows = []
         for m in motions:
             for p, f in cells:
-                seq, gt = synthesize(m, body_full, SynthSettings(points=p, fps=f, duration=min(4.0, m.duration - 0.05)))
+                seq, gt = synthesize(
+                    m, body_full, SynthSettings(points=p, fps=f, duration=min(4.0, m.duration - 0.05), shape=a.shapes)
+                )
                 r = run(seq, gt["timestamps"])
                 r = (
                     r

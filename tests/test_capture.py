@@ -830,6 +830,44 @@ def test_flip_probe_tries_the_encoders_other_reading(_dec):
         assert _root_yaw_error_deg(fit[k], gt) < 30 and fit[k].orientation_margin[0] > 0.05
 
 
+def test_flip_probe_fits_the_other_facing_when_the_heading_search_turned_every_start_one_way(_dec, monkeypatch):
+    """A heading search that turns every start to the back (as it can when the Chamfer before any
+    step prefers it): the probe then also fits the best start turned round about its root, so a
+    facing the other way is compared, the front is kept and the margin is known (it was NaN, no
+    warning, the body back to front)."""
+    from primocap.capture.capture import WindowFit
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.model.config import preset
+    from primocap.model.prior import MotionPrior
+
+    torch.manual_seed(0)
+    prior = MotionPrior(preset("tiny", num_joints=len(_dec.modelled_indices), shape_dim=_dec.shape_dim)).eval()
+    norm = Normalisation()
+    seq0, _ = synthesize(
+        _static_motion(_dec, 0.0), _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0)
+    )
+    s0 = CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0)
+    front = capture(seq0, prior, _encoder_reading(prior, 0.0, (0.0, 0.0)), norm, _dec, _dec, s0, seq0.timestamps)
+    motion = replace(
+        _static_motion(_dec, 0.0), rotations=front.rotations.astype(np.float32), trans=front.trans.astype(np.float32)
+    )
+    seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1))
+    real = WindowFit.pick_heading
+
+    def to_the_back(self, candidates, gen):  # a search (candidates > 1) always lands facing pi
+        if candidates > 1:
+            with torch.no_grad():
+                self.yaw.fill_(math.pi - self.flip)
+            candidates = 1
+        return real(self, candidates, gen)
+
+    monkeypatch.setattr(WindowFit, "pick_heading", to_the_back)
+    s = CaptureSettings(surface_samples=600, fit_points=300, iters=30, refine_iters=0, flip_probe_iters=10)
+    fit = capture(seq, prior, _encoder_reading(prior, 0.0, (0.0, 0.0)), norm, _dec, _dec, s, gt["timestamps"])
+    assert _root_yaw_error_deg(fit, gt) < 30
+    assert np.isfinite(fit.orientation_margin[0]) and fit.orientation_margin[0] > 0.05
+
+
 def test_capture_of_a_streamed_file_equals_in_memory(models, _dec, tmp_path):
     """read_sequence(stream=True) (what the CLI uses) gives the same capture as the whole input in memory."""
     from primocap.data.synth import SynthSettings, synthesize

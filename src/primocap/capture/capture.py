@@ -441,20 +441,34 @@ class WindowFit:
     def _probe_flips(self, groups, iters: int, recheck: int, gen, bar):
         """Fit ``iters`` steps from each front/back starting hypothesis (the encoder's two readings,
         or the decoded body and it turned by pi about its root); keep the one with the lower mean
-        Chamfer over its last steps. When it beat the best hypothesis facing the other way by less
-        than ``flip_recheck_margin``, both go on for ``recheck`` more steps and are compared again.
-        -> (history of the one kept, its optimiser)."""
-        tried = []
-        for k in range(len(self.starts)):
-            self.start(k)
+        Chamfer over its last steps. When the heading search turned every start to one facing, the
+        best start turned half-way round about its root (its trajectory kept) is fitted as well,
+        so that a facing the other way is always compared. When the one kept beat the best
+        hypothesis facing the other way by less than ``flip_recheck_margin``, both go on for
+        ``recheck`` more steps and are compared again. -> (history of the one kept, its optimiser)."""
+
+        def fit_start(i: int, headings: int) -> _Tried:
+            self.start(i)
             with self.coarse():
-                cd = self.pick_heading(self.s.headings, gen)
+                cd = self.pick_heading(headings, gen)
+                picked.append(float(self.yaw.detach()))
                 opt = torch.optim.Adam(groups)
                 h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:])) if h else cd * 1000
-            tried.append(_Tried(score, self._snapshot(), opt, h, float(self.yaw.detach()) + self.flip))
+            return _Tried(score, self._snapshot(), opt, h, float(self.yaw.detach()) + self.flip)
+
+        picked: list[float] = []  # the yaw each start's heading search chose
+        tried = [fit_start(i, self.s.headings) for i in range(len(self.starts))]
         k = min(range(len(tried)), key=lambda i: tried[i].score)
         margin, rival = _margin(tried, k, self.rival_cos)
+        if rival is None and len(tried) > 1:  # the heading search turned every start one way
+            z0, _, offset, flip = self.starts[k]  # so the best one turned round about its root is fitted too
+            self.starts.append((z0, picked[k], offset, flip + math.pi))
+            if bar is not None:  # beyond the planned total
+                bar.total += iters
+            tried.append(fit_start(len(self.starts) - 1, 1))
+            k = min(range(len(tried)), key=lambda i: tried[i].score)
+            margin, rival = _margin(tried, k, self.rival_cos)
         if recheck > 0 and rival is not None and margin < self.s.flip_recheck_margin:
             if bar is not None:  # the runner-up's steps are beyond the planned total
                 bar.total += recheck
