@@ -255,64 +255,6 @@ def _gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(x, 1, idx.unsqueeze(-1).expand(-1, -1, 3))
 
 
-def _stacked(frames: list[np.ndarray], lo: np.ndarray, shift: float) -> tuple[np.ndarray, np.ndarray]:
-    """The frames' points in one array, frame ``t`` moved by ``-lo[t] + (t shift, 0, 0)`` so that
-    frames lie apart along x -> (points (sum N_t, 3), the first row of each frame (T + 1,))."""
-    starts = np.zeros(len(frames) + 1, np.int64)
-    starts[1:] = np.cumsum([len(f) for f in frames])
-    out = np.empty((int(starts[-1]), 3))
-    for t, f in enumerate(frames):
-        out[starts[t] : starts[t + 1]] = f - lo[t]
-        out[starts[t] : starts[t + 1], 0] += t * shift
-    return out, starts
-
-
-class _StackedTree:
-    """One k-d tree over the points of several frames set apart along x (:func:`_stacked`): a
-    frame's nearest neighbours from one query of all frames, as exact as a tree per frame (a
-    query whose nearest point lies in another frame, possible only for a query far from its own
-    frame's points, is answered again by its frame's own tree)."""
-
-    def __init__(self, frames: list[np.ndarray], lo: np.ndarray, shift: float, balanced: bool = True):
-        self.frames, self.lo, self.shift, self.balanced = frames, lo, shift, balanced
-        pts, self.starts = _stacked(frames, lo, shift)
-        self.tree = cKDTree(pts, balanced_tree=balanced)
-
-    def query(self, queries: list[np.ndarray], workers: int = 1) -> list[np.ndarray]:
-        """-> per frame, the index (into that frame's points) of each query's nearest point
-        (``workers``: threads of the query)."""
-        q, qs = _stacked(queries, self.lo, self.shift)
-        idx = self.tree.query(q, k=1, workers=workers)[1].astype(np.int64)
-        frame = np.repeat(np.arange(len(queries)), np.diff(qs))
-        own = self.starts[frame]
-        out = idx - own
-        stray = np.nonzero((out < 0) | (idx >= self.starts[frame + 1]))[0]
-        for t in np.unique(frame[stray]):  # far from its frame: that frame's own tree
-            rows = stray[frame[stray] == t]
-            tree = cKDTree(self.frames[t], balanced_tree=self.balanced)
-            out[rows] = tree.query(queries[t][rows - qs[t]], k=1)[1]
-        return [out[qs[t] : qs[t + 1]] for t in range(len(queries))]
-
-
-def _frame_box(*padded: tuple[np.ndarray, list[int]]) -> tuple[np.ndarray, float]:
-    """Lower corner (T, 3) of each frame's points over the given padded (T, N, 3) arrays and
-    their lengths, and a spacing along x that sets the frames further apart than any two points
-    of one frame."""
-    lo, hi = np.full((len(padded[0][1]), 3), np.inf), np.full((len(padded[0][1]), 3), -np.inf)
-    for x, lens in padded:
-        valid = (np.arange(x.shape[1])[None, :] < np.asarray(lens)[:, None])[..., None]
-        lo = np.minimum(lo, np.where(valid, x, np.inf).min(1))
-        hi = np.maximum(hi, np.where(valid, x, -np.inf).max(1))
-    return lo, 3.0 * float((hi - lo).max()) + 1.0
-
-
-def _groups(T: int, workers: int) -> list[range]:
-    """The frames split into contiguous groups, one per thread (-1: all cores)."""
-    n = max(1, min(T, (os.cpu_count() or 1) if workers < 0 else workers))
-    bounds = np.linspace(0, T, n + 1).round().astype(int)
-    return [range(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
-
-
 def _nn_kdtree(
     P: torch.Tensor,
     lp: list[int],
@@ -322,26 +264,21 @@ def _nn_kdtree(
     need_qp: bool,
     workers: int,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-    P_np = P.detach().cpu().numpy().astype(np.float64, copy=False)
-    Q_np = Q.detach().cpu().numpy().astype(np.float64, copy=False)
+    P_np = P.detach().cpu().numpy()
+    Q_np = Q.detach().cpu().numpy()
     T = P_np.shape[0]
-    ps = [P_np[t, : lp[t]] for t in range(T)]
-    qs = [Q_np[t, : lq[t]] for t in range(T)]
-    lo, shift = _frame_box((P_np, lp), (Q_np, lq))
     idx_pq = np.zeros(P_np.shape[:2], np.int64) if need_pq else None
     idx_qp = np.zeros(Q_np.shape[:2], np.int64) if need_qp else None
 
-    def group(frames: range) -> None:  # each group writes its own rows; cKDTree releases the GIL
-        sub_p, sub_q, sub_lo = [ps[t] for t in frames], [qs[t] for t in frames], lo[frames.start : frames.stop]
+    def frame(t: int) -> None:  # each frame writes its own rows; cKDTree releases the GIL
+        p, q = P_np[t, : lp[t]], Q_np[t, : lq[t]]
         # trees queried once: split at the midpoint, which builds faster than the median (same exact pairs)
         if need_pq:
-            for t, i in zip(frames, _StackedTree(sub_q, sub_lo, shift, balanced=False).query(sub_p)):
-                idx_pq[t, : lp[t]] = i
+            idx_pq[t, : lp[t]] = cKDTree(q, balanced_tree=False).query(p, k=1)[1]
         if need_qp:
-            for t, i in zip(frames, _StackedTree(sub_p, sub_lo, shift, balanced=False).query(sub_q)):
-                idx_qp[t, : lq[t]] = i
+            idx_qp[t, : lq[t]] = cKDTree(p, balanced_tree=False).query(q, k=1)[1]
 
-    _per_group(group, _groups(T, workers))
+    _per_frame(frame, T, workers)
     dev = P.device
     return (
         None if idx_pq is None else torch.from_numpy(idx_pq).to(dev),
@@ -349,14 +286,15 @@ def _nn_kdtree(
     )
 
 
-def _per_group(fn, groups: list[range]) -> None:
-    """``fn(frames)`` for every group, one thread each."""
-    if len(groups) > 1:
-        with ThreadPoolExecutor(len(groups)) as pool:
-            list(pool.map(fn, groups))
+def _per_frame(frame, T: int, workers: int) -> None:
+    """``frame(t)`` for every frame ``t < T``, on ``workers`` threads (-1: all cores)."""
+    threads = min(T, (os.cpu_count() or 1) if workers < 0 else workers)
+    if threads > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(frame, range(T)))
     else:
-        for g in groups:
-            fn(g)
+        for t in range(T):
+            frame(t)
 
 
 def _nn_dense(
@@ -580,8 +518,7 @@ class PointTrees:
         P, lp = _as_padded(points, lengths, "points")
         P_np = P.detach().cpu().numpy().astype(np.float64)
         self.device = P.device
-        lo, shift = _frame_box((P_np, lp))
-        self.tree = _StackedTree([P_np[t, : lp[t]] for t in range(P.shape[0])], lo, shift)
+        self.trees = [cKDTree(P_np[t, : lp[t]]) for t in range(P.shape[0])]
 
     def nearest(
         self,
@@ -593,12 +530,15 @@ class PointTrees:
         point (padding entries 0), as ``nearest_pairs(points, surface)[1]``."""
         _check_search("surface_to_points", "kdtree", workers)
         Q, lq = _as_padded(surface, surface_lengths, "surface")
-        if Q.shape[0] != len(self.tree.frames):
-            raise PrimocapError(f"surface has {Q.shape[0]} frames but the trees hold {len(self.tree.frames)}")
+        if Q.shape[0] != len(self.trees):
+            raise PrimocapError(f"surface has {Q.shape[0]} frames but the trees hold {len(self.trees)}")
         Q_np = Q.detach().cpu().numpy().astype(np.float64)
         idx = np.zeros(Q_np.shape[:2], np.int64)
-        for t, i in enumerate(self.tree.query([Q_np[t, : lq[t]] for t in range(len(lq))], workers=workers)):
-            idx[t, : lq[t]] = i
+
+        def frame(t: int) -> None:  # each frame writes its own row; cKDTree releases the GIL
+            idx[t, : lq[t]] = self.trees[t].query(Q_np[t, : lq[t]], k=1)[1]
+
+        _per_frame(frame, len(self.trees), workers)
         return torch.from_numpy(idx).to(self.device)
 
 
