@@ -353,8 +353,8 @@ def test_point_trees():
 
 
 def test_point_trees_samples_far_from_their_points():
-    """The trees of all frames are one tree with the frames set apart: a sample far from its own
-    frame's points (nearer another frame's) is still paired within its frame."""
+    """A sample far from its own frame's points (nearer another frame's) is still paired within
+    its frame (a naive argmin per frame)."""
     rng = np.random.default_rng(9)
     P = [torch.as_tensor(rng.normal(size=(20, 3))) for _ in range(5)]
     far = [torch.as_tensor(rng.normal(size=(15, 3)) + np.array([40.0 * k, -25.0, 3.0])) for k in range(5)]

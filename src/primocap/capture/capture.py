@@ -518,7 +518,7 @@ class WindowFit:
         off, total = span if span is not None else (0, iters)
         fine = total
         if self.s.fine_last < 1:
-            fine = max(math.ceil(self.s.fine_last * total), min(math.ceil(average * total), total))
+            fine = max(math.ceil(self.s.fine_last * total), averaged_steps(average, total))
         n_coarse = min(max(total - fine - off, 0), iters)
         if not n_coarse:
             return self._run(opt, iters, gen, bar, decay, average, span)
@@ -542,7 +542,7 @@ class WindowFit:
         hist, match, base = [], None, [g["lr"] for g in opt.param_groups]
         params = [p for g in opt.param_groups for p in g["params"]]
         off, total = span if span is not None else (0, iters)
-        n_avg = min(math.ceil(average * total), total) if off + iters == total else 0
+        n_avg = averaged_steps(average, total) if off + iters == total else 0
         first_avg = max(total - n_avg, off)
         mean = None
         try:
@@ -655,12 +655,17 @@ def fit_latent(f: WindowFit, st: FitState, bar) -> FitState:
     return st
 
 
+def averaged_steps(average: float, n: int) -> int:
+    """How many of a stage's ``n`` last steps Polyak averaging (``average``, a fraction) covers."""
+    return min(math.ceil(average * n), n)
+
+
 def refine_split(s: CaptureSettings, unfold_steps: int) -> tuple[int, int]:
     """-> (steps of the refinement's run before the front/back confirmation, its steps in all),
     the run being the refinement's steps after the unfold probe's ``unfold_steps``; the part
     before the confirmation ends before the averaged steps begin."""
     n = max(s.refine_iters - unfold_steps, 0)
-    n_avg = min(math.ceil(s.average_last * n), n)
+    n_avg = averaged_steps(s.average_last, n)
     return min(s.flip_confirm_iters, n - n_avg), n
 
 
