@@ -34,6 +34,7 @@ def main():
     )
     ap.add_argument("--encoder", default=None, help="point-cloud encoder checkpoint (default: the shipped one)")
     ap.add_argument("--prior", default=None, help="prior checkpoint the encoder maps into (default: the shipped one)")
+    ap.add_argument("--start", type=float, default=0.0, help="seconds into each clip where its window starts")
     ap.add_argument("--cells", default="1000x10,100x5", help="points x fps cells")
     ap.add_argument(
         "--shapes", default=None, help="body shape of the inputs (SynthSettings.shape, e.g. weight=0.95,height=0.05)"
@@ -78,7 +79,15 @@ def main():
         for m in motions:
             for p, f in cells:
                 seq, gt = synthesize(
-                    m, body_full, SynthSettings(points=p, fps=f, duration=min(4.0, m.duration - 0.05), shape=a.shapes)
+                    m,
+                    body_full,
+                    SynthSettings(
+                        points=p,
+                        fps=f,
+                        start=a.start,
+                        duration=min(4.0, m.duration - 0.05 - a.start),
+                        shape=a.shapes,
+                    ),
                 )
                 r = run(seq, gt["timestamps"])
                 r = (
@@ -90,6 +99,7 @@ def main():
                         "shape": r.shape,
                         "seconds": r.seconds,
                         "margin": r.orientation_margin_min,
+                        "patches": r.patches,
                     }
                 )
                 sc = score(r, gt, body_full)
@@ -111,6 +121,7 @@ def main():
                         f"| {name} {m.source.rsplit('/', 1)[-1][:28]} {p}/{f:g} | "
                         + " | ".join(f"{v:.1f}" for v in rows[-1])
                         + ("" if margin is None else f" | margin {margin:.2f}")
+                        + "".join(f" | patch {a0:.1f}-{b0:.1f} s {100 * g:.0f} %" for a0, b0, g in r.get("patches", []))
                         + " |",
                         flush=True,
                     )

@@ -54,6 +54,8 @@ def main():
         f"per-vertex {e.mean():.1f} mm (t < {a.split:g} s: {e[early].mean():.1f}, after: {e[~early].mean():.1f}, "
         f"without frame 0: {e[1:].mean():.1f}); capture {res.seconds:.0f} s"
     )
+    for a0, b0, gain in res.patches if res.patches is not None else []:
+        print(f"patch [{a0:.2f}, {b0:.2f}] s kept: fitted Chamfer of its frames {100 * gain:.0f} % lower")
     near = [int(np.argmin(np.abs(gt["timestamps"] - t))) for t in seq.timestamps]
 
     def per_frame(verts):

@@ -17,7 +17,10 @@ from primocap.capture.capture import (
     blend_weights,
     capture,
     output_timestamps,
+    patch_span,
+    patch_weights,
     plan_windows,
+    poor_stretch,
     result_arrays,
 )
 from primocap.errors import PrimocapError
@@ -47,6 +50,7 @@ RESULT_KEYS = {
     "frames_in",
     "seconds",
     "orientation_margin",
+    "patches",
 }
 
 
@@ -520,6 +524,11 @@ def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
         ({"lr_final": 1.5}, "lr-final"),
         ({"average_last": -0.1}, "average-last"),
         ({"average_last": 1.2}, "average-last"),
+        ({"patch_ratio": 0.9}, "patch-ratio"),
+        ({"patch_ratio": -1.0}, "patch-ratio"),
+        ({"patch_min_s": 0.0}, "patch-min-s"),
+        ({"patch_window_s": -1.0}, "patch-window-s"),
+        ({"patch_gain": 1.0}, "patch-gain"),
     ],
 )
 def test_matching_settings_refused(models, seq, _dec, _full, kw, msg):
@@ -1495,3 +1504,43 @@ def test_quarter_turn_readings_carry_every_close_facing_through_the_confirmation
     assert torch.equal(f.z0, f.starts[3][0]) and mark == 9.0 and len(st.history) == 50
     assert not torch.equal(f.starts[3][0], f.starts[1][0])
     assert f.orientation_margin == pytest.approx(1.0 / 6.0)
+
+
+# -- patches: a poor stretch fitted again in a shorter window ---------------------------------
+
+
+def test_poor_stretch_is_the_longest_run_above_the_ratio():
+    t = np.arange(20) / 10
+    cost = np.full(20, 10.0)
+    assert poor_stretch(t, cost, 1.3, 0.3) is None  # nothing above the median
+    cost[2:4] = 20  # 0.2 s: too short
+    cost[12:17] = 14  # 0.5 s
+    assert poor_stretch(t, cost, 1.3, 0.3) == (12, 16)
+    assert poor_stretch(t, cost, 1.5, 0.3) is None  # 14 is under 1.5 x 10; the 20s too short
+    assert poor_stretch(t, cost, 1.5, 0.2) == (2, 3)
+    assert poor_stretch(t, cost, 1.3, 0.6) is None
+    cost[12:17], cost[14:] = 10, 16  # the run reaches the last frame
+    assert poor_stretch(t, cost, 1.3, 0.6) == (14, 19)
+    assert poor_stretch(t[:2], cost[:2], 1.3, 0.1) is None  # too few frames to have a median
+
+
+def test_patch_span_centres_on_the_stretch_inside_its_window():
+    assert patch_span(0.0, 4.0, 1.5, 2.5, 2.0) == pytest.approx((1.0, 3.0))
+    assert patch_span(0.0, 4.0, 3.0, 4.0, 2.0) == pytest.approx((2.0, 4.0))  # moved inside at the end
+    assert patch_span(10.0, 14.0, 10.0, 10.4, 2.0) == pytest.approx((10.0, 12.0))
+    assert patch_span(0.0, 4.0, 0.5, 3.0, 2.0) == pytest.approx((0.5, 3.0))  # a longer stretch: its length
+    assert patch_span(0.0, 4.0, 0.2, 3.8, 2.0) is None  # most of the window
+    assert patch_span(0.0, 2.0, 1.0, 2.0, 2.0) is None
+
+
+def test_patch_weights_ramp_only_at_inner_ends():
+    t = np.linspace(0, 4, 41)
+    w = patch_weights(t, 2.0, 4.0, (1.0, 0.3), 0.0, 4.0)
+    assert np.all(w[t < 2.0 - 1e-9] == 0) and np.all(w[t >= 3.0 - 1e-9] == 1)  # the input's end: no ramp
+    np.testing.assert_allclose(w[(t >= 2.0) & (t <= 3.0)], np.linspace(0, 1, 11), atol=1e-9)
+    w = patch_weights(t, 1.0, 3.0, (0.5, 0.25), 0.0, 4.0)
+    assert (
+        w[t == 2.0] == 1 and w[np.isclose(t, 1.2)] == pytest.approx(0.4) and w[np.isclose(t, 2.9)] == pytest.approx(0.4)
+    )
+    assert np.all(w[(t < 1.0 - 1e-9) | (t > 3.0 + 1e-9)] == 0)
+    np.testing.assert_array_equal(patch_weights(t, 0.0, 1.0, (0.5, 0.5), 0.0, 4.0)[:3], 1.0)  # the input's start

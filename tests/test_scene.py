@@ -114,6 +114,7 @@ def test_cli_capture_crops_the_scene(tmp_path):
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["floor_found"] and summary["dropped_floor_points"] > 5 * 150 and summary["dropped_far_points"] > 0
     assert summary["input_points"] > summary["dropped_floor_points"] + summary["dropped_far_points"] + 5 * 250
+    assert summary["patches"] == []  # 1 s: no stretch to fit again in a shorter window
     r = cli("capture", out, "--out", tmp_path / "r2.npz", "--iters", 3, "--refine-iters", 3, "--json", "--no-crop")
     assert "floor_found" not in r.stdout
 

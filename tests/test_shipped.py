@@ -117,6 +117,43 @@ def test_shipped_models_face_a_t_pose_the_right_way(anny_full):
     assert _held_root_error_deg(rest, motion.trans[0]) < 30
 
 
+@pytest.mark.slow
+def test_capture_fits_the_demo_clips_missed_turn_again():
+    """The demo's input (the sample clip's first 4 s, 300 points from 3 views at 10 fps): from
+    2.9 s the person turns back while climbing and the window's fit stays in a local minimum
+    there (229 mm per-vertex after 2.7 s, 101 mm overall, without patches). The patch over that
+    stretch fits it (55 and 44 mm when written), and the frames before it stay the first fit's."""
+    import dataclasses
+    from dataclasses import replace
+
+    from primocap.capture.capture import CaptureSettings
+    from primocap.cli import DemoCmd
+    from primocap.data.load import load_motion_any
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.demo import SAMPLE_CLIP
+    from primocap.evaluate.metrics import vertex_error_mm
+    from primocap.evaluate.models import load_models
+
+    demo = {f.name: f.default for f in dataclasses.fields(DemoCmd) if f.default is not dataclasses.MISSING}
+    m = load_models()
+    motion = load_motion_any(ASSETS / "samples" / SAMPLE_CLIP, m.body_full)
+    synth = SynthSettings(demo["points"], demo["fps"], 0.0, demo["duration"], views=demo["views"], seed=0)
+    seq, gt = synthesize(motion, m.body_full, synth)
+    res = m.capture(seq, CaptureSettings(), gt["timestamps"], progress=False)
+    assert res.patches.shape == (1, 3)
+    a, b, gain = res.patches[0]
+    assert 2.5 <= a <= 3.0 and b == pytest.approx(seq.timestamps[-1]) and gain >= CaptureSettings.patch_gain
+    with torch.no_grad():
+        V = m.body_full(torch.as_tensor(res.shape)[None], torch.as_tensor(res.rotations), torch.as_tensor(res.trans))
+    e = vertex_error_mm(V.vertices, torch.as_tensor(gt["vertices"], dtype=torch.float32), per_frame=True)
+    late = gt["timestamps"] >= 2.7
+    assert e[late].mean() < 120 and e.mean() < 70
+    early = gt["timestamps"] < a - 1e-6  # before the patch: the first fit, as without patches
+    off = m.capture(seq, replace(CaptureSettings(), patch_ratio=0.0), gt["timestamps"][early], progress=False)
+    assert off.patches.shape == (0, 3)
+    np.testing.assert_allclose(res.rotations[early], off.rotations, atol=1e-5)
+
+
 def test_shipped_prior_loads_and_decodes(anny_decimated):
     """The prior `evaluate prior` and `train --init` use (cpu-m16, top-4 blend) loads strictly,
     carries its licence and auto-encodes a window of the sample clip to finite poses."""

@@ -255,6 +255,7 @@ class CaptureCmd:
             print(r.summary(), file=sys.stderr)
         summary["up_rotation"] = np.round(Q, 6).tolist()
         summary["orientation_margin_min"] = res.orientation_margin_min
+        summary["patches"] = [[round(float(x), 4) for x in row] for row in res.patches]  # start, end s, gain
         if self.json:
             print(json.dumps(summary))
         else:

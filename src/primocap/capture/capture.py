@@ -67,6 +67,10 @@ class CaptureResult:
     front/back probe steps of the starting hypotheses, or the fitted Chamfers where the
     confirmation (``flip_confirm_margin``) compared them (NaN where the probe did not run)."""
 
+    patches: np.ndarray | None = None
+    """(P, 3) the stretches fitted again and kept (``patch_ratio``): start and end seconds, and
+    the fraction by which each lowered the fitted Chamfer of its frames."""
+
     @property
     def orientation_margin_min(self) -> float | None:
         """The smallest margin over the windows (None where no window has one)."""
@@ -224,15 +228,19 @@ class WindowFit:
         self.probe_samples = max(1, round(s.surface_samples * max(self.probe[1]) / max(self.fit_len)))
 
     @contextlib.contextmanager
-    def coarse(self):
-        """Within: the fitted Chamfer on the probes' subset of points and samples (``probe_points``)."""
+    def on_points(self, pad, lengths, trees, samples: int):
+        """Within: the fitted Chamfer against other points (padded, their lengths and
+        :class:`PointTrees`, one frame per input time fitted) with ``samples`` surface samples."""
         full = (self.fit_pad, self.fit_len, self.fit_trees, self.samples)
-        self.fit_pad, self.fit_len, self.fit_trees = self.probe
-        self.samples = self.probe_samples
+        self.fit_pad, self.fit_len, self.fit_trees, self.samples = pad, lengths, trees, samples
         try:
             yield
         finally:
             self.fit_pad, self.fit_len, self.fit_trees, self.samples = full
+
+    def coarse(self):
+        """Within: the fitted Chamfer on the probes' subset of points and samples (``probe_points``)."""
+        return self.on_points(*self.probe, self.probe_samples)
 
     @torch.no_grad()
     def start(self, k: int) -> None:
@@ -272,9 +280,11 @@ class WindowFit:
         V = body(self.beta[None], R, T).vertices
         return sample_surface_padded(V, body.faces(), samples, gen)
 
-    def chamfer_per_frame(self, gen, reduction: str = "none") -> torch.Tensor:
-        """The fitted (weighted, optionally robust) Chamfer of each input frame (n,), metres."""
-        return self._chamfer(self.surface(self.body, self.t_in, gen, self.samples), reduction)
+    def chamfer_per_frame(self, gen, reduction: str = "none", t_norm: torch.Tensor | None = None) -> torch.Tensor:
+        """The fitted (weighted, optionally robust) Chamfer of each input frame (n,), metres;
+        ``t_norm``: the frames' normalised times, where the points fitted are another window's."""
+        t = self.t_in if t_norm is None else t_norm
+        return self._chamfer(self.surface(self.body, t, gen, self.samples), reduction)
 
     def below_floor(self, S: torch.Tensor) -> torch.Tensor:
         """Mean depth (metres) of the surface samples S (n, K, 3) below the floor (0 without one)."""
@@ -332,8 +342,16 @@ class WindowFit:
         return cd, cd + reg, match
 
     @torch.no_grad()
-    def chamfer_mm(self, body_full, gen) -> float:
-        S = self.surface(body_full, self.t_in, gen, self.s.report_points)
+    def chamfer_mm(self, body_full, gen, patch: WindowFit | None = None, weight: np.ndarray | None = None) -> float:
+        """The reported Chamfer (mm) of this window's fit to its points (``report_points``), or of
+        it blended with a ``patch`` fit with ``weight`` (per frame of this window)."""
+        if patch is None:
+            S = self.surface(body_full, self.t_in, gen, self.s.report_points)
+        else:
+            t = self.t_a + self.dur * self.t_in.double().numpy()
+            R, T = decode_blend([(self, 1 - weight), (patch, weight)], t, self.beta)
+            V = body_full(self.beta[None], R, T).vertices
+            S = sample_surface_padded(V, body_full.faces(), self.s.report_points, gen)
         return float(chamfer_distance(self.all_pts, S, workers=torch.get_num_threads())) * 1000
 
     @torch.no_grad()
@@ -817,6 +835,106 @@ def blend_weights(t: np.ndarray, windows: list[tuple[float, float]], overlap_s: 
     return W / W.sum(0, keepdims=True).clip(1e-12)
 
 
+def poor_stretch(t: np.ndarray, cost: np.ndarray, ratio: float, min_s: float) -> tuple[int, int] | None:
+    """The longest run of consecutive frames whose ``cost`` exceeds ``ratio`` x the median
+    cost, as (first, last) frame indices, if it spans at least ``min_s`` seconds (its frames'
+    times ``t``, plus the median frame spacing); None otherwise."""
+    t, cost = np.asarray(t, np.float64), np.asarray(cost, np.float64)
+    if len(t) < 3 or ratio <= 0:
+        return None
+    dt = float(np.median(np.diff(t)))
+    bad = cost > ratio * float(np.median(cost))
+    best, first = None, None
+    for i, b in enumerate(np.append(bad, False)):
+        if b and first is None:
+            first = i
+        elif not b and first is not None:
+            if best is None or i - first > best[1] - best[0] + 1:
+                best = (first, i - 1)
+            first = None
+    if best is None or t[best[1]] - t[best[0]] + dt < min_s - 1e-9:
+        return None
+    return best
+
+
+def patch_span(a: float, b: float, t0: float, t1: float, length: float) -> tuple[float, float] | None:
+    """The window (seconds) that fits the stretch [t0, t1] of window [a, b] again: ``length``
+    long (the stretch's length if longer) and centred on it, moved inside [a, b]; None if that
+    would be more than 80 % of [a, b] (a patch no shorter than the window it patches)."""
+    span = max(length, t1 - t0)
+    if span > 0.8 * (b - a):
+        return None
+    a2 = min(max(a, 0.5 * (t0 + t1) - 0.5 * span), b - span)
+    return a2, a2 + span
+
+
+def patch_weights(
+    t: np.ndarray, a: float, b: float, ramps: tuple[float, float], t_first: float, t_last: float
+) -> np.ndarray:
+    """(T,) the weight of a patch over [a, b] at times ``t``: 1 inside, rising from 0 over
+    ``ramps[0]`` seconds from ``a`` and falling to 0 over ``ramps[1]`` seconds to ``b``, at each
+    end that is not the input's (``t_first``, ``t_last``)."""
+    t = np.asarray(t, np.float64)
+    w = np.ones_like(t)
+    if a > t_first + 1e-9:
+        w = np.minimum(w, np.clip((t - a) / max(ramps[0], 1e-6), 0, 1))
+    if b < t_last - 1e-9:
+        w = np.minimum(w, np.clip((b - t) / max(ramps[1], 1e-6), 0, 1))
+    return np.where((t >= a - 1e-9) & (t <= b + 1e-9), w, 0.0)
+
+
+def fit_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq, bar) -> WindowFit | None:
+    """Fit window ``f``'s poorest stretch again (:func:`poor_stretch` of its per-frame fitted
+    Chamfer ``cost``) in a shorter window (``make_fit(frames, a, b)`` -> an unfitted
+    :class:`WindowFit`); -> that fit if it lowers the fitted Chamfer of its frames by
+    ``patch_gain`` against ``f`` (both on the patch's points, weighted as blended), else None."""
+    t = seq.timestamps[f.idx]
+    run = poor_stretch(t, cost, s.patch_ratio, s.patch_min_s)
+    if run is None:
+        return None
+    t0, t1 = float(t[run[0]]), float(t[run[1]])
+    span = patch_span(f.t_a, f.t_a + f.dur, t0, t1, s.patch_window_s)
+    if span is None:
+        return None
+    idx = f.idx[(t >= span[0] - 1e-9) & (t <= span[1] + 1e-9)]
+    if len(idx) < 2:
+        return None
+    g = make_fit(idx, *span)
+    if bar is not None:  # beyond the planned total
+        bar.total += sum(stage_steps(s, len(g.starts), probe_combinations(g.body, s)).values())
+    g.optimise(bar)
+    # the first fit hands over to the patch where it still fits well: before (and after) the stretch
+    dt = float(np.median(np.diff(t)))
+    g.patch_ramps = (max(t0 - span[0], dt), max(span[1] - t1, dt))
+    w = patch_weights(seq.timestamps[idx], *span, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+    with torch.no_grad():
+        c_g = g.chamfer_per_frame(torch.Generator().manual_seed(s.seed)).double().numpy()
+        t_f = torch.as_tensor((seq.timestamps[idx] - f.t_a) / f.dur, dtype=torch.float32)
+        with f.on_points(g.fit_pad, g.fit_len, g.fit_trees, f.samples):
+            c_f = f.chamfer_per_frame(torch.Generator().manual_seed(s.seed), t_norm=t_f).double().numpy()
+    g.patch_gain = 1 - float((w * c_g).sum() / max(float((w * c_f).sum()), 1e-12))
+    g.release()
+    return g if g.patch_gain >= s.patch_gain else None
+
+
+@torch.no_grad()
+def decode_blend(parts: list[tuple[WindowFit, np.ndarray]], t: np.ndarray, beta: torch.Tensor):
+    """Fits decoded at times ``t`` (T,) seconds with the body shape ``beta`` and cross-faded in
+    6D: each part is a fit and its weights (T,), summing to 1 over the parts (a fit is decoded
+    only where its weight is positive) -> rotations (T, J, 3, 3) and translations (T, 3)."""
+    J = parts[0][0].body.num_joints
+    acc6, acct = torch.zeros(len(t), J, 6), torch.zeros(len(t), 3)
+    for f, w in parts:
+        sel = np.nonzero(w > 0)[0]
+        if len(sel) == 0:
+            continue
+        R, T = f.decode(torch.as_tensor((t[sel] - f.t_a) / f.dur, dtype=torch.float32), beta=beta)
+        wt = torch.as_tensor(w[sel], dtype=torch.float32)
+        acc6[sel] += wt[:, None, None] * rotmat_to_6d(R)
+        acct[sel] += wt[:, None] * T
+    return sixd_to_rotmat(acc6), acct
+
+
 def capture(
     seq: PointCloudSequence,
     prior,
@@ -869,6 +987,14 @@ def capture(
         raise PrimocapError(f"--lr-final must be in (0, 1] (a fraction of the rates), got {s.lr_final}")
     if not 0.0 <= s.average_last <= 1.0:
         raise PrimocapError(f"--average-last must be in [0, 1] (a fraction of the steps), got {s.average_last}")
+    if not (s.patch_ratio == 0 or s.patch_ratio > 1):
+        raise PrimocapError(f"--patch-ratio must be 0 (off) or > 1 (a multiple of the median), got {s.patch_ratio}")
+    if not (s.patch_min_s > 0 and s.patch_window_s > 0):
+        raise PrimocapError(
+            f"--patch-min-s and --patch-window-s must be > 0 seconds, got {s.patch_min_s} and {s.patch_window_s}"
+        )
+    if not 0 <= s.patch_gain < 1:
+        raise PrimocapError(f"--patch-gain must be in [0, 1) (a fraction of the Chamfer), got {s.patch_gain}")
     if s.unfold_probe_iters < 0:
         raise PrimocapError(f"unfold_probe_iters must be >= 0, got {s.unfold_probe_iters}")
     if not s.unfold_group_s > 0:
@@ -906,14 +1032,29 @@ def capture(
     )
     gen = torch.Generator().manual_seed(s.seed)
     fits, init, final, hist = [], [], [], []
+
     # one window at a time: its points are dropped once it is fitted, so what capture adds to
     # the input grows far slower than the input (benchmarks/bench_memory.py)
-    for (a, b), idx in zip(windows, frames):
+    def make_fit(idx, a, b) -> WindowFit:
         f = WindowFit(prior, encoder, body, norm, seq, idx, a, b, s, floor)
         f.idx = idx
+        return f
+
+    patches: list[WindowFit] = []  # shorter windows fitted again over a poor stretch (patch_ratio)
+    for (a, b), idx in zip(windows, frames):
+        f = make_fit(idx, a, b)
         init.append(f.chamfer_mm(body_full, gen))
         hist.append(f.optimise(bar))
         final.append(f.chamfer_mm(body_full, gen) if total_iters else init[-1])
+        if s.patch_ratio > 0 and total_iters:
+            with torch.no_grad():
+                cost = f.chamfer_per_frame(torch.Generator().manual_seed(s.seed)).double().numpy()
+            g = fit_patch(f, cost, make_fit, s, seq, bar)
+            if g is not None:
+                patches.append(g)
+                t = seq.timestamps[idx]
+                r = patch_weights(t, g.t_a, g.t_a + g.dur, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+                final[-1] = f.chamfer_mm(body_full, gen, g, r)
         f.release()
         fits.append(f)
         return_freed_memory()
@@ -927,24 +1068,16 @@ def capture(
     # decode every window at the output times it covers, cross-fade in 6D
     t_out = np.clip(np.asarray(out_timestamps, dtype=np.float64), seq.timestamps[0], seq.timestamps[-1])
     Wt = blend_weights(t_out, windows, s.overlap_s)
-    J = body.num_joints
-    acc6 = torch.zeros(len(t_out), J, 6)
-    acct = torch.zeros(len(t_out), 3)
-    with torch.no_grad():
-        for k, f in enumerate(fits):
-            sel = np.nonzero(Wt[k] > 0)[0]
-            if len(sel) == 0:
-                continue
-            tn = torch.as_tensor((t_out[sel] - f.t_a) / f.dur, dtype=torch.float32)
-            R, T = f.decode(tn, beta=shape)
-            w = torch.as_tensor(Wt[k, sel], dtype=torch.float32)
-            acc6[sel] += w[:, None, None] * rotmat_to_6d(R)
-            acct[sel] += w[:, None] * T
-    rot = sixd_to_rotmat(acc6)
-    for f, (a, b) in zip(fits, windows):
+    for g in patches:  # each patch takes over its span from what is blended before it
+        a2, b2 = g.t_a, g.t_a + g.dur
+        r = patch_weights(t_out, a2, b2, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+        Wt = np.concatenate([Wt * (1 - r), r[None]])
+    rot, acct = decode_blend(list(zip(fits + patches, Wt)), t_out, shape)
+    for f in fits + patches:
+        a, b = f.t_a, f.t_a + f.dur
         if f.orientation_margin < s.margin_warn:
             warnings.warn(
-                f"window [{a:.2f}, {b:.2f}] s: the front/back orientation kept beat the other by only "
+                f"{'patch' if f in patches else 'window'} [{a:.2f}, {b:.2f}] s: the front/back orientation kept beat the other by only "
                 f"{100 * f.orientation_margin:.1f} % in Chamfer; the body may be fitted back to front",
                 stacklevel=2,
             )
@@ -962,6 +1095,7 @@ def capture(
         frames_in=seq.num_frames,
         history=hist,
         orientation_margin=np.array([f.orientation_margin for f in fits]),
+        patches=np.array([[g.t_a, g.t_a + g.dur, g.patch_gain] for g in patches]).reshape(-1, 3),
     )
 
 
@@ -1003,4 +1137,5 @@ def result_arrays(
         frames_in=np.array(res.frames_in),
         seconds=np.array(res.seconds),
         orientation_margin=np.asarray(res.orientation_margin if res.orientation_margin is not None else [], np.float32),
+        patches=np.asarray(res.patches if res.patches is not None else np.zeros((0, 3)), np.float32),
     )

@@ -100,6 +100,22 @@ class CaptureSettings:
     with the points (most of a step's cost on CPU); with k > 1, the samples and pairs are kept
     for k steps (the samples move with the body, their distances are recomputed), as ICP keeps
     its correspondences. 1: every step (the exact Chamfer)."""
+    patch_ratio: float = 1.3
+    """Beyond the paper: after a window is fitted, the longest stretch of its frames (at least
+    ``patch_min_s`` long) whose fitted Chamfer exceeds this multiple of the window's median is
+    fitted again, from the encoder with every probe, in a window of ``patch_window_s`` seconds
+    around it; that fit replaces the first one there (cross-faded between the patch's ends and
+    the stretch's, where the first fit still fits) when it fits its frames at least ``patch_gain`` better. A
+    long window can settle in a local minimum over part of its span (a turn missed at its end);
+    a shorter window fits that part on its own (docs/experiments.md; 0: off)."""
+    patch_min_s: float = 0.5
+    """Shortest stretch (seconds, frame spacing included) that ``patch_ratio`` fits again."""
+    patch_window_s: float = 2.0
+    """Length of the window that fits a poor stretch again (longer when the stretch is; never
+    beyond the window it patches, and none when it would be most of that window)."""
+    patch_gain: float = 0.1
+    """The fraction by which the patch must lower the fitted Chamfer of its frames (weighted as
+    it is blended in) to be kept."""
     report_points: int = 5000
     """Points per frame (random subset of larger clouds) and samples on the full body per frame
     behind the reported Chamfer before and after the fit (``chamfer_mm_init``, ``chamfer_mm``)."""
