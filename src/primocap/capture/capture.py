@@ -893,7 +893,11 @@ def fit_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq,
     if run is None:
         return None
     t0, t1 = float(t[run[0]]), float(t[run[1]])
-    span = patch_span(f.t_a, f.t_a + f.dur, t0, t1, s.patch_window_s)
+    # the patch reaches a frame beyond each end of the stretch (inside the window), so the first
+    # fit hands over to it where it still fits well, before (and after) the stretch
+    dt = float(np.median(np.diff(t)))
+    b = f.t_a + f.dur
+    span = patch_span(f.t_a, b, max(t0 - dt, f.t_a), min(t1 + dt, b), s.patch_window_s)
     if span is None:
         return None
     idx = f.idx[(t >= span[0] - 1e-9) & (t <= span[1] + 1e-9)]
@@ -903,8 +907,6 @@ def fit_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq,
     if bar is not None:  # beyond the planned total
         bar.total += sum(stage_steps(s, len(g.starts), probe_combinations(g.body, s)).values())
     g.optimise(bar)
-    # the first fit hands over to the patch where it still fits well: before (and after) the stretch
-    dt = float(np.median(np.diff(t)))
     g.patch_ramps = (max(t0 - span[0], dt), max(span[1] - t1, dt))
     w = patch_weights(seq.timestamps[idx], *span, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
     with torch.no_grad():

@@ -110,7 +110,7 @@ class CaptureSettings:
     a shorter window fits that part on its own (docs/experiments.md; 0: off)."""
     patch_min_s: float = 0.5
     """Shortest stretch (seconds, frame spacing included) that ``patch_ratio`` fits again."""
-    patch_window_s: float = 2.0
+    patch_window_s: float = 1.0
     """Length of the window that fits a poor stretch again (longer when the stretch is; never
     beyond the window it patches, and none when it would be most of that window)."""
     patch_gain: float = 0.1

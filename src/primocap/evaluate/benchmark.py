@@ -82,6 +82,7 @@ def run_method(method: str, seq, models: Models, t_out: np.ndarray, settings: Ca
             "shape": r.shape,
             "seconds": r.seconds,
             "margin": r.orientation_margin_min,
+            "patches": r.patches.tolist(),
         }
     if method == "perframe-slerp":
         if models.pose_vae is None:
@@ -186,6 +187,7 @@ def benchmark(
                     "method": meth,
                     "seconds": res["seconds"],
                     **({} if res.get("margin") is None else {"orientation_margin": res["margin"]}),
+                    **({"patches": res["patches"]} if res.get("patches") else {}),
                     **sc,
                     **extra,
                 }
