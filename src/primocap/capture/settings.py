@@ -111,8 +111,9 @@ class CaptureSettings:
     patch_min_s: float = 0.5
     """Shortest stretch (seconds, frame spacing included) that ``patch_ratio`` fits again."""
     patch_window_s: float = 1.0
-    """Length of the window that fits a poor stretch again (longer when the stretch is; never
-    beyond the window it patches, and none when it would be most of that window)."""
+    """Length of the window that fits a poor stretch again (longer when the stretch, with a frame
+    on each side, is; never beyond the window it patches, and none when it would be most of it).
+    Chosen on the demo clip, as no validation window needs a patch (docs/experiments.md)."""
     patch_gain: float = 0.1
     """The fraction by which the patch must lower the fitted Chamfer of its frames (weighted as
     it is blended in) to be kept."""
