@@ -167,3 +167,20 @@ def test_score_root_orientation_error(anny_full):
     R[:, 0] = rotation_z(torch.tensor(np.pi / 2)).numpy() @ R[:, 0]
     turned = score(dict(same, rotations=R), gt, anny_full)
     assert turned["root_deg"] == pytest.approx(90.0, abs=0.05)
+
+
+def test_method_settings_give_the_paper_its_own_fit():
+    """The paper's fit: the whole budget in latent steps, eq. 6's symmetric Chamfer, no refinement
+    and no patches; encoder-only: no steps; primocap: the settings as given."""
+    from primocap.evaluate.benchmark import method_settings
+
+    base = CaptureSettings()
+    paper = method_settings("primocap-paper", base)
+    assert paper.iters == base.iters + base.refine_iters and paper.refine_iters == 0
+    assert paper.points_weight == 0.5 and paper.patch_ratio == 0 and base.patch_ratio > 0
+    assert method_settings("single-code", base) == paper
+    only = method_settings("encoder-only", base)
+    assert only.iters == 0 and only.refine_iters == 0
+    assert method_settings("primocap", base) is base
+    with pytest.raises(PrimocapError, match="not a capture-based method"):
+        method_settings("perframe-slerp", base)

@@ -49,13 +49,13 @@ def check_methods(methods: list[str]) -> None:
 
 def method_settings(method: str, base: CaptureSettings) -> CaptureSettings:
     """The capture settings of a capture-based method: ``base`` for primocap; the same budget
-    (``iters + refine_iters`` latent steps) and the symmetric Chamfer of eq. 6 for the paper's fit
-    and single-code; no optimisation for encoder-only."""
+    (``iters + refine_iters`` latent steps), the symmetric Chamfer of eq. 6 and no patches for the
+    paper's fit and single-code; no optimisation for encoder-only."""
     total = base.iters + base.refine_iters
     if method == "primocap":
         return base
     if method in ("primocap-paper", "single-code"):
-        return replace(base, iters=total, refine_iters=0, points_weight=0.5)
+        return replace(base, iters=total, refine_iters=0, points_weight=0.5, patch_ratio=0.0)
     if method == "encoder-only":
         return replace(base, iters=0, refine_iters=0)
     raise PrimocapError(f"{method!r} is not a capture-based method")
