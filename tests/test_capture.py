@@ -1544,3 +1544,34 @@ def test_patch_weights_ramp_only_at_inner_ends():
     )
     assert np.all(w[(t < 1.0 - 1e-9) | (t > 3.0 + 1e-9)] == 0)
     np.testing.assert_array_equal(patch_weights(t, 0.0, 1.0, (0.5, 0.5), 0.0, 4.0)[:3], 1.0)  # the input's start
+
+
+def test_fit_patch_fits_the_poor_stretch_with_the_windows_body_shape(models, seq, _dec):
+    """The last 0.8 s fit twice as badly: the patch spans them and the frame before, keeps the
+    window's shape through its fit, and hands over at that frame; a flat cost gives no patch."""
+    from primocap.capture.capture import WindowFit, fit_patch
+
+    prior, enc, norm, _ = models
+    s = CaptureSettings(
+        iters=2, refine_iters=1, flip_probe_iters=1, surface_samples=300, fit_points=100, patch_window_s=0.6
+    )
+
+    def make_fit(idx, a, b):
+        f = WindowFit(prior, enc, _dec, norm, seq, idx, a, b, s)
+        f.idx = idx
+        return f
+
+    t = seq.timestamps
+    f = make_fit(np.arange(seq.num_frames), t[0], t[-1])
+    f.optimise()
+    with torch.no_grad():
+        f.beta.add_(0.3)  # a shape of its own, which the patch must keep
+    assert fit_patch(f, np.ones(seq.num_frames), make_fit, s, seq, None) is None
+    cost = np.ones(seq.num_frames)
+    cost[-8:] = 2.0
+    g = fit_patch(f, cost, make_fit, s, seq, None)
+    assert g.t_a == pytest.approx(t[-9]) and g.t_a + g.dur == pytest.approx(t[-1])
+    np.testing.assert_array_equal(g.idx, np.arange(seq.num_frames - 9, seq.num_frames))
+    assert g.shape_fixed and torch.equal(g.beta, f.beta)
+    assert g.patch_ramps == pytest.approx((0.1, 0.1)) and np.isfinite(g.patch_gain)
+    assert g.fit_pad is None  # its points are dropped once it is scored

@@ -199,6 +199,7 @@ class WindowFit:
         self.rival_cos = math.cos(0.5 * facing_spacing(encoder, s))  # facings further apart are rivals
         self.z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim, requires_grad=True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
+        self.shape_fixed = False  # a patch keeps the shape of the window it patches (one body is decoded)
         self.t_mid = float(self.t_in.mean())
         self.offset = torch.zeros(2, 3, requires_grad=True)  # the path's shift and its drift over the window (m)
         self.yaw = torch.zeros(1, requires_grad=True)  # global turn about the vertical through the centre
@@ -389,7 +390,7 @@ class WindowFit:
             gen=torch.Generator().manual_seed(self.s.seed),
             groups=[
                 {"params": [self.z], "lr": self.s.lr},
-                {"params": [self.beta], "lr": self.s.lr_shape},
+                {"params": [self.beta], "lr": 0.0 if self.shape_fixed else self.s.lr_shape},
                 {"params": [self.offset], "lr": self.s.lr_offset},
                 {"params": [self.yaw], "lr": self.s.lr_yaw},
             ],
@@ -886,8 +887,9 @@ def patch_weights(
 def fit_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq, bar) -> WindowFit | None:
     """Fit window ``f``'s poorest stretch again (:func:`poor_stretch` of its per-frame fitted
     Chamfer ``cost``) in a shorter window (``make_fit(frames, a, b)`` -> an unfitted
-    :class:`WindowFit`); -> that fit if it lowers the fitted Chamfer of its frames by
-    ``patch_gain`` against ``f`` (both on the patch's points, weighted as blended), else None."""
+    :class:`WindowFit`, fitted here with ``f``'s body shape) -> that fit, its ``patch_gain`` the
+    fraction by which it lowers the fitted Chamfer of its frames against ``f`` (both on the patch's
+    points, weighted as blended); None where there is no such stretch or no room for a patch."""
     t = seq.timestamps[f.idx]
     run = poor_stretch(t, cost, s.patch_ratio, s.patch_min_s)
     if run is None:
@@ -904,6 +906,9 @@ def fit_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq,
     if len(idx) < 2:
         return None
     g = make_fit(idx, *span)
+    with torch.no_grad():  # the body's shape stays the window's: the capture decodes one body
+        g.beta.copy_(f.beta)
+    g.shape_fixed = True
     if bar is not None:  # beyond the planned total
         bar.total += sum(stage_steps(s, len(g.starts), probe_combinations(g.body, s)).values())
     g.optimise(bar)
@@ -916,7 +921,7 @@ def fit_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq,
             c_f = f.chamfer_per_frame(torch.Generator().manual_seed(s.seed), t_norm=t_f).double().numpy()
     g.patch_gain = 1 - float((w * c_g).sum() / max(float((w * c_f).sum()), 1e-12))
     g.release()
-    return g if g.patch_gain >= s.patch_gain else None
+    return g
 
 
 @torch.no_grad()
@@ -1052,7 +1057,7 @@ def capture(
             with torch.no_grad():
                 cost = f.chamfer_per_frame(torch.Generator().manual_seed(s.seed)).double().numpy()
             g = fit_patch(f, cost, make_fit, s, seq, bar)
-            if g is not None:
+            if g is not None and g.patch_gain >= s.patch_gain:
                 patches.append(g)
                 t = seq.timestamps[idx]
                 r = patch_weights(t, g.t_a, g.t_a + g.dur, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
