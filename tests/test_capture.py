@@ -527,7 +527,8 @@ def test_coarse_uses_the_probe_subset_and_restores_the_fit(models, seq, _dec):
         ({"patch_ratio": 0.9}, "patch-ratio"),
         ({"patch_ratio": -1.0}, "patch-ratio"),
         ({"patch_min_s": 0.0}, "patch-min-s"),
-        ({"patch_window_s": -1.0}, "patch-window-s"),
+        ({"patch_window_s": (1.0, -1.0)}, "patch-window-s"),
+        ({"patch_window_s": ()}, "patch-window-s"),
         ({"patch_gain": 1.0}, "patch-gain"),
     ],
 )
@@ -1548,13 +1549,11 @@ def test_patch_weights_ramp_only_at_inner_ends():
 
 def test_fit_patch_fits_the_poor_stretch_with_the_windows_body_shape(models, seq, _dec):
     """The last 0.8 s fit twice as badly: the patch spans them and the frame before, keeps the
-    window's shape through its fit, and hands over at that frame; a flat cost gives no patch."""
+    window's shape through its fit, and takes over at that frame; a flat cost gives no patch."""
     from primocap.capture.capture import WindowFit, fit_patch
 
     prior, enc, norm, _ = models
-    s = CaptureSettings(
-        iters=2, refine_iters=1, flip_probe_iters=1, surface_samples=300, fit_points=100, patch_window_s=0.6
-    )
+    s = CaptureSettings(iters=2, refine_iters=1, flip_probe_iters=1, surface_samples=300, fit_points=100)
 
     def make_fit(idx, a, b):
         f = WindowFit(prior, enc, _dec, norm, seq, idx, a, b, s)
@@ -1566,12 +1565,15 @@ def test_fit_patch_fits_the_poor_stretch_with_the_windows_body_shape(models, seq
     f.optimise()
     with torch.no_grad():
         f.beta.add_(0.3)  # a shape of its own, which the patch must keep
-    assert fit_patch(f, np.ones(seq.num_frames), make_fit, s, seq, None) is None
+    assert fit_patch(f, np.ones(seq.num_frames), make_fit, s, seq, None, 0.6) is None
     cost = np.ones(seq.num_frames)
     cost[-8:] = 2.0
-    g = fit_patch(f, cost, make_fit, s, seq, None)
+    g = fit_patch(f, cost, make_fit, s, seq, None, 0.6)
     assert g.t_a == pytest.approx(t[-9]) and g.t_a + g.dur == pytest.approx(t[-1])
     np.testing.assert_array_equal(g.idx, np.arange(seq.num_frames - 9, seq.num_frames))
     assert g.shape_fixed and torch.equal(g.beta, f.beta)
     assert g.patch_ramps == pytest.approx((0.1, 0.1)) and np.isfinite(g.patch_gain)
+    # blended in from the frame before the stretch (the only one: its ramp centred there, kept
+    # inside the patch) to the input's end
+    assert g.blend == pytest.approx((t[-9], t[-1]))
     assert g.fit_pad is None  # its points are dropped once it is scored

@@ -68,8 +68,8 @@ class CaptureResult:
     confirmation (``flip_confirm_margin``) compared them (NaN where the probe did not run)."""
 
     patches: np.ndarray | None = None
-    """(P, 3) the stretches fitted again and kept (``patch_ratio``): start and end seconds, and
-    the fraction by which each lowered the fitted Chamfer of its frames."""
+    """(P, 3) the stretches fitted again and kept (``patch_ratio``): where each patch is blended in
+    (start, end seconds) and the fraction by which it lowered the fitted Chamfer of its frames."""
 
     @property
     def orientation_margin_min(self) -> float | None:
@@ -884,22 +884,27 @@ def patch_weights(
     return np.where((t >= a - 1e-9) & (t <= b + 1e-9), w, 0.0)
 
 
-def fit_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq, bar) -> WindowFit | None:
+def fit_patch(
+    f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq, bar, length: float
+) -> WindowFit | None:
     """Fit window ``f``'s poorest stretch again (:func:`poor_stretch` of its per-frame fitted
-    Chamfer ``cost``) in a shorter window (``make_fit(frames, a, b)`` -> an unfitted
+    Chamfer ``cost``) in a window of ``length`` seconds (``make_fit(frames, a, b)`` -> an unfitted
     :class:`WindowFit`, fitted here with ``f``'s body shape) -> that fit, its ``patch_gain`` the
     fraction by which it lowers the fitted Chamfer of its frames against ``f`` (both on the patch's
-    points, weighted as blended); None where there is no such stretch or no room for a patch."""
+    points, weighted as blended); None where there is no such stretch or no room for a patch.
+    The patch is blended in over ``blend`` (seconds): from the frame before the stretch where its
+    body is nearest the first fit's (a frame spacing's ramp centred there), and back likewise
+    after it (where the stretch does not reach the patch's end)."""
     t = seq.timestamps[f.idx]
     run = poor_stretch(t, cost, s.patch_ratio, s.patch_min_s)
     if run is None:
         return None
     t0, t1 = float(t[run[0]]), float(t[run[1]])
     # the patch reaches a frame beyond each end of the stretch (inside the window), so the first
-    # fit hands over to it where it still fits well, before (and after) the stretch
+    # fit can hand over to it where it still fits, before (and after) the stretch
     dt = float(np.median(np.diff(t)))
     b = f.t_a + f.dur
-    span = patch_span(f.t_a, b, max(t0 - dt, f.t_a), min(t1 + dt, b), s.patch_window_s)
+    span = patch_span(f.t_a, b, max(t0 - dt, f.t_a), min(t1 + dt, b), length)
     if span is None:
         return None
     idx = f.idx[(t >= span[0] - 1e-9) & (t <= span[1] + 1e-9)]
@@ -912,8 +917,18 @@ def fit_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq,
     if bar is not None:  # beyond the planned total
         bar.total += sum(stage_steps(s, len(g.starts), probe_combinations(g.body, s)).values())
     g.optimise(bar)
-    g.patch_ramps = (max(t0 - span[0], dt), max(span[1] - t1, dt))
-    w = patch_weights(seq.timestamps[idx], *span, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+    ts = seq.timestamps[idx]
+    with torch.no_grad():  # the hand-overs: where the two fits agree best, outside the stretch
+        bodies = [
+            h.body(f.beta[None], *h.decode(torch.as_tensor((ts - h.t_a) / h.dur, dtype=torch.float32))).vertices
+            for h in (f, g)
+        ]
+        gap = (bodies[0] - bodies[1]).norm(dim=-1).mean(-1).double().numpy()  # (n,) metres
+    left, right = np.nonzero(ts < t0 - 1e-9)[0], np.nonzero(ts > t1 + 1e-9)[0]
+    a_blend = max(span[0], ts[left[np.argmin(gap[left])]] - dt / 2) if len(left) else span[0]
+    b_blend = min(span[1], ts[right[np.argmin(gap[right])]] + dt / 2) if len(right) else span[1]
+    g.blend, g.patch_ramps = (float(a_blend), float(b_blend)), (dt, dt)
+    w = patch_weights(ts, *g.blend, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
     with torch.no_grad():
         c_g = g.chamfer_per_frame(torch.Generator().manual_seed(s.seed)).double().numpy()
         t_f = torch.as_tensor((seq.timestamps[idx] - f.t_a) / f.dur, dtype=torch.float32)
@@ -996,7 +1011,7 @@ def capture(
         raise PrimocapError(f"--average-last must be in [0, 1] (a fraction of the steps), got {s.average_last}")
     if not (s.patch_ratio == 0 or s.patch_ratio > 1):
         raise PrimocapError(f"--patch-ratio must be 0 (off) or > 1 (a multiple of the median), got {s.patch_ratio}")
-    if not (s.patch_min_s > 0 and s.patch_window_s > 0):
+    if not (s.patch_min_s > 0 and len(s.patch_window_s) > 0 and min(s.patch_window_s) > 0):
         raise PrimocapError(
             f"--patch-min-s and --patch-window-s must be > 0 seconds, got {s.patch_min_s} and {s.patch_window_s}"
         )
@@ -1056,12 +1071,18 @@ def capture(
         if s.patch_ratio > 0 and total_iters:
             with torch.no_grad():
                 cost = f.chamfer_per_frame(torch.Generator().manual_seed(s.seed)).double().numpy()
-            g = fit_patch(f, cost, make_fit, s, seq, bar)
-            if g is not None and g.patch_gain >= s.patch_gain:
-                patches.append(g)
-                t = seq.timestamps[idx]
-                r = patch_weights(t, g.t_a, g.t_a + g.dur, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
-                final[-1] = f.chamfer_mm(body_full, gen, g, r)
+            best = None  # a patch of each length; the one whose blend fits the window's points best
+            for length in s.patch_window_s:
+                g = fit_patch(f, cost, make_fit, s, seq, bar, length)
+                if g is None or g.patch_gain < s.patch_gain:
+                    continue
+                r = patch_weights(seq.timestamps[idx], *g.blend, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+                c = f.chamfer_mm(body_full, torch.Generator().manual_seed(s.seed), g, r)
+                if best is None or c < best[1]:
+                    best = (g, c)
+            if best is not None:
+                patches.append(best[0])
+                final[-1] = best[1]
         f.release()
         fits.append(f)
         return_freed_memory()
@@ -1076,8 +1097,7 @@ def capture(
     t_out = np.clip(np.asarray(out_timestamps, dtype=np.float64), seq.timestamps[0], seq.timestamps[-1])
     Wt = blend_weights(t_out, windows, s.overlap_s)
     for g in patches:  # each patch takes over its span from what is blended before it
-        a2, b2 = g.t_a, g.t_a + g.dur
-        r = patch_weights(t_out, a2, b2, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+        r = patch_weights(t_out, *g.blend, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
         Wt = np.concatenate([Wt * (1 - r), r[None]])
     rot, acct = decode_blend(list(zip(fits + patches, Wt)), t_out, shape)
     for f in fits + patches:
@@ -1102,7 +1122,7 @@ def capture(
         frames_in=seq.num_frames,
         history=hist,
         orientation_margin=np.array([f.orientation_margin for f in fits]),
-        patches=np.array([[g.t_a, g.t_a + g.dur, g.patch_gain] for g in patches]).reshape(-1, 3),
+        patches=np.array([[*g.blend, g.patch_gain] for g in patches]).reshape(-1, 3),
     )
 
 

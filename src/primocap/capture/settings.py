@@ -110,10 +110,12 @@ class CaptureSettings:
     a shorter window fits that part on its own (docs/experiments.md; 0: off)."""
     patch_min_s: float = 0.5
     """Shortest stretch (seconds, frame spacing included) that ``patch_ratio`` fits again."""
-    patch_window_s: float = 1.0
-    """Length of the window that fits a poor stretch again (longer when the stretch, with a frame
-    on each side, is; never beyond the window it patches, and none when it would be most of it).
-    Chosen on the demo clip, as no validation window needs a patch (docs/experiments.md)."""
+    patch_window_s: tuple[float, ...] = (1.0, 2.0)
+    """Lengths (seconds) of the windows that fit a poor stretch again, each tried (longer when the
+    stretch, with a frame on each side, is; never beyond the window it patches, and none when it
+    would be most of it); of those that pass ``patch_gain``, the one whose blend fits the window's
+    points best is kept. A short patch fits a short stretch on its own, a longer one keeps to the
+    prior's shortest training windows (2 s); each won on one clip (docs/experiments.md)."""
     patch_gain: float = 0.1
     """The fraction by which the patch must lower the fitted Chamfer of its frames (weighted as
     it is blended in) to be kept."""
