@@ -884,6 +884,12 @@ def patch_weights(
     return np.where((t >= a - 1e-9) & (t <= b + 1e-9), w, 0.0)
 
 
+def patch_weights_of(g: WindowFit, t: np.ndarray, seq) -> np.ndarray:
+    """(T,) :func:`patch_weights` of patch fit ``g`` (its ``blend`` span and ramps) at times ``t``
+    of the input ``seq``."""
+    return patch_weights(t, *g.blend, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+
+
 def fit_patch(
     f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq, bar, length: float
 ) -> WindowFit | None:
@@ -928,10 +934,10 @@ def fit_patch(
     a_blend = max(span[0], ts[left[np.argmin(gap[left])]] - dt / 2) if len(left) else span[0]
     b_blend = min(span[1], ts[right[np.argmin(gap[right])]] + dt / 2) if len(right) else span[1]
     g.blend, g.patch_ramps = (float(a_blend), float(b_blend)), (dt, dt)
-    w = patch_weights(ts, *g.blend, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+    w = patch_weights_of(g, ts, seq)
     with torch.no_grad():
         c_g = g.chamfer_per_frame(torch.Generator().manual_seed(s.seed)).double().numpy()
-        t_f = torch.as_tensor((seq.timestamps[idx] - f.t_a) / f.dur, dtype=torch.float32)
+        t_f = torch.as_tensor((ts - f.t_a) / f.dur, dtype=torch.float32)
         with f.on_points(g.fit_pad, g.fit_len, g.fit_trees, f.samples):
             c_f = f.chamfer_per_frame(torch.Generator().manual_seed(s.seed), t_norm=t_f).double().numpy()
     g.patch_gain = 1 - float((w * c_g).sum() / max(float((w * c_f).sum()), 1e-12))
@@ -1076,7 +1082,7 @@ def capture(
                 g = fit_patch(f, cost, make_fit, s, seq, bar, length)
                 if g is None or g.patch_gain < s.patch_gain:
                     continue
-                r = patch_weights(seq.timestamps[idx], *g.blend, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+                r = patch_weights_of(g, seq.timestamps[idx], seq)
                 c = f.chamfer_mm(body_full, torch.Generator().manual_seed(s.seed), g, r)
                 if best is None or c < best[1]:
                     best = (g, c)
@@ -1097,14 +1103,14 @@ def capture(
     t_out = np.clip(np.asarray(out_timestamps, dtype=np.float64), seq.timestamps[0], seq.timestamps[-1])
     Wt = blend_weights(t_out, windows, s.overlap_s)
     for g in patches:  # each patch takes over its span from what is blended before it
-        r = patch_weights(t_out, *g.blend, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
+        r = patch_weights_of(g, t_out, seq)
         Wt = np.concatenate([Wt * (1 - r), r[None]])
     rot, acct = decode_blend(list(zip(fits + patches, Wt)), t_out, shape)
-    for f in fits + patches:
+    for f, kind in [(f, "window") for f in fits] + [(g, "patch") for g in patches]:
         a, b = f.t_a, f.t_a + f.dur
         if f.orientation_margin < s.margin_warn:
             warnings.warn(
-                f"{'patch' if f in patches else 'window'} [{a:.2f}, {b:.2f}] s: the front/back orientation kept beat the other by only "
+                f"{kind} [{a:.2f}, {b:.2f}] s: the front/back orientation kept beat the other by only "
                 f"{100 * f.orientation_margin:.1f} % in Chamfer; the body may be fitted back to front",
                 stacklevel=2,
             )
