@@ -4,8 +4,7 @@
 
 Synthesizes the demo's input (its points, fps, views and duration, seed 0), captures it with the
 shipped models (``--settings``: CaptureSettings overrides, as JSON) and prints the per-vertex
-error against the 30-fps truth (mm) overall, before and after ``--split`` seconds and without
-frame 0; then, per input frame, the Chamfer (mm) of the fitted body and of the true body to the
+error against the 30-fps truth (mm) overall and before and after ``--split`` seconds; then, per input frame, the Chamfer (mm) of the fitted body and of the true body to the
 input points: where the fit is far above the truth, it is in a local minimum.
 """
 
@@ -51,8 +50,8 @@ def main():
     e = vertex_error_mm(V, gt_v, per_frame=True)
     early = gt["timestamps"] < a.split
     print(
-        f"per-vertex {e.mean():.1f} mm (t < {a.split:g} s: {e[early].mean():.1f}, after: {e[~early].mean():.1f}, "
-        f"without frame 0: {e[1:].mean():.1f}); capture {res.seconds:.0f} s"
+        f"per-vertex {e.mean():.1f} mm (t < {a.split:g} s: {e[early].mean():.1f}, after: {e[~early].mean():.1f}); "
+        f"capture {res.seconds:.0f} s"
     )
     for a0, b0, gain in res.patches if res.patches is not None else []:
         print(f"patch [{a0:.2f}, {b0:.2f}] s kept: fitted Chamfer of its frames {100 * gain:.0f} % lower")

@@ -391,6 +391,35 @@ def _bone_lengths_preserved(b: Bvh, frames=slice(None, None, 97)):
         np.testing.assert_allclose(d, np.linalg.norm(t[frames, j], axis=-1), atol=1e-6)
 
 
+def _with_frames(rows: list[str]) -> Bvh:
+    head = BASE.split("MOTION")[0]
+    return parse_bvh_text(head + f"MOTION\nFrames: {len(rows)}\nFrame Time: 0.04\n" + "\n".join(rows) + "\n")
+
+
+def test_calibration_frames():
+    """Leading frames with the moving rotation channels exactly 0, before a frame far from them."""
+    motion = ["1 2 3 10 20 30 40 50 0 70", "1 2 3 12 20 30 41 50 0 71"]
+    assert _with_frames(motion).calibration_frames() == 0
+    # one rest frame (the Spine's Z channel never moves, so it does not count): left out
+    b = _with_frames(["1 2 3 0 0 0 0 0 0 0", *motion])
+    assert b.calibration_frames() == 1
+    out = b.without_first(1)
+    assert out.num_frames == 2 and out.timestamps[0] == 0.0
+    np.testing.assert_array_equal(out.motion, b.motion[1:])
+    np.testing.assert_array_equal(out.local_rotations(), b.local_rotations()[1:])
+    assert _with_frames(["0 0 0 0 0 0 0 0 0 0", "0 0 0 0 0 0 0 0 0 0", *motion]).calibration_frames() == 2
+    # of the six moving rotation channels, one off 0 is 83 % at rest, two 67 %
+    assert _with_frames(["1 2 3 0 5 0 0 0 0 0", *motion]).calibration_frames() == 0
+    assert _with_frames(["1 2 3 0 5 0 0 0 0 0", *motion]).calibration_frames(zero_share=0.8) == 1
+    assert _with_frames(["1 2 3 0 5 0 0 0 0 3", *motion]).calibration_frames(zero_share=0.8) == 0
+    # a motion that leaves the rest pose smoothly keeps its first frame
+    assert _with_frames(["1 2 3 0 0 0 0 0 0 0", "1 2 3 2 1 0 3 0 0 1", *motion]).calibration_frames() == 0
+    # nothing but the rest pose, or nothing moving at all: nothing to leave out
+    assert _with_frames(["1 2 3 0 0 0 0 0 0 0"] * 3).calibration_frames() == 0
+    with pytest.raises(PrimocapError, match="cannot leave out 2 of 2"):
+        _with_frames(motion).without_first(2)
+
+
 def test_real_cmu_01_01(cmu_dev):
     b = read_bvh(cmu_dev / "01_01.bvh")
     assert b.num_frames == 2752
@@ -401,6 +430,7 @@ def test_real_cmu_01_01(cmu_dev):
     assert b.channels[0] == ["Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation"]
     assert b.motion.shape == (2752, 6 + 30 * 3)
     assert len(b.end_sites) == 7
+    assert b.calibration_frames() == 1  # its first frame is the rest pose
     _, p = b.forward_kinematics()
     assert np.isfinite(p).all()
     _bone_lengths_preserved(b)

@@ -55,10 +55,11 @@ def check_hip_axis(bvh, motion, body, min_cos=0.97):
 
 
 def check_motion(bvh, motion, body):
-    assert motion.num_frames == bvh.num_frames
-    np.testing.assert_allclose(motion.timestamps, bvh.timestamps)
+    F = bvh.num_frames - motion.meta["retarget"].calibration_frames  # the calibration pose left out
+    assert motion.num_frames == F
+    np.testing.assert_allclose(motion.timestamps, bvh.timestamps[:F])
     assert motion.body_id == body.body_id and motion.joint_names == body.joint_names
-    assert motion.rotations.shape == (bvh.num_frames, body.num_joints, 3, 3)
+    assert motion.rotations.shape == (F, body.num_joints, 3, 3)
     R = motion.rotations.astype(np.float64)
     np.testing.assert_allclose(np.einsum("...ki,...kl->...il", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-4)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-4)
@@ -174,6 +175,24 @@ def test_retarget_bandai(bandai_files, anny_decimated):
         check_agreement(bvh, m, body)
         check_trunk_untwisted(m, body)
         check_ground_and_height(body, m)
+
+
+def test_calibration_frame_is_left_out(cmu_dev, anny_decimated):
+    """CMU's BVH conversions begin with the skeleton's rest pose, one frame before the motion and
+    far from it (01_01's first pose turns a joint by 136 degrees in 1/120 s): it is left out,
+    the motion starting at time 0 with the next frame, as if the file had not held it."""
+    bvh = read_bvh(cmu_dev / "01_01.bvh", max_frames=40)
+    assert bvh.calibration_frames() == 1
+    with pytest.warns(UserWarning, match="calibration pose"):
+        m = retarget_bvh(bvh, anny_decimated)
+    ref = retarget_bvh(bvh.without_first(1), anny_decimated)
+    assert m.meta["retarget"].calibration_frames == 1 and ref.meta["retarget"].calibration_frames == 0
+    assert m.num_frames == 39 and m.timestamps[0] == 0.0
+    np.testing.assert_allclose(m.rotations, ref.rotations, atol=1e-6)
+    np.testing.assert_allclose(m.trans, ref.trans, atol=1e-6)
+    kept = retarget_bvh(bvh, anny_decimated, drop_calibration=False)
+    assert kept.num_frames == 40 and kept.meta["retarget"].calibration_frames == 0
+    check_agreement(bvh, m, anny_decimated)
 
 
 def test_ground_false_keeps_height(cmu_dev, anny_decimated):

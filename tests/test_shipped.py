@@ -94,12 +94,15 @@ def _held_root_error_deg(rotations, trans) -> float:
 
 
 @pytest.mark.slow
-def test_shipped_models_face_a_person_standing_still_the_right_way(anny_full):
-    """The sample clip (CMU skeleton, not a training source) with its first frame held for 4 s,
-    1000 points at 10 fps, default capture: the body faces the right way (root within 30 deg)."""
+@pytest.mark.parametrize("calibration", [False, True], ids=["first-pose", "calibration-t-pose"])
+def test_shipped_models_face_a_person_standing_still_the_right_way(anny_full, calibration):
+    """The sample clip (CMU skeleton, not a training source) with its first pose held for 4 s,
+    1000 points at 10 fps, default capture: the body faces the right way (root within 30 deg).
+    Its first pose, or the file's calibration frame before it (the CMU skeleton's T-pose,
+    facing another way), which reading the clip leaves out."""
     from primocap.data.load import load_motion_any
 
-    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full)
+    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_full, drop_calibration=not calibration)
     assert _held_root_error_deg(motion.rotations[0], motion.trans[0]) < 30
 
 
@@ -121,8 +124,8 @@ def test_shipped_models_face_a_t_pose_the_right_way(anny_full):
 def test_capture_fits_the_demo_clips_missed_turn_again():
     """The demo's input (the sample clip's first 4 s, 300 points from 3 views at 10 fps): from
     2.9 s the person turns back while climbing and the window's fit stays in a local minimum
-    there (229 mm per-vertex after 2.7 s, 101 mm overall, without patches). The patch over that
-    stretch fits it (55 and 44 mm when written), and the frames before it stay the first fit's."""
+    there (213 mm per-vertex after 2.7 s, 87 mm overall, without patches). The patch over that
+    stretch fits it (37 and 29 mm when written), and the frames before it stay the first fit's."""
     import dataclasses
     from dataclasses import replace
 
@@ -147,7 +150,7 @@ def test_capture_fits_the_demo_clips_missed_turn_again():
         V = m.body_full(torch.as_tensor(res.shape)[None], torch.as_tensor(res.rotations), torch.as_tensor(res.trans))
     e = vertex_error_mm(V.vertices, torch.as_tensor(gt["vertices"], dtype=torch.float32), per_frame=True)
     late = gt["timestamps"] >= 2.7
-    assert e[late].mean() < 120 and e.mean() < 70
+    assert e[late].mean() < 60 and e.mean() < 40
     early = gt["timestamps"] < a - 1e-6  # before the patch: the first fit, as without patches
     off = m.capture(seq, replace(CaptureSettings(), patch_ratio=0.0), gt["timestamps"][early], progress=False)
     assert off.patches.shape == (0, 3)

@@ -26,12 +26,12 @@ from primocap.errors import PrimocapError
 Pos = tyro.conf.Positional
 
 
-def _load_source(path: Path, body_args: BodyArgs, resolution: str, joint_map, units, up):
+def _load_source(path: Path, body_args: BodyArgs, resolution: str, joint_map, units, up, drop_calibration=True):
     """(body, motion): check the file first (a body model can take a minute to build), then load both."""
     if not Path(path).exists():
         raise PrimocapError("file not found", path)
     body = body_args.load_body(resolution)
-    return body, load_motion_any(path, body, joint_map, units, up)
+    return body, load_motion_any(path, body, joint_map, units, up, drop_calibration)
 
 
 @dataclass
@@ -625,6 +625,9 @@ class DataImportCmd:
     units: str = "auto"
     up: str = "auto"
     """Up axis of the BVH file, e.g. +Y (default: detected)."""
+    keep_calibration: bool = False
+    """Keep a BVH's leading calibration frames (the skeleton's rest pose, written before the
+    motion by some exporters; left out by default, everywhere a BVH is read)."""
     body: Annotated[BodyArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=BodyArgs)
     force: bool = False
 
@@ -632,7 +635,9 @@ class DataImportCmd:
         from primocap.io.atomic import check_output_path
 
         check_output_path(self.out, self.force)
-        body, m = _load_source(self.motion, self.body, "decimated", self.joint_map, self.units, self.up)
+        body, m = _load_source(
+            self.motion, self.body, "decimated", self.joint_map, self.units, self.up, not self.keep_calibration
+        )
         rep = m.meta.get("retarget")
         if rep is not None:
             print(
@@ -640,6 +645,8 @@ class DataImportCmd:
             )
             for line in rep.log:
                 print("  matched", line)
+            if rep.calibration_frames:
+                print(f"left out the first {rep.calibration_frames} frame(s): the skeleton's calibration pose")
         m.save(self.out, force=self.force)
         print(f"wrote {m.num_frames} frames ({m.duration:.2f} s) to {self.out}")
 

@@ -49,7 +49,7 @@ from __future__ import annotations
 import math
 import re
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -141,6 +141,40 @@ class Bvh:
             return self.names.index(name)
         except ValueError:
             raise PrimocapError(f"no joint named {name!r}", self.path) from None
+
+    def calibration_frames(self, zero_share: float = 0.9, min_jump_deg: float = 30.0) -> int:
+        """How many leading frames hold the skeleton's calibration pose instead of its motion.
+
+        Some exporters (CMU's BVH conversions among them) write the rest pose as the first frame:
+        nearly every rotation channel exactly 0, the motion's first pose one frame later and far
+        from it. A frame counts as such when at least ``zero_share`` of the rotation channels
+        that move in the file are exactly 0 in it, and the leading run of them counts when the
+        next frame turns some joint by more than ``min_jump_deg`` (a motion that starts from the
+        rest pose and leaves it smoothly keeps its first frame; 0 when every frame is one).
+        """
+        cols = [
+            self.channel_start[j] + k
+            for j, ch in enumerate(self.channels)
+            for k, c in enumerate(ch)
+            if c.endswith("rotation")
+        ]
+        rot = self.motion[:, cols]
+        moving = (rot != 0).any(axis=0)
+        if not moving.any():
+            return 0
+        rest = (rot[:, moving] == 0).mean(axis=1) >= zero_share
+        n = int(np.argmin(rest)) if not rest.all() else self.num_frames
+        if n == 0 or n == self.num_frames:
+            return 0
+        R = replace(self, motion=self.motion[n - 1 : n + 1], channel_start=self.channel_start).local_rotations()
+        cos = np.clip((np.einsum("jab,jab->j", R[0], R[1]) - 1) / 2, -1.0, 1.0)
+        return n if float(np.degrees(np.arccos(cos)).max()) > min_jump_deg else 0
+
+    def without_first(self, n: int) -> Bvh:
+        """The file with its first ``n`` frames left out (times then start at the next one)."""
+        if not 0 <= n < self.num_frames:
+            raise PrimocapError(f"cannot leave out {n} of {self.num_frames} frames", self.path)
+        return replace(self, motion=self.motion[n:], channel_start=self.channel_start)
 
     # ---------------------------------------------------------------- per-frame transforms
     def local_rotations(self) -> np.ndarray:

@@ -7,8 +7,9 @@ from pathlib import Path
 from primocap.errors import PrimocapError
 
 
-def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto"):
-    """A Motion from a BVH (retargeted onto ``body``), an AMASS npz or a primocap motion/result npz."""
+def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto", drop_calibration: bool = True):
+    """A Motion from a BVH (retargeted onto ``body``; ``drop_calibration``: see
+    :func:`primocap.data.retarget.retarget_bvh`), an AMASS npz or a primocap motion/result npz."""
     from primocap.data.motion import Motion, load_npz
 
     path = Path(path)
@@ -20,7 +21,13 @@ def load_motion_any(path: Path, body, joint_map=None, units="auto", up="auto"):
         from primocap.data.retarget import retarget_bvh
 
         return retarget_bvh(
-            read_bvh(path), body, joint_map=joint_map, units=units, up=up, licence=licence_for(path.name)
+            read_bvh(path),
+            body,
+            joint_map=joint_map,
+            units=units,
+            up=up,
+            licence=licence_for(path.name),
+            drop_calibration=drop_calibration,
         )
     if path.suffix.lower() == ".npz":
         with load_npz(path) as d:

@@ -31,6 +31,7 @@ Method (rotation transfer with a per-bone alignment fitted on the clip):
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,6 +61,8 @@ class RetargetReport:
     target_leg_m: float
     height_m: float
     log: list[str] = field(default_factory=list)
+    calibration_frames: int = 0
+    """Leading frames of the file left out as its calibration pose (:meth:`Bvh.calibration_frames`)."""
 
 
 def resolve_map(names, parents, offsets, joint_map=None, target_semantic=None):
@@ -150,6 +153,7 @@ def _retarget_bvh(
     ground: bool = True,
     licence: str = "unknown",
     shape: torch.Tensor | None = None,
+    drop_calibration: bool = True,
 ) -> Motion:
     """Retarget a parsed BVH (:class:`primocap.data.bvh.Bvh`) onto ``body``.
 
@@ -163,10 +167,21 @@ def _retarget_bvh(
         ground: shift the motion so that the lowest point of the body touches z = 0.
         licence: licence tag stored with the motion.
         shape: (S,) body shape to use instead of the height estimate.
+        drop_calibration: leave out the leading frames that hold the skeleton's calibration
+            pose, not its motion (:meth:`primocap.data.bvh.Bvh.calibration_frames`; a warning
+            says so): the motion starts with the next frame, at time 0.
     Returns:
         A :class:`Motion` on ``body`` at the BVH frame times, with ``meta["retarget"]`` a
         :class:`RetargetReport`.
     """
+    calibration = bvh.calibration_frames() if drop_calibration else 0
+    if calibration:
+        warnings.warn(
+            f"{bvh.path}: left out the first {calibration} frame(s), the skeleton's calibration pose "
+            "(rotations 0) far from the motion's first pose",
+            stacklevel=3,
+        )
+        bvh = bvh.without_first(calibration)
     names = list(bvh.names)
     mapping, map_name, log = resolve_map(names, bvh.parents, bvh.offsets, joint_map, body.semantic)
     label_src = {lab: names.index(src) for src, lab in mapping.items()}
@@ -328,6 +343,7 @@ def _retarget_bvh(
         target_leg_m=leg_t,
         height_m=height,
         log=log,
+        calibration_frames=calibration,
     )
     return motion
 
@@ -348,7 +364,7 @@ def source_and_target_joints(bvh, motion: Motion, body: BodyModel):
     rep: RetargetReport = motion.meta["retarget"]
     names = list(bvh.names)
     label_src = {lab: names.index(src) for src, lab in rep.mapping.items()}
-    _, Ps = bvh.forward_kinematics()
+    _, Ps = bvh.without_first(rep.calibration_frames).forward_kinematics()
     up_vec = np.zeros(3)
     up_vec["XYZ".index(rep.up_axis[1])] = 1.0 if rep.up_axis[0] == "+" else -1.0
     C = rotation_between(torch.as_tensor(up_vec), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).round().numpy()
