@@ -4,8 +4,9 @@
 
 Synthesizes the demo's input (its points, fps, views and duration, seed 0), captures it with the
 shipped models (``--settings``: CaptureSettings overrides, as JSON) and prints the per-vertex
-error against the 30-fps truth (mm) overall and before and after ``--split`` seconds; then, per input frame, the Chamfer (mm) of the fitted body and of the true body to the
-input points: where the fit is far above the truth, it is in a local minimum.
+error against the 30-fps truth (mm) overall and before and after ``--split`` seconds; then, per
+input frame, the Chamfer (mm) of the fitted body and of the true body to the input points: where
+the fit is far above the truth, it is in a local minimum.
 """
 
 from __future__ import annotations

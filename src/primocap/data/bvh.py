@@ -56,7 +56,7 @@ import numpy as np
 import torch
 
 from primocap.errors import PrimocapError
-from primocap.geometry.rotations import euler_to_rotmat
+from primocap.geometry.rotations import euler_to_rotmat, rotation_angle
 
 __all__ = ["Bvh", "read_bvh", "parse_bvh_text", "CHANNEL_NAMES"]
 
@@ -163,18 +163,17 @@ class Bvh:
         if not moving.any():
             return 0
         rest = (rot[:, moving] == 0).mean(axis=1) >= zero_share
-        n = int(np.argmin(rest)) if not rest.all() else self.num_frames
-        if n == 0 or n == self.num_frames:
+        if not rest[0] or rest.all():
             return 0
-        R = replace(self, motion=self.motion[n - 1 : n + 1], channel_start=self.channel_start).local_rotations()
-        cos = np.clip((np.einsum("jab,jab->j", R[0], R[1]) - 1) / 2, -1.0, 1.0)
-        return n if float(np.degrees(np.arccos(cos)).max()) > min_jump_deg else 0
+        n = int(np.argmin(rest))  # the first frame of the motion
+        R = torch.from_numpy(replace(self, motion=self.motion[n - 1 : n + 1]).local_rotations())
+        return n if math.degrees(float(rotation_angle(R[0], R[1]).max())) > min_jump_deg else 0
 
     def without_first(self, n: int) -> Bvh:
         """The file with its first ``n`` frames left out (times then start at the next one)."""
         if not 0 <= n < self.num_frames:
             raise PrimocapError(f"cannot leave out {n} of {self.num_frames} frames", self.path)
-        return replace(self, motion=self.motion[n:], channel_start=self.channel_start)
+        return replace(self, motion=self.motion[n:])
 
     # ---------------------------------------------------------------- per-frame transforms
     def local_rotations(self) -> np.ndarray:
