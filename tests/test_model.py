@@ -16,6 +16,7 @@ from primocap.model.pointnet import (
     cloud_centre,
     heading_pair,
     heading_targets,
+    mean_heading_outputs,
     subsample_points,
 )
 from primocap.model.prior import ImplicitDecoder, MotionPrior, kl_gaussians, kl_standard_normal
@@ -555,6 +556,35 @@ def test_hypotheses_are_the_codes_of_the_turned_clouds(heading_encoder, readings
             centre = Rt.T @ torch.tensor([float(out_ref[0, 4]), float(out_ref[0, 5]), 0.0])
             torch.testing.assert_close(c[b, k], centre, atol=1e-5, rtol=0)
     assert (c[..., 2] == 0).all()
+
+
+def test_heading_read_over_turns_is_the_mean_of_the_turned_back_readings(heading_encoder):
+    """Naive reference: with ``turns`` K, the heading pass reads K copies of the clouds turned by
+    2 pi k / K (each its own subset of points, drawn in order from the generator); each reading's
+    heading, less its turn, and the mean of the turned-back (cos h, sin h, cos 2h, sin 2h)."""
+    enc, K = heading_encoder, 3
+    pts, mask, t = _clouds(2, 4, 20)
+    with torch.no_grad():
+        h, mu, _, _ = enc.hypotheses(pts, mask, t, gen=torch.Generator().manual_seed(3), turns=K)
+        g = torch.Generator().manual_seed(3)
+        acc = torch.zeros(2, 4)
+        for k in range(K):
+            sub, smask = subsample_points(pts, mask, 8, g)
+            a = 2 * math.pi * k / K
+            Rt = torch.tensor([[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+            out = enc.read(torch.einsum("ij,bnpj->bnpi", Rt.T, sub), smask, t)[2]
+            d = torch.atan2(out[:, 1], out[:, 0]) - a  # the reading's direction, turned back
+            x = 0.5 * torch.atan2(out[:, 3], out[:, 2]) - a  # its axis, turned back
+            r1, r2 = out[:, :2].norm(dim=-1), out[:, 2:4].norm(dim=-1)
+            acc += torch.stack([r1 * torch.cos(d), r1 * torch.sin(d), r2 * torch.cos(2 * x), r2 * torch.sin(2 * x)], -1)
+        ref = heading_pair(acc / K)
+        one = enc.hypotheses(pts, mask, t, gen=torch.Generator().manual_seed(3))[0]
+    torch.testing.assert_close(h, ref, atol=1e-5, rtol=0)
+    assert not torch.allclose(h, one)  # the other turns moved the reading
+    assert mu.shape == (2, 2, enc.cfg.num_primitives, enc.cfg.latent_dim)
+    torch.testing.assert_close(mean_heading_outputs(out[:, None], torch.zeros(2, 1)), out[:, :4])
+    with pytest.raises(ValueError, match="turns must be >= 1, got 0"):
+        enc.hypotheses(pts, mask, t, turns=0)
 
 
 def test_encoder_without_heading_refuses_hypotheses(pc_encoder):

@@ -289,6 +289,20 @@ def test_force_overwrites(tmp_path):
     assert Motion.load(out).num_frames > 100
 
 
+def test_import_says_once_that_it_left_out_the_calibration_frame(tmp_path, capsys, recwarn):
+    """The sample's calibration frame: one line on stdout naming the option that keeps it, no
+    warning besides; with the option, the frame is kept and nothing is said."""
+    out = tmp_path / "m.npz"
+    assert main(["data", "import", str(SAMPLE), "--out", str(out)]) == 0
+    said = capsys.readouterr()
+    assert said.out.count("calibration pose") == 1 and "--keep-calibration" in said.out
+    assert "calibration" not in said.err and not [w for w in recwarn if "calibration" in str(w.message)]
+    kept = tmp_path / "k.npz"
+    assert main(["data", "import", str(SAMPLE), "--out", str(kept), "--keep-calibration"]) == 0
+    assert "calibration" not in capsys.readouterr().out
+    assert Motion.load(kept).num_frames == Motion.load(out).num_frames + 1
+
+
 def test_missing_input_in_process(tmp_path, capsys):
     missing = tmp_path / "nope.bvh"
     assert main(["data", "import", str(missing), "--out", str(tmp_path / "m.npz")]) == 2

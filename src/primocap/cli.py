@@ -11,6 +11,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
@@ -635,9 +636,11 @@ class DataImportCmd:
         from primocap.io.atomic import check_output_path
 
         check_output_path(self.out, self.force)
-        body, m = _load_source(
-            self.motion, self.body, "decimated", self.joint_map, self.units, self.up, not self.keep_calibration
-        )
+        with warnings.catch_warnings():  # said once, below, with the option that keeps them
+            warnings.filterwarnings("ignore", message=".*the skeleton's calibration pose")
+            body, m = _load_source(
+                self.motion, self.body, "decimated", self.joint_map, self.units, self.up, not self.keep_calibration
+            )
         rep = m.meta.get("retarget")
         if rep is not None:
             print(
@@ -646,7 +649,10 @@ class DataImportCmd:
             for line in rep.log:
                 print("  matched", line)
             if rep.calibration_frames:
-                print(f"left out the first {rep.calibration_frames} frame(s): the skeleton's calibration pose")
+                print(
+                    f"left out the first {rep.calibration_frames} frame(s): the skeleton's calibration pose"
+                    " (--keep-calibration keeps them)"
+                )
         m.save(self.out, force=self.force)
         print(f"wrote {m.num_frames} frames ({m.duration:.2f} s) to {self.out}")
 

@@ -183,7 +183,12 @@ class WindowFit:
         if reads_heading(encoder):  # the encoder reads heading and centre
             with torch.no_grad():
                 h, mu, _, c = encoder.hypotheses(
-                    buf, mask, self.t_in[None], gen=torch.Generator().manual_seed(s.seed), readings=s.heading_readings
+                    buf,
+                    mask,
+                    self.t_in[None],
+                    gen=torch.Generator().manual_seed(s.seed),
+                    readings=s.heading_readings,
+                    turns=s.heading_turns,
                 )
             self.starts = [(mu[0, k], float(h[0, k]), c[0, k] * norm.trans_scale, 0.0) for k in range(2)]
             if s.flip_first_reading:  # the first reading's motion with the body turned round (walking backwards)
@@ -991,6 +996,8 @@ def capture(
         raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
     if s.heading_readings not in (2, 4):
         raise PrimocapError(f"--heading-readings must be 2 or 4, got {s.heading_readings}")
+    if s.heading_turns < 1:
+        raise PrimocapError(f"--heading-turns must be >= 1, got {s.heading_turns}")
     if s.flip_recheck_iters < 0:
         raise PrimocapError(f"flip_recheck_iters must be >= 0, got {s.flip_recheck_iters}")
     if not s.flip_recheck_margin >= 0:

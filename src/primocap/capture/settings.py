@@ -46,6 +46,10 @@ class CaptureSettings:
     them, each read again with the clouds turned to it: for an encoder that reads a window
     sideways). Starts then count as rivals when they face more than 180 / ``heading_readings``
     degrees apart."""
+    heading_turns: int = 1
+    """With an encoder that reads the heading: read it from this many copies of the window's
+    clouds, turned about the vertical by equal steps round the circle (each with its own random
+    subset of points), and take the mean of the readings turned back (1: one reading)."""
     flip_recheck_iters: int = 20
     """When the front/back probe's winner beat the best hypothesis facing the other way by less
     than ``flip_recheck_margin``, both go on for this many more latent steps before one is kept

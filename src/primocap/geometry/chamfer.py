@@ -264,8 +264,9 @@ def _nn_kdtree(
     need_qp: bool,
     workers: int,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-    P_np = P.detach().cpu().numpy()
-    Q_np = Q.detach().cpu().numpy()
+    # in float64 once for all frames: the trees compute in it, and they convert slower one by one
+    P_np = P.detach().cpu().numpy().astype(np.float64)
+    Q_np = Q.detach().cpu().numpy().astype(np.float64)
     T = P_np.shape[0]
     idx_pq = np.zeros(P_np.shape[:2], np.int64) if need_pq else None
     idx_qp = np.zeros(Q_np.shape[:2], np.int64) if need_qp else None

@@ -105,11 +105,15 @@ class PointCloudEncoder(nn.Module):
         fmask: torch.Tensor | None = None,
         gen: torch.Generator | None = None,
         readings: int = 2,
+        turns: int = 1,
     ):
         """The front/back readings of each window (needs ``heading``).
 
         Args: as :meth:`forward`; the clouds centred horizontally. ``readings``: 2 (the predicted
             heading and the opposite one) or 4 (then also the two quarter turns between them).
+            ``turns``: the heading is read from that many copies of the clouds, turned about the
+            vertical by 2 pi k / ``turns`` (each its own random subset of points), each reading
+            turned back and their mean taken (:func:`mean_heading_outputs`); 1: one reading.
         Returns:
             heading (B, R) radians (R = ``readings``: the predicted direction, it turned by pi,
             then by pi / 2 and 3 pi / 2); mu, logvar (B, R, m, D) of the clouds turned to each
@@ -120,10 +124,17 @@ class PointCloudEncoder(nn.Module):
         """
         if not self.pcfg.heading:
             raise ValueError("this point-cloud encoder does not predict the heading")
-        sub, smask = subsample_points(pts, pmask, self.pcfg.heading_points, gen)
         if readings not in (2, 4):
             raise ValueError(f"readings must be 2 or 4, got {readings}")
-        h = heading_pair(self.read(sub, smask, t, fmask)[2])
+        if turns < 1:
+            raise ValueError(f"turns must be >= 1, got {turns}")
+        outs, angles = [], []
+        for k in range(turns):
+            sub, smask = subsample_points(pts, pmask, self.pcfg.heading_points, gen)
+            a = torch.full(pts.shape[:1], 2 * math.pi * k / turns, dtype=pts.dtype, device=pts.device)
+            outs.append(self.read(sub if k == 0 else turn_about_z(sub, a), smask, t, fmask)[2])
+            angles.append(a)
+        h = heading_pair(mean_heading_outputs(torch.stack(outs, 1), torch.stack(angles, 1)))
         if readings == 4:
             h = torch.cat([h, h + 0.5 * math.pi], -1)
         mus, lvs, cs = [], [], []
@@ -152,6 +163,19 @@ def heading_pair(out: torch.Tensor) -> torch.Tensor:
     front = torch.atan2(out[:, 1], out[:, 0])
     h = torch.where(torch.cos(front - axis) >= 0, axis, axis + math.pi)
     return torch.stack([h, h + math.pi], -1)
+
+
+def mean_heading_outputs(out: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
+    """Frame outputs (B, K, >= 4) read from clouds turned by ``angles`` (B, K) radians -> (B, 4):
+    each reading's direction (cos h, sin h) turned back by its angle and its axis (cos 2h, sin 2h)
+    by twice it, averaged over the K readings (K = 1: the reading as it is)."""
+    if out.shape[1] == 1:
+        return out[:, 0, :4]
+    c, s = torch.cos(angles), torch.sin(angles)
+    c2, s2 = torch.cos(2 * angles), torch.sin(2 * angles)
+    x, y, x2, y2 = out[..., 0], out[..., 1], out[..., 2], out[..., 3]
+    back = torch.stack([c * x + s * y, c * y - s * x, c2 * x2 + s2 * y2, c2 * y2 - s2 * x2], -1)
+    return back.mean(1)
 
 
 def heading_targets(h: torch.Tensor) -> torch.Tensor:
