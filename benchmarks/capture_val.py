@@ -1,12 +1,18 @@
 """Capture settings compared on validation clips (the split used for tuning; never the test split).
 
     python benchmarks/capture_val.py --data CACHE [--clips 3 | --names a,b] [--split val] [--encoder CKPT [--prior CKPT]] [--shapes SPEC] [--configs '{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}']
+    python benchmarks/capture_val.py --bvh src/primocap/assets/samples/01_03.bvh --bvh-starts 4,8,12,16,20,24,28,32 [...]
 
 For each named set of :class:`primocap.capture.capture.CaptureSettings` overrides, captures
 4 s of ``--clips`` validation motions (evenly spaced through the split) synthesized at
 1000 pts / 10 fps and 100 pts / 5 fps, and prints the mean Chamfer, per-vertex and
 area-weighted per-vertex errors against the 30-fps ground truth (mm), the root-orientation
 error (degrees) and seconds per sequence, overall and per cell. ``--perframe`` adds the perframe-slerp baseline.
+
+``--bvh`` adds (or, without ``--data``, uses only) 4 s windows of BVH files from other skeletons,
+starting at each of ``--bvh-starts`` seconds: the shipped sample's windows after its first 4 s
+(the demo's) are neither the demo's nor BENCH's, which uses the first 4 s of two other CMU-style
+clips.
 """
 
 from __future__ import annotations
@@ -20,7 +26,9 @@ import torch
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--data", default=None, help="the prepared cache whose --split clips are captured")
+    ap.add_argument("--bvh", nargs="*", default=[], help="BVH files (other skeletons) whose windows are captured too")
+    ap.add_argument("--bvh-starts", default="4,8,12,16,20,24,28,32", help="seconds where the BVH windows start")
     ap.add_argument("--clips", type=int, default=3)
     ap.add_argument("--configs", default='{"paper": {"iters": 120, "refine_iters": 0}, "default": {}}')
     ap.add_argument("--perframe", action="store_true")
@@ -46,6 +54,7 @@ def main():
 
     from primocap.capture.capture import CaptureSettings, capture
     from primocap.capture.perframe import fit_perframe
+    from primocap.data.load import load_motion_any
     from primocap.data.prepare import MotionCache
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.evaluate.benchmark import score
@@ -54,13 +63,23 @@ def main():
 
     cells = [(int(c.split("x")[0]), float(c.split("x")[1])) for c in a.cells.split(",")]
     body, body_full, prior, enc, norm = shipped_models(a.encoder, a.prior)
-    cache = MotionCache.load(a.data)
-    if a.names:
-        picked = clips_named(cache, a.split, a.names)
-    else:
-        ids = cache.clip_indices(a.split)
-        picked = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, a.clips).round()]
-    motions = [cache.motion(c) for c in picked]
+    if a.data is None and not a.bvh:
+        raise SystemExit("give --data CACHE, --bvh FILE ..., or both")
+    motions = []  # (motion, start seconds)
+    if a.data is not None:
+        cache = MotionCache.load(a.data)
+        if a.names:
+            picked = clips_named(cache, a.split, a.names)
+        else:
+            ids = cache.clip_indices(a.split)
+            picked = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, a.clips).round()]
+        motions += [(cache.motion(c), a.start) for c in picked]
+    for path in a.bvh:
+        m = load_motion_any(path, body_full)
+        for start in (float(x) for x in a.bvh_starts.split(",")):
+            if start + 4.0 > m.duration - 0.05:
+                raise SystemExit(f"{path}: a 4 s window from {start:g} s passes its end ({m.duration:.2f} s)")
+            motions.append((m, start))
     runs = {
         name: (
             lambda seq, t, kw=kw: capture(
@@ -76,7 +95,7 @@ def main():
     print("|---|---:|---:|---:|---:|---:|")
     for name, run in runs.items():
         rows = []
-        for m in motions:
+        for m, start in motions:
             for p, f in cells:
                 seq, gt = synthesize(
                     m,
@@ -84,8 +103,8 @@ def main():
                     SynthSettings(
                         points=p,
                         fps=f,
-                        start=a.start,
-                        duration=min(4.0, m.duration - 0.05 - a.start),
+                        start=start,
+                        duration=min(4.0, m.duration - 0.05 - start),
                         shape=a.shapes,
                     ),
                 )
@@ -118,7 +137,9 @@ def main():
                 if a.per_clip:
                     margin = r.get("margin")
                     print(
-                        f"| {name} {m.source.rsplit('/', 1)[-1][:28]} {p}/{f:g} | "
+                        f"| {name} {m.source.rsplit('/', 1)[-1][:28]}"
+                        + (f" from {start:g} s" if start else "")
+                        + f" {p}/{f:g} | "
                         + " | ".join(f"{v:.1f}" for v in rows[-1])
                         + ("" if margin is None else f" | margin {margin:.2f}")
                         + "".join(f" | patch {a0:.1f}-{b0:.1f} s {100 * g:.0f} %" for a0, b0, g in r.get("patches", []))

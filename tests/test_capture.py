@@ -300,6 +300,48 @@ def test_read_drift_is_the_slope_of_the_points_median_path(models, seq, _dec):
     torch.testing.assert_close(T0 - T1, (f.t_in - f.t_mid)[:, None] * (before + torch.tensor([0.4, -0.25, 0.0])))
 
 
+def test_read_height_moves_the_body_by_the_points_median_height(models, seq, _dec):
+    """Naive reference: points raised by h (here 0.4 m, a person on a platform) raise the
+    offset's height by h exactly, and only its height; the body decoded is moved, not posed."""
+    f = _window(models, seq, _dec, surface_samples=300)
+    f.start(0)
+    f.read_height()
+    before = f.offset.detach().clone()
+    with torch.no_grad():
+        for i, m in enumerate(f.fit_len):
+            f.fit_pad[i, :m, 2] += 0.4
+        R0, T0 = f.decode(f.t_in)
+        f.read_height()
+        R1, T1 = f.decode(f.t_in)
+    torch.testing.assert_close(f.offset - before, torch.tensor([[0.0, 0.0, 0.4], [0.0, 0.0, 0.0]]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(R0, R1)
+    torch.testing.assert_close(T1 - T0, torch.tensor([0.0, 0.0, 0.4]).expand_as(T0), atol=1e-4, rtol=0)
+    # a second reading of the same points moves it no further
+    with torch.no_grad():
+        f.read_height()
+    torch.testing.assert_close(f.offset - before, torch.tensor([[0.0, 0.0, 0.4], [0.0, 0.0, 0.0]]), atol=1e-4, rtol=0)
+
+
+def test_encoder_alone_reads_the_height_of_a_person_on_a_platform(models, _dec):
+    """A person standing on a 0.5 m platform (the points raised by 0.5 m): the encoder alone
+    places the root near its usual height; with the height read (the default) it is within
+    5 cm of the truth, and without it further than that."""
+    from dataclasses import replace as dc_replace
+
+    from primocap.data.synth import SynthSettings, synthesize
+
+    prior, enc, norm, _ = models
+    m = _static_motion(_dec, 0.0, T=21)
+    m = dc_replace(m, trans=m.trans + np.array([0.0, 0.0, 0.5], dtype=np.float32))
+    seq, gt = synthesize(m, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=2.0, seed=0))
+    s = CaptureSettings(iters=0, refine_iters=0)
+    err = {}
+    for read in (False, True):
+        res = capture(seq, prior, enc, norm, _dec, _dec, replace(s, read_height=read), gt["timestamps"], progress=False)
+        err[read] = float(np.abs(res.trans[:, 2] - gt["trans"][:, 2]).mean())
+    assert err[True] < 0.05 < err[False], err
+
+
 def test_encoder_alone_follows_a_walk_the_prior_decodes_slower(models, _dec):
     """A body gliding 1.2 m sideways in 2 s: the encoder's reading decoded by a 2-step prior stays
     about in place; with the drift read (the default) the captured root's path about its mean
@@ -646,7 +688,8 @@ def test_refinement_fits_what_the_prior_cannot(_dec, _full):
     )
     seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
     norm = Normalisation()
-    base = dict(surface_samples=600, fit_points=300, headings=1)
+    # without the height read: this compares the refinement with the latent fit alone
+    base = dict(surface_samples=600, fit_points=300, headings=1, read_height=False)
     paper = capture(
         seq,
         prior,
@@ -771,7 +814,7 @@ def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
     h0, c = 2.0, (0.05, -0.1)
     enc = _encoder_reading(prior, h0, c)
     norm = Normalisation()
-    s = CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0, read_drift=False)
+    s = CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0, read_drift=False, read_height=False)
     res = capture(seq, prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
     cents = np.stack([p.mean(0) for p in seq.points])
     centre = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
@@ -1036,7 +1079,7 @@ def _window_of_posed_clouds(body, pose: dict, s: CaptureSettings):
         norm,
         body,
         body,
-        CaptureSettings(iters=0, refine_iters=0, headings=1),
+        CaptureSettings(iters=0, refine_iters=0, headings=1, read_height=False),  # the body as decoded
         motion.timestamps,
         progress=False,
     )

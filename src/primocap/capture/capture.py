@@ -6,7 +6,7 @@ whose results are cross-faded, so the cost is linear in the length):
 1. normalise time to [0, 1] and centre the clouds horizontally;
 2. initialise the latent primitives z from the point-cloud encoder (posterior mean) and the
    shape beta = 0 (the mean body); the decoded path's horizontal drift is read from the points
-   (``read_drift``);
+   (``read_drift``), and its height (``read_height``);
 3. optimise z, beta and a small global offset (and drift) with Adam to minimise the Chamfer distance
    (:mod:`primocap.geometry.chamfer`) between the decoded decimated meshes (area-uniform
    surface samples) at the input timestamps and the input clouds (eq. 6);
@@ -361,18 +361,28 @@ class WindowFit:
         return float(chamfer_distance(self.all_pts, S, workers=torch.get_num_threads())) * 1000
 
     @torch.no_grad()
+    def median_gap(self) -> torch.Tensor:
+        """(n, 3) metres: per frame, the points' median less the decoded body's (surface samples)."""
+        S = self.surface(self.body, self.t_in, torch.Generator().manual_seed(self.s.seed), self.samples)
+        pts = torch.stack([self.fit_pad[i, :m].median(dim=0).values for i, m in enumerate(self.fit_len)])
+        return pts - S.median(dim=1).values
+
+    @torch.no_grad()
     def read_drift(self) -> None:
         """Tilt the decoded path in time (the offset's drift, horizontal) so that the body's
         median follows the points' median over the window: the least-squares line through
-        their differences per frame (medians: robust to outliers and clutter)."""
+        their differences per frame (:meth:`median_gap`)."""
         self.offset[1].zero_()
         w = self.t_in - self.t_mid
         if len(w) < 3 or float((w * w).sum()) <= 0:
             return
-        S = self.surface(self.body, self.t_in, torch.Generator().manual_seed(self.s.seed), self.samples)
-        pts = torch.stack([self.fit_pad[i, :m].median(dim=0).values for i, m in enumerate(self.fit_len)])
-        d = (pts - S.median(dim=1).values)[:, :2]  # (n, 2)
+        d = self.median_gap()[:, :2]  # (n, 2)
         self.offset[1, :2] = (w[:, None] * (d - d.mean(0))).sum(0) / (w * w).sum()
+
+    @torch.no_grad()
+    def read_height(self) -> None:
+        """Move the decoded body vertically by the mean over frames of :meth:`median_gap`'s height."""
+        self.offset[0, 2] += self.median_gap()[:, 2].mean()
 
     @torch.no_grad()
     def pick_heading(self, candidates: int, gen) -> float:
@@ -473,6 +483,8 @@ class WindowFit:
 
         def fit_start(i: int, headings: int) -> _Tried:
             self.start(i)
+            if self.s.read_height:
+                self.read_height()
             with self.coarse():
                 cd = self.pick_heading(headings, gen)
                 picked.append(float(self.yaw.detach()))
@@ -660,6 +672,8 @@ def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
         recheck = min(f.s.flip_recheck_iters, f.s.iters - probe)
         st.history, st.opt = f._probe_flips(st.groups, probe, recheck, st.gen, bar)
     else:
+        if f.s.read_height:
+            f.read_height()
         f.pick_heading(f.s.headings, st.gen)
         st.opt = torch.optim.Adam(st.groups)
     if f.s.read_drift:

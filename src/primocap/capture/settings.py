@@ -40,6 +40,12 @@ class CaptureSettings:
     the window (a horizontal drift, a least-squares line): the prior decodes a walk at the pace
     its code holds, which can be slower. The fits fit the drift with the offset either way (off:
     it starts at 0)."""
+    read_height: bool = True
+    """Beyond the paper: each starting hypothesis of a window is first moved vertically so that
+    the body's median height, over the window's frames, is the points' (medians: robust to
+    outliers and clutter). The encoder reads a person's height above the floor from the clouds'
+    shape and has only seen people on the floor; one standing on a platform it places up to
+    0.35 m too low (docs/experiments.md). Off: the encoder's height."""
     heading_readings: int = 2
     """With an encoder that reads the heading: how many of its readings start the front/back
     probe, 2 (the heading read and the opposite one) or 4 (also the two quarter turns between
