@@ -3,28 +3,11 @@
 import json
 import os
 import shutil
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-
-
-def _run_group(cmd, env, timeout):
-    """Run ``cmd`` in its own process group -> ``(CompletedProcess, "")``, or ``(None, tails of
-    its output)`` with the whole group (torchrun and its ranks) killed when it runs past
-    ``timeout`` seconds."""
-    proc = subprocess.Popen(
-        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
-    )
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, err = proc.communicate()
-        return None, f"stdout: {out[-1500:]!r} stderr: {err[-1500:]!r}"
-    return subprocess.CompletedProcess(cmd, proc.returncode, out, err), ""
+from procs import run_group
 
 
 @pytest.mark.slow
@@ -72,7 +55,7 @@ def test_torchrun_two_processes(sample_cache, tmp_path):
     tails = []
     for attempt in range(2):
         out = tmp_path / f"run{attempt}"
-        r, tail = _run_group([str(out) if c == "OUT" else c for c in cmd], env, timeout=150)
+        r, tail = run_group([str(out) if c == "OUT" else c for c in cmd], timeout=150, env=env)
         if r is not None:
             break
         tails.append(tail)

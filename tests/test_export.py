@@ -6,6 +6,7 @@ import struct
 import numpy as np
 import pytest
 import torch
+from procs import run_group
 
 from primocap.data.export import export_motion
 from primocap.data.motion import Motion
@@ -161,12 +162,14 @@ def _blender_missing() -> str | None:
     """Why Blender cannot run the import check here (None: it can): not installed, or its
     Python lacks numpy, which its glTF importer needs."""
     import shutil
-    import subprocess
 
     if shutil.which("blender") is None:
         return "blender not installed (apt-get install blender)"
     cmd = ["blender", "-b", "--factory-startup", "--python-exit-code", "3", "--python-expr", "import numpy"]
-    if subprocess.run(cmd, capture_output=True, timeout=120).returncode == 3:
+    r, tail = run_group(cmd, timeout=120)
+    if r is None:
+        return f"Blender did not start in 120 s; output tails: {tail}"
+    if r.returncode == 3:
         return "Blender's Python has no numpy, which its glTF importer needs (apt-get install python3-numpy)"
     return None
 
@@ -174,8 +177,6 @@ def _blender_missing() -> str | None:
 @pytest.mark.slow
 def test_blender_imports_glb_and_bvh(motion, anny_full, tmp_path):
     """Blender (headless) opens the animated GLB (armature, skinned mesh, action) and the BVH."""
-    import subprocess
-
     if (why := _blender_missing()) is not None:
         pytest.skip(why)
 
@@ -184,12 +185,10 @@ def test_blender_imports_glb_and_bvh(motion, anny_full, tmp_path):
     script = tmp_path / "check.py"
     script.write_text(BLENDER_SCRIPT)
     out = tmp_path / "res.json"
-    r = subprocess.run(
-        ["blender", "-b", "--factory-startup", "--python", str(script), "--", str(glb), str(bvh), str(out)],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    r, tail = run_group(
+        ["blender", "-b", "--factory-startup", "--python", str(script), "--", str(glb), str(bvh), str(out)], timeout=300
     )
+    assert r is not None, f"Blender ran past 300 s; output tails: {tail}"
     assert out.exists(), r.stdout[-3000:] + r.stderr[-3000:]
     res = json.loads(out.read_text())
     assert res["glb_armatures"] == 1 and res["glb_bones"] == anny_full.num_joints, res

@@ -2,11 +2,11 @@
 the body is drawn, and two timeline positions differ."""
 
 import shutil
-import subprocess
 
 import numpy as np
 import pytest
 import torch
+from procs import run_group
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -28,7 +28,12 @@ def _shot(page, png, frame, tmp_path):
         f"--screenshot={png}",
         f"file://{page}?frame={frame}",
     ]
-    subprocess.run(cmd, capture_output=True, timeout=120)
+    for _ in range(2):  # chromium hung once in CI; its renderers are killed with it
+        r, tail = run_group(cmd, timeout=90)
+        if r is not None:
+            break
+    else:
+        pytest.skip(f"chromium hung twice (90 s each) taking a screenshot; output tails: {tail}")
     from PIL import Image
 
     return np.asarray(Image.open(png).convert("L"), dtype=float)
