@@ -334,12 +334,50 @@ def test_encoder_alone_reads_the_height_of_a_person_on_a_platform(models, _dec):
     m = _static_motion(_dec, 0.0, T=21)
     m = dc_replace(m, trans=m.trans + np.array([0.0, 0.0, 0.5], dtype=np.float32))
     seq, gt = synthesize(m, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=2.0, seed=0))
-    s = CaptureSettings(iters=0, refine_iters=0)
+    s = CaptureSettings(iters=0, refine_iters=0, shape_candidates=0)  # the shape read moves the body too
     err = {}
     for read in (False, True):
         res = capture(seq, prior, enc, norm, _dec, _dec, replace(s, read_height=read), gt["timestamps"], progress=False)
         err[read] = float(np.abs(res.trans[:, 2] - gt["trans"][:, 2]).mean())
     assert err[True] < 0.05 < err[False], err
+
+
+@pytest.mark.parametrize("u", [0.15, 0.85])
+def test_shape_read_finds_the_height_of_a_short_and_a_tall_person(_dec, u):
+    """Clouds of the prior's decoded body at about 1.29 m (u = 0.15 of Anny's height range) and
+    1.98 m (0.85), the fit starting from the mean body (1.64 m): the shape read's body is within
+    5 cm of their height, its feet within 5 cm of the lowest points. (This untrained prior poses
+    the body a little differently for each shape, so the Chamfer's minimum is shallow.)"""
+    truth = _dec.height_shape(u)
+    s = CaptureSettings(surface_samples=2000, probe_points=None)
+    _, f, _ = _window_of_posed_clouds(_dec, {}, s, shape=truth)
+    f.start(0)
+    f.read_height()
+    with torch.no_grad():
+        f.read_shape(9)
+        foot = f.body(f.beta[None], *f.decode(f.t_in)).vertices[..., 2].amin(-1)
+    tall = float(_dec.height(truth[None])[0])
+    lowest = torch.stack([f.fit_pad[i, :m, 2].min() for i, m in enumerate(f.fit_len)])
+    assert abs(float(_dec.height(f.beta.detach()[None])[0]) - tall) < 0.05
+    assert float((foot - lowest).abs().mean()) < 0.05
+
+
+def test_shape_read_needs_a_height_control_and_a_free_shape(models, seq, _dec):
+    """The shape read leaves the shape alone on a patch's window (its shape is the window's) and
+    on a body without a height control; otherwise it sets the height phenotype only."""
+    from primocap.body.synthetic import make_tiny_body
+
+    f = _window(models, seq, _dec, surface_samples=300)
+    f.start(0)
+    assert f.read_shape(9) is not None
+    moved = f.beta.detach() != 0
+    assert moved.tolist() == [lab == "height" for lab in ("gender", "age", "muscle", "weight", "height", "proportions")]
+    f.beta.data.zero_()
+    f.shape_fixed = True
+    assert f.read_shape(9) is None and not f.beta.detach().any()
+    assert make_tiny_body().height_shape(0.5) is None
+    with pytest.raises(PrimocapError, match="shape-candidates"):
+        capture(seq, *models[:3], _dec, _dec, CaptureSettings(shape_candidates=2), seq.timestamps, progress=False)
 
 
 def test_encoder_alone_follows_a_walk_the_prior_decodes_slower(models, _dec):
@@ -688,8 +726,8 @@ def test_refinement_fits_what_the_prior_cannot(_dec, _full):
     )
     seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
     norm = Normalisation()
-    # without the height read: this compares the refinement with the latent fit alone
-    base = dict(surface_samples=600, fit_points=300, headings=1, read_height=False)
+    # without the height and shape reads: this compares the refinement with the latent fit alone
+    base = dict(surface_samples=600, fit_points=300, headings=1, read_height=False, shape_candidates=0)
     paper = capture(
         seq,
         prior,
@@ -814,7 +852,9 @@ def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
     h0, c = 2.0, (0.05, -0.1)
     enc = _encoder_reading(prior, h0, c)
     norm = Normalisation()
-    s = CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0, read_drift=False, read_height=False)
+    s = CaptureSettings(
+        iters=0, refine_iters=0, headings=1, flip_probe_iters=0, read_drift=False, read_height=False, shape_candidates=0
+    )
     res = capture(seq, prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
     cents = np.stack([p.mean(0) for p in seq.points])
     centre = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
@@ -1054,10 +1094,10 @@ def test_output_timestamps_explicit():
             output_timestamps(s, 30.0, bad)
 
 
-def _window_of_posed_clouds(body, pose: dict, s: CaptureSettings):
+def _window_of_posed_clouds(body, pose: dict, s: CaptureSettings, shape: torch.Tensor | None = None):
     """A tiny untrained prior, and the window fit (``s``, no encoder) of 1 s of clouds of the
-    prior's decoded static body with the joints of ``pose`` (joint index -> (3, 3) rotation) set
-    -> (prior, WindowFit, the clouds' rotations (T, J, 3, 3))."""
+    prior's decoded static body (the mean one, or of ``shape`` (S,)) with the joints of ``pose``
+    (joint index -> (3, 3) rotation) set -> (prior, WindowFit, the clouds' rotations (T, J, 3, 3))."""
     from dataclasses import replace
 
     from primocap.capture.capture import WindowFit
@@ -1079,15 +1119,16 @@ def _window_of_posed_clouds(body, pose: dict, s: CaptureSettings):
         norm,
         body,
         body,
-        CaptureSettings(iters=0, refine_iters=0, headings=1, read_height=False),  # the body as decoded
+        CaptureSettings(iters=0, refine_iters=0, headings=1, read_height=False, shape_candidates=0),  # as decoded
         motion.timestamps,
         progress=False,
     )
     R = start.rotations.copy()
     for j, rot in pose.items():
         R[:, j] = rot.numpy()
+    shape = motion.shape if shape is None else shape.numpy()
     seq, _ = synthesize(
-        replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32)),
+        replace(motion, rotations=R.astype(np.float32), trans=start.trans.astype(np.float32), shape=shape),
         body,
         SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=1),
     )

@@ -121,6 +121,31 @@ def test_shipped_models_face_a_t_pose_the_right_way(anny_full):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("u", [0.2, 0.8])
+def test_encoder_alone_reads_the_height_of_a_short_and_a_tall_person(u):
+    """The sample clip's 4 s from 4 s on (CMU skeleton) played by a person of about 1.34 m (u =
+    0.2 of Anny's height range) and one of about 1.93 m (0.8), 1000 points at 10 fps: the
+    encoder alone's body (the shape read, no fit) is within 10 cm of their height, where the
+    mean body (1.64 m) is 30 cm off."""
+    from dataclasses import replace
+
+    from primocap.capture.capture import CaptureSettings, capture
+    from primocap.data.load import load_motion_any
+    from primocap.data.synth import SynthSettings, synthesize
+    from primocap.evaluate.models import load_models
+
+    m = load_models()
+    truth = m.body_full.height_shape(u)
+    motion = replace(load_motion_any(ASSETS / "samples" / "01_03.bvh", m.body_full), shape=truth.numpy())
+    seq, gt = synthesize(motion, m.body_full, SynthSettings(points=1000, fps=10, start=4.0, duration=4.0, seed=0))
+    s = CaptureSettings(iters=0, refine_iters=0)
+    r = capture(seq, m.prior, m.encoder, m.norm, m.body, m.body_full, s, gt["timestamps"], progress=False)
+    with torch.no_grad():
+        got, tall = m.body_full.height(torch.stack([torch.as_tensor(r.shape), truth]))
+    assert abs(float(got - tall)) < 0.1, (float(got), float(tall))
+
+
+@pytest.mark.slow
 def test_capture_fits_the_demo_clips_missed_turn_again():
     """The demo's input (the sample clip's first 4 s, 300 points from 3 views at 10 fps): from
     2.9 s the person turns back while climbing and the window's fit stays in a local minimum

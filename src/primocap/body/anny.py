@@ -242,6 +242,14 @@ class AnnyBody(BodyModel):
         beta[PHENOTYPE_LABELS.index("height")] = phenotype_to_beta(torch.tensor(p))
         return beta
 
+    def height_shape(self, u: float) -> torch.Tensor:
+        """Mean body with Anny's ``height`` phenotype at 0.02 + 0.96 ``u`` (``u`` clamped to
+        [0, 1]: about 1.13 m to 2.15 m tall, as :meth:`shape_from_leg_length`'s range)."""
+        beta = torch.zeros(self.shape_dim)
+        p = 0.02 + 0.96 * min(max(float(u), 0.0), 1.0)
+        beta[PHENOTYPE_LABELS.index("height")] = phenotype_to_beta(torch.tensor(p))
+        return beta
+
     def forward(self, shape: torch.Tensor, rotations: torch.Tensor, trans: torch.Tensor) -> BodyOutput:
         B = rotations.shape[0]
         if shape.ndim == 1:

@@ -134,6 +134,12 @@ class BodyModel(nn.Module):
         """
         return torch.zeros(self.shape_dim)
 
+    def height_shape(self, u: float) -> torch.Tensor | None:
+        """A shape vector (S,) of the mean body at height ``u`` in [0, 1] of the model's range
+        (0: its shortest, 1: its tallest), or None where the model has no height control (the
+        base implementation; Anny overrides it)."""
+        return None
+
     def _shape_batch(self, shape: torch.Tensor) -> torch.Tensor:
         """(S,) or (B, S) -> (B, S), validated."""
         if shape.ndim == 1:

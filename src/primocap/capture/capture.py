@@ -385,6 +385,36 @@ class WindowFit:
         self.offset[0, 2] += self.median_gap()[:, 2].mean()
 
     @torch.no_grad()
+    def read_shape(self, candidates: int) -> float | None:
+        """Set the body's height (the body's :meth:`~primocap.body.base.BodyModel.height_shape`,
+        the mean body otherwise): of ``candidates`` heights evenly spread over the model's range,
+        each moved to the points' height (:meth:`read_height`, where it is on), the one with the lowest fitted
+        Chamfer, refined by the vertex of the parabola through it and its two neighbours. The
+        surface samples are drawn alike for each height. -> that Chamfer (metres), None where the
+        body has no height control or the shape is fixed (a patch's)."""
+        if self.shape_fixed or candidates < 3 or self.body.height_shape(0.5) is None:
+            return None
+
+        def cost(u: float) -> float:
+            self.beta.copy_(self.body.height_shape(u))
+            if self.s.read_height:
+                self.read_height()
+            return float(self.loss(torch.Generator().manual_seed(self.s.seed))[0])
+
+        us = np.linspace(0.0, 1.0, candidates)
+        cs = np.array([cost(u) for u in us])
+        j = int(np.argmin(cs))
+        best_u, best = float(us[j]), float(cs[j])
+        if 0 < j < len(us) - 1:
+            a, b, c = cs[j - 1], cs[j], cs[j + 1]  # equal spacing h: vertex at u_j + h (a - c) / (2 (a - 2b + c))
+            if a - 2 * b + c > 0:
+                u = float(us[j] + (us[1] - us[0]) * (a - c) / (2 * (a - 2 * b + c)))
+                if (cu := cost(u)) < best:
+                    best_u, best = u, cu
+        cost(best_u)
+        return best
+
+    @torch.no_grad()
     def pick_heading(self, candidates: int, gen) -> float:
         """Start from the best by Chamfer of ``candidates`` global turns evenly spaced from the
         current one (guards against front/back flips and a heading read far off) -> its fitted
@@ -483,17 +513,25 @@ class WindowFit:
 
         def fit_start(i: int, headings: int) -> _Tried:
             self.start(i)
+            if shaped and shaped[0] is not None:  # the shape read on the first start is every start's
+                with torch.no_grad():
+                    self.beta.copy_(shaped[0])
             if self.s.read_height:
                 self.read_height()
             with self.coarse():
                 cd = self.pick_heading(headings, gen)
                 picked.append(float(self.yaw.detach()))
+                if not shaped:
+                    c = self.read_shape(self.s.shape_candidates)
+                    cd = cd if c is None else c
+                    shaped.append(None if c is None else self.beta.detach().clone())
                 opt = torch.optim.Adam(groups)
                 h = self._run(opt, iters, gen, bar)
             score = float(np.mean(h[-3:])) if h else cd * 1000
             return _Tried(score, self._snapshot(), opt, h, float(self.yaw.detach()) + self.flip)
 
         picked: list[float] = []  # the yaw each start's heading search chose
+        shaped: list[torch.Tensor | None] = []  # the shape read on the first start (None: not read)
         tried = [fit_start(i, self.s.headings) for i in range(len(self.starts))]
         k = min(range(len(tried)), key=lambda i: tried[i].score)
         margin, rival = _margin(tried, k, self.rival_cos)
@@ -675,6 +713,7 @@ def choose_orientation(f: WindowFit, st: FitState, bar) -> FitState:
         if f.s.read_height:
             f.read_height()
         f.pick_heading(f.s.headings, st.gen)
+        f.read_shape(f.s.shape_candidates)
         st.opt = torch.optim.Adam(st.groups)
     if f.s.read_drift:
         f.read_drift()
@@ -1010,6 +1049,8 @@ def capture(
         raise PrimocapError(f"flip_probe_iters must be >= 0, got {s.flip_probe_iters}")
     if s.heading_readings not in (2, 4):
         raise PrimocapError(f"--heading-readings must be 2 or 4, got {s.heading_readings}")
+    if s.shape_candidates != 0 and s.shape_candidates < 3:
+        raise PrimocapError(f"--shape-candidates must be 0 (off) or >= 3, got {s.shape_candidates}")
     if s.heading_turns < 1:
         raise PrimocapError(f"--heading-turns must be >= 1, got {s.heading_turns}")
     if s.flip_recheck_iters < 0:
