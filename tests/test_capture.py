@@ -334,7 +334,7 @@ def test_encoder_alone_reads_the_height_of_a_person_on_a_platform(models, _dec):
     m = _static_motion(_dec, 0.0, T=21)
     m = dc_replace(m, trans=m.trans + np.array([0.0, 0.0, 0.5], dtype=np.float32))
     seq, gt = synthesize(m, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=2.0, seed=0))
-    s = CaptureSettings(iters=0, refine_iters=0, shape_candidates=0)  # the shape read moves the body too
+    s = CaptureSettings(iters=0, refine_iters=0)
     err = {}
     for read in (False, True):
         res = capture(seq, prior, enc, norm, _dec, _dec, replace(s, read_height=read), gt["timestamps"], progress=False)
@@ -349,7 +349,7 @@ def test_shape_read_finds_the_height_of_a_short_and_a_tall_person(_dec, u):
     5 cm of their height, its feet within 5 cm of the lowest points. (This untrained prior poses
     the body a little differently for each shape, so the Chamfer's minimum is shallow.)"""
     truth = _dec.height_shape(u)
-    s = CaptureSettings(surface_samples=2000, probe_points=None)
+    s = CaptureSettings(surface_samples=2000, probe_points=None, shape_candidates=9)
     _, f, _ = _window_of_posed_clouds(_dec, {}, s, shape=truth)
     f.start(0)
     f.read_height()
@@ -726,8 +726,8 @@ def test_refinement_fits_what_the_prior_cannot(_dec, _full):
     )
     seq, gt = synthesize(motion, _dec, SynthSettings(points=300, fps=10.0, start=0.0, duration=1.0, seed=0))
     norm = Normalisation()
-    # without the height and shape reads: this compares the refinement with the latent fit alone
-    base = dict(surface_samples=600, fit_points=300, headings=1, read_height=False, shape_candidates=0)
+    # without the height read: this compares the refinement with the latent fit alone
+    base = dict(surface_samples=600, fit_points=300, headings=1, read_height=False)
     paper = capture(
         seq,
         prior,
@@ -852,9 +852,7 @@ def test_capture_starts_from_the_encoders_heading_and_centre(_dec):
     h0, c = 2.0, (0.05, -0.1)
     enc = _encoder_reading(prior, h0, c)
     norm = Normalisation()
-    s = CaptureSettings(
-        iters=0, refine_iters=0, headings=1, flip_probe_iters=0, read_drift=False, read_height=False, shape_candidates=0
-    )
+    s = CaptureSettings(iters=0, refine_iters=0, headings=1, flip_probe_iters=0, read_drift=False, read_height=False)
     res = capture(seq, prior, enc, norm, _dec, _dec, s, seq.timestamps, progress=False)
     cents = np.stack([p.mean(0) for p in seq.points])
     centre = torch.tensor([cents[:, 0].mean(), cents[:, 1].mean(), 0.0], dtype=torch.float32)
@@ -1119,7 +1117,7 @@ def _window_of_posed_clouds(body, pose: dict, s: CaptureSettings, shape: torch.T
         norm,
         body,
         body,
-        CaptureSettings(iters=0, refine_iters=0, headings=1, read_height=False, shape_candidates=0),  # as decoded
+        CaptureSettings(iters=0, refine_iters=0, headings=1, read_height=False),  # the body as decoded
         motion.timestamps,
         progress=False,
     )

@@ -125,8 +125,8 @@ def test_shipped_models_face_a_t_pose_the_right_way(anny_full):
 def test_encoder_alone_reads_the_height_of_a_short_and_a_tall_person(u):
     """The sample clip's 4 s from 4 s on (CMU skeleton) played by a person of about 1.34 m (u =
     0.2 of Anny's height range) and one of about 1.93 m (0.8), 1000 points at 10 fps: the
-    encoder alone's body (the shape read, no fit) is within 10 cm of their height, where the
-    mean body (1.64 m) is 30 cm off."""
+    encoder alone's body with the shape read (``shape_candidates``, no fit) is within 10 cm of
+    their height, where the mean body (1.64 m) is 30 cm off."""
     from dataclasses import replace
 
     from primocap.capture.capture import CaptureSettings, capture
@@ -138,7 +138,7 @@ def test_encoder_alone_reads_the_height_of_a_short_and_a_tall_person(u):
     truth = m.body_full.height_shape(u)
     motion = replace(load_motion_any(ASSETS / "samples" / "01_03.bvh", m.body_full), shape=truth.numpy())
     seq, gt = synthesize(motion, m.body_full, SynthSettings(points=1000, fps=10, start=4.0, duration=4.0, seed=0))
-    s = CaptureSettings(iters=0, refine_iters=0)
+    s = CaptureSettings(iters=0, refine_iters=0, shape_candidates=9)
     r = capture(seq, m.prior, m.encoder, m.norm, m.body, m.body_full, s, gt["timestamps"], progress=False)
     with torch.no_grad():
         got, tall = m.body_full.height(torch.stack([torch.as_tensor(r.shape), truth]))

@@ -46,12 +46,15 @@ class CaptureSettings:
     outliers and clutter). The encoder reads a person's height above the floor from the clouds'
     shape and has only seen people on the floor; one standing on a platform it places up to
     0.35 m too low (docs/experiments.md). Off: the encoder's height."""
-    shape_candidates: int = 9
-    """Beyond the paper: each starting hypothesis's body height is read from the points before
-    the fit, as the best by Chamfer of this many heights spread over the body model's range
-    (Anny: 1.13 m to 2.15 m tall; each moved to the points' height) and refined between its
-    neighbours (the fits start from the mean body otherwise). 0: off, the mean body; bodies
-    without a height control (SMPL) always start from it."""
+    shape_candidates: int = 0
+    """Beyond the paper, an option for people far from the mean height (0: off, the fits start
+    from the mean body): the body height is read from the points on the first starting hypothesis
+    of each window, before the fit, as the best by Chamfer of this many heights (>= 3) spread over
+    the body model's range (Anny: 1.13 m to 2.15 m tall; each moved to the points' height) and
+    refined between its neighbours. Bodies without a height control (SMPL) ignore it. With the
+    encoder alone it is far better for people of 1.29 m or 1.98 m, a little worse at the mean
+    height (the read also makes up for pose errors); the fits estimate the shape either way
+    (docs/experiments.md)."""
     heading_readings: int = 2
     """With an encoder that reads the heading: how many of its readings start the front/back
     probe, 2 (the heading read and the opposite one) or 4 (also the two quarter turns between
