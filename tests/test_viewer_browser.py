@@ -28,7 +28,7 @@ def _shot(page, png, frame, tmp_path):
         f"--screenshot={png}",
         f"file://{page}?frame={frame}",
     ]
-    for _ in range(2):  # chromium hung once in CI; its renderers are killed with it
+    for _ in range(2):  # a hung chromium is killed with its renderers, then tried once more
         r, tail = run_group(cmd, timeout=90)
         if r is not None:
             break
