@@ -16,9 +16,8 @@ import tempfile
 
 def run_group(cmd: list[str], timeout: float, **kwargs) -> tuple[subprocess.CompletedProcess | None, str]:
     """Run ``cmd`` (text output) -> ``(CompletedProcess, "")``, or ``(None, the tails of its
-        output)`` when it ran past ``timeout`` seconds. The program's children are killed with it, and
-    any it leaves behind when it ends.
-        ``kwargs`` go to :class:`subprocess.Popen` (``env``, ``cwd``)."""
+    output)`` when it ran past ``timeout`` seconds. The program's children are killed with it, and
+    any it leaves behind when it ends. ``kwargs`` go to :class:`subprocess.Popen` (``env``, ``cwd``)."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True, start_new_session=True, **kwargs)
         try:

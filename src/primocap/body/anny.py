@@ -237,16 +237,16 @@ class AnnyBody(BodyModel):
             legs = self.leg_length(betas).double().numpy()
         import numpy as np
 
-        p = float(np.interp(leg_m, legs, grid.double().numpy()))
-        beta = torch.zeros(self.shape_dim)
-        beta[PHENOTYPE_LABELS.index("height")] = phenotype_to_beta(torch.tensor(p))
-        return beta
+        return self._with_height_phenotype(float(np.interp(leg_m, legs, grid.double().numpy())))
 
     def height_shape(self, u: float) -> torch.Tensor:
         """Mean body with Anny's ``height`` phenotype at 0.02 + 0.96 ``u`` (``u`` clamped to
         [0, 1]: about 1.13 m to 2.15 m tall, as :meth:`shape_from_leg_length`'s range)."""
+        return self._with_height_phenotype(0.02 + 0.96 * min(max(float(u), 0.0), 1.0))
+
+    def _with_height_phenotype(self, p: float) -> torch.Tensor:
+        """(S,) the mean body's shape with its ``height`` phenotype set to ``p`` in (0, 1)."""
         beta = torch.zeros(self.shape_dim)
-        p = 0.02 + 0.96 * min(max(float(u), 0.0), 1.0)
         beta[PHENOTYPE_LABELS.index("height")] = phenotype_to_beta(torch.tensor(p))
         return beta
 
