@@ -22,6 +22,7 @@ import argparse
 import torch
 
 from primocap.body.metrics import posed_joints
+from primocap.model.fit import code_fit_loss
 from primocap.train.prior import batch_errors
 
 
@@ -65,11 +66,7 @@ def main():
                 cells.append(f"{e['mpjpe_mm']:.1f} / {e['local_mm']:.1f} / {herr:.1f}")
             if k == report[-1]:
                 break
-            loss = (posed_joints(b, dec.pose6d, dec.trans * s, bt.beta) - gt).pow(2).sum(-1).mean()
-            if a.local_weight:
-                local6d = torch.cat([bt.pose6d[..., :1, :], dec.pose6d[..., 1:, :]], dim=-2)
-                local = (posed_joints(b, local6d, bt.trans * s, bt.beta) - gt).pow(2).sum(-1).mean()
-                loss = loss + a.local_weight * local
+            loss = code_fit_loss(b, dec, bt.pose6d, bt.trans, bt.beta, s, gt, a.local_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -84,6 +84,10 @@ def test_evaluate_prior_on_the_synthetic_body(trained, tmp_path, capsys):
     assert main([*argv, "--body", "synthetic"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert np.isfinite(res["mpjpe_mm"]).all()
+    assert main([*argv, "--body", "synthetic", "--fit-steps", "20"]) == 0  # the codes fitted: nearer
+    fitted = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert fitted["mpjpe_mm"][0] < res["mpjpe_mm"][0]
+    _refused([*argv, "--body", "synthetic", "--fit-steps", "-1"], capsys, "fit steps must be >= 0")
     _refused(argv, capsys, "synthetic-tiny")  # the prior is not on Anny
     _refused(["evaluate", "prior", "--motions", str(SAMPLE), "--body", "synthetic"], capsys, "shipped prior is on Anny")
     png = tmp_path / "fig4.png"

@@ -500,3 +500,71 @@ def test_evaluate_prior_with_height_ref_ignores_the_root_height(anny_decimated):
         meta = prior_meta(cfg, Normalisation(canonical_heading=True, height_ref=ref), body, "test", 0)
         a, b = (evaluate_prior(model, meta, [x], body, durations=(1.5,)) for x in (m, lifted))
         assert (abs(a["mpjpe_mm"][0] - b["mpjpe_mm"][0]) < 1e-3) == same, (ref, a["mpjpe_mm"], b["mpjpe_mm"])
+
+
+def _random_motion(body, n: int, seed: int):
+    from primocap.data.motion import Motion
+
+    g = torch.Generator().manual_seed(seed)
+    rot = axis_angle_to_rotmat(torch.randn(n, body.num_joints, 3, generator=g) * 0.3).numpy()
+    trans = np.cumsum(np.full((n, 3), [0.01, 0.005, 0.0], np.float32), 0) + np.float32([0, 0, 0.9])
+    return Motion(
+        timestamps=np.arange(n) / 30.0,
+        rotations=rot,
+        trans=trans.astype(np.float32),
+        shape=np.zeros(body.shape_dim, np.float32),
+        joint_names=body.joint_names,
+        body_id=body.body_id,
+    )
+
+
+def test_fitted_codes_decode_nearer_the_motion(anny_decimated):
+    """fit_codes: 0 steps are the encoder's means; steps lower the fitting loss (against a
+    naive reference of it) and move neither the model's weights nor their gradients; evaluate
+    with fit steps is nearer the motion than the auto-encoding; negative steps are refused."""
+    from primocap.errors import PrimocapError
+    from primocap.evaluate.prior_eval import evaluate_prior, window_batch
+    from primocap.model.checkpoint import prior_meta
+    from primocap.model.fit import code_fit_loss, fit_codes
+    from primocap.model.prior import MotionPrior
+
+    body = anny_decimated
+    cfg = preset("tiny", num_joints=len(body.modelled_indices), shape_dim=body.shape_dim)
+    torch.manual_seed(0)
+    model = MotionPrior(cfg).eval()
+    norm = Normalisation(canonical_heading=True, height_ref=0.85)
+    m = _random_motion(body, 45, seed=4)
+    p6, tr, t, beta, _ = window_batch(m, 0.0, 1.5, body.modelled_indices, norm)
+    s = norm.trans_scale
+    with torch.no_grad():  # as fit_codes reads it (a transformer without gradients takes its fast path)
+        mu = model.encoder(p6, tr, t)[0]
+    assert torch.equal(fit_codes(model, body, p6, tr, t, beta, s, 0), mu)
+    # a motion the decoder can hold exactly (codes beside the encoder's): the fit gets near it
+    with torch.no_grad():
+        held = model.decoder(mu + 0.5 * torch.randn(mu.shape, generator=torch.Generator().manual_seed(5)), beta, t)
+    p6, tr = held.pose6d, held.trans
+    with torch.no_grad():
+        mu = model.encoder(p6, tr, t)[0]
+    before = [p.detach().clone() for p in model.parameters()]
+    z = fit_codes(model, body, p6, tr, t, beta, s, 60, lr=0.05)
+    assert all(torch.equal(a, p) for a, p in zip(before, model.parameters()))
+    assert all(p.grad is None for p in model.parameters()) and not z.requires_grad
+    target = posed_joints(body, p6, tr * s, beta)
+
+    def naive(z):  # the loss written out: global joints, then with the true root put back
+        with torch.no_grad():
+            dec = model.decoder(z, beta, t)
+            g = posed_joints(body, dec.pose6d, dec.trans * s, beta)
+            lp6 = torch.cat([p6[..., :1, :], dec.pose6d[..., 1:, :]], dim=-2)
+            lo = posed_joints(body, lp6, tr * s, beta)
+            return float(((g - target) ** 2).sum(-1).mean() + ((lo - target) ** 2).sum(-1).mean())
+
+    with torch.no_grad():
+        got = float(code_fit_loss(body, model.decoder(mu, beta, t), p6, tr, beta, s, target))
+    assert got == pytest.approx(naive(mu), rel=1e-5)
+    assert naive(z) < 0.3 * naive(mu), (naive(z), naive(mu))
+    meta = prior_meta(cfg, norm, body, "test", 0)
+    plain, fitted = (evaluate_prior(model, meta, [m], body, durations=(1.5,), fit_steps=k) for k in (0, 20))
+    assert fitted["mpjpe_mm"][0] < plain["mpjpe_mm"][0], (fitted, plain)
+    with pytest.raises(PrimocapError, match="fit steps"):
+        fit_codes(model, body, p6, tr, t, beta, s, -1)

@@ -105,6 +105,10 @@ class EvaluatePriorCmd:
     """Comma-separated window durations in seconds."""
     max_windows: int = 8
     """Windows per motion and duration."""
+    fit_steps: int = 0
+    """Steps of fitting each window's latent codes to its joints (Adam, the decoder fixed) before
+    decoding: what the decoder can hold, beside what the encoder finds (0: the encoder's codes,
+    the auto-encoding error)."""
     json: bool = False
     plot: Path | None = None
     """Write the MPJPE-vs-duration curve to this PNG."""
@@ -132,7 +136,7 @@ class EvaluatePriorCmd:
         if not durations or min(durations) <= 0:
             raise PrimocapError("--durations must be positive")
         motions = _motions(self.motions, self.data, body)
-        res = evaluate_prior(model, meta, motions, body, durations, self.max_windows)
+        res = evaluate_prior(model, meta, motions, body, durations, self.max_windows, self.fit_steps)
         if self.plot:
             plot_curve(res, self.plot, force=self.force)
         if self.json:

@@ -1,7 +1,8 @@
 """Evaluate a motion prior by auto-encoding held-out motions (paper Fig. 4).
 
 For each duration, cut non-overlapping windows from every motion, encode all their frames with
-the parametric encoder (posterior mean), decode at the same timestamps, and report the mean
+the parametric encoder (posterior mean; with ``fit_steps``, those codes then fitted to the
+window's joints: :func:`primocap.model.fit.fit_codes`), decode at the same timestamps, and report the mean
 per-joint position error (mm) over all body joints (unmodelled joints at rest on both sides).
 Windows longer than the training range are "virtually accelerated": time is always normalised
 to [0, 1] per window, as in the paper.
@@ -16,6 +17,7 @@ from primocap.body.metrics import motion_errors
 from primocap.data.motion import Motion
 from primocap.geometry.rotations import rotmat_to_6d
 from primocap.model.config import Normalisation
+from primocap.model.fit import fit_codes
 
 DEFAULT_DURATIONS = (0.2, 0.5, 1, 2, 3, 4, 5, 6, 8)
 
@@ -47,11 +49,18 @@ def window_starts(motion: Motion, duration: float, max_windows: int) -> tuple[np
 
 @torch.no_grad()
 def evaluate_prior(
-    model, meta: dict, motions: list[Motion], body, durations=DEFAULT_DURATIONS, max_windows: int = 8
+    model,
+    meta: dict,
+    motions: list[Motion],
+    body,
+    durations=DEFAULT_DURATIONS,
+    max_windows: int = 8,
+    fit_steps: int = 0,
 ) -> dict:
     """-> {"durations", "mpjpe_mm", "local_mm", "root_mm", "root_deg", "windows"}: one entry per
     duration, each error the mean over windows (NaN where no motion is long enough); see
-    :func:`primocap.body.metrics.motion_errors`."""
+    :func:`primocap.body.metrics.motion_errors`. ``fit_steps``: steps of fitting each window's
+    codes to its joints before decoding (0: the encoder's codes, the auto-encoding error)."""
     norm = Normalisation(**{k: v for k, v in meta["normalisation"].items()})
     modelled = body.modelled_indices
     keys = ("mpjpe_mm", "local_mm", "root_mm", "root_deg")
@@ -64,8 +73,8 @@ def evaluate_prior(
                 p6, tr, t, beta, idx = window_batch(m, float(s), dm, modelled, norm)
                 if p6.shape[1] < 2:
                     continue
-                dec, _, _ = model(p6, tr, t, beta, sample=False)
                 sc = norm.trans_scale
+                dec = model.decoder(fit_codes(model, body, p6, tr, t, beta, sc, fit_steps), beta, t)
                 rows.append(motion_errors(body, dec.pose6d, dec.trans * sc, p6, tr * sc, beta))
         res["durations"].append(float(d))
         for k in keys:
