@@ -668,6 +668,43 @@ def test_capture_several_windows(models, seq, _dec, _full):
     assert np.abs(np.diff(res.trans, axis=0)).max() < 0.5
 
 
+def test_capture_windows_side_by_side_as_one_after_another(models, seq, _dec, _full):
+    """With two threads the windows (and a lone window's patches) are fitted side by side, each
+    on one thread: the capture is the one-thread capture (no state shared), to rounding (the
+    decoding after the fits, and a lone window's own fit, run on two threads)."""
+    prior, enc, norm, _ = models
+    t_out = output_timestamps(seq, 30.0, None)
+    n = torch.get_num_threads()
+    # several windows; one window and its patches
+    for window_s, patch, tol in ((0.8, 1.3, 1e-6), (10.0, 1.01, 1e-4)):
+        s = CaptureSettings(
+            iters=2,
+            refine_iters=2,
+            flip_probe_iters=1,
+            window_s=window_s,
+            overlap_s=0.3,
+            surface_samples=300,
+            fit_points=100,
+            patch_ratio=patch,
+            patch_min_s=0.2,
+            patch_window_s=(0.6, 0.9),
+            patch_gain=0.0,
+        )
+        runs = []
+        try:
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                runs.append(capture(seq, prior, enc, norm, _dec, _full, s, t_out, progress=False))
+        finally:
+            torch.set_num_threads(n)
+        a, b = runs
+        assert len(a.window_starts) == len(b.window_starts) >= (3 if window_s < 1 else 1)
+        np.testing.assert_allclose(a.rotations, b.rotations, atol=tol)
+        np.testing.assert_allclose(a.trans, b.trans, atol=tol)
+        np.testing.assert_allclose(a.patches, b.patches, atol=tol)
+        assert len(a.patches) == (0 if window_s < 1 else 1) and a.chamfer_mm == pytest.approx(b.chamfer_mm, rel=100 * tol)
+
+
 def test_capture_deterministic(models, seq, _dec, _full):
     prior, enc, norm, _ = models
     s = CaptureSettings(iters=1, refine_iters=1, surface_samples=300, fit_points=100)
@@ -1632,7 +1669,14 @@ def test_patch_weights_ramp_only_at_inner_ends():
 def test_fit_patch_fits_the_poor_stretch_with_the_windows_body_shape(models, seq, _dec):
     """The last 0.8 s fit twice as badly: the patch spans them and the frame before, keeps the
     window's shape through its fit, and takes over at that frame; a flat cost gives no patch."""
-    from primocap.capture.capture import WindowFit, fit_patch
+    from primocap.capture.capture import WindowFit, finish_patch, plan_patch
+
+    def fit_patch(f, cost, make_fit, s, seq, length):
+        g = plan_patch(f, cost, make_fit, s, seq, length)
+        if g is not None:
+            g.optimise()
+            finish_patch(f, g, s, seq)
+        return g
 
     prior, enc, norm, _ = models
     s = CaptureSettings(iters=2, refine_iters=1, flip_probe_iters=1, surface_samples=300, fit_points=100)
@@ -1647,10 +1691,10 @@ def test_fit_patch_fits_the_poor_stretch_with_the_windows_body_shape(models, seq
     f.optimise()
     with torch.no_grad():
         f.beta.add_(0.3)  # a shape of its own, which the patch must keep
-    assert fit_patch(f, np.ones(seq.num_frames), make_fit, s, seq, None, 0.6) is None
+    assert fit_patch(f, np.ones(seq.num_frames), make_fit, s, seq, 0.6) is None
     cost = np.ones(seq.num_frames)
     cost[-8:] = 2.0
-    g = fit_patch(f, cost, make_fit, s, seq, None, 0.6)
+    g = fit_patch(f, cost, make_fit, s, seq, 0.6)
     assert g.t_a == pytest.approx(t[-9]) and g.t_a + g.dur == pytest.approx(t[-1])
     np.testing.assert_array_equal(g.idx, np.arange(seq.num_frames - 9, seq.num_frames))
     assert g.shape_fixed and torch.equal(g.beta, f.beta)
@@ -1659,3 +1703,25 @@ def test_fit_patch_fits_the_poor_stretch_with_the_windows_body_shape(models, seq
     # inside the patch) to the input's end
     assert g.blend == pytest.approx((t[-9], t[-1]))
     assert g.fit_pad is None  # its points are dropped once it is scored
+
+
+def test_side_by_side_keeps_order_threads_and_errors():
+    """side_by_side: results in the items' order, each job on one intra-op thread when there
+    are more, the thread count restored after (an exception too), one item run in place."""
+    from primocap.runtime import side_by_side
+
+    n = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert side_by_side(lambda x: (x * x, torch.get_num_threads()), [3, 1, 2]) == [(9, 1), (1, 1), (4, 1)]
+        assert torch.get_num_threads() == 2
+        assert side_by_side(lambda x: torch.get_num_threads(), [0]) == [2]
+
+        def boom(x):
+            raise PrimocapError(f"job {x}")
+
+        with pytest.raises(PrimocapError, match="job"):
+            side_by_side(boom, [1, 2])
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(n)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import functools
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -43,3 +44,20 @@ def native_bf16() -> bool:
     except OSError:
         return False
     return any(f in flags.split() for f in ("avx512_bf16", "amx_bf16"))
+
+
+def side_by_side(fn: Callable, items: Sequence) -> list:
+    """``[fn(x) for x in items]``, the items run side by side on torch's intra-op threads: with
+    n > 1 of them and more than one item, on min(n, len(items)) Python threads, each op then on
+    one thread (restored after). For independent jobs of many small ops, such as the fits of a
+    capture, whose ops gain little from a second thread each. Results in order; the first
+    exception raised is re-raised."""
+    n = torch.get_num_threads()
+    if n <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(min(n, len(items))) as pool:
+            return list(pool.map(fn, items))
+    finally:
+        torch.set_num_threads(n)

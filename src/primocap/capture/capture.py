@@ -46,6 +46,7 @@ from primocap.geometry.scene import Plane
 from primocap.io.pointclouds import PointCloudSequence
 from primocap.model.config import Normalisation
 from primocap.model.pointnet import cloud_centre
+from primocap.runtime import side_by_side
 
 
 @dataclass
@@ -948,24 +949,18 @@ def patch_weights_of(g: WindowFit, t: np.ndarray, seq) -> np.ndarray:
     return patch_weights(t, *g.blend, g.patch_ramps, seq.timestamps[0], seq.timestamps[-1])
 
 
-def fit_patch(
-    f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq, bar, length: float
-) -> WindowFit | None:
-    """Fit window ``f``'s poorest stretch again (:func:`poor_stretch` of its per-frame fitted
-    Chamfer ``cost``) in a window of ``length`` seconds (``make_fit(frames, a, b)`` -> an unfitted
-    :class:`WindowFit`, fitted here with ``f``'s body shape) -> that fit, its ``patch_gain`` the
-    fraction by which it lowers the fitted Chamfer of its frames against ``f`` (both on the patch's
-    points, weighted as blended); None where there is no such stretch or no room for a patch.
-    The patch is blended in over ``blend`` (seconds): from the frame before the stretch where its
-    body is nearest the first fit's (a frame spacing's ramp centred there), and back likewise
-    after it (where the stretch does not reach the patch's end)."""
+def plan_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq, length: float) -> WindowFit | None:
+    """The patch of window ``f``'s poorest stretch (:func:`poor_stretch` of its per-frame fitted
+    Chamfer ``cost``) in a window of ``length`` seconds, unfitted, with ``f``'s body shape
+    (``make_fit(frames, a, b)`` -> an unfitted :class:`WindowFit`; the stretch's end times are
+    ``g.stretch``); None where there is no such stretch or no room for a patch. The patch reaches
+    a frame beyond each end of the stretch (inside the window), so the first fit can hand over to
+    it where it still fits, before (and after) the stretch."""
     t = seq.timestamps[f.idx]
     run = poor_stretch(t, cost, s.patch_ratio, s.patch_min_s)
     if run is None:
         return None
     t0, t1 = float(t[run[0]]), float(t[run[1]])
-    # the patch reaches a frame beyond each end of the stretch (inside the window), so the first
-    # fit can hand over to it where it still fits, before (and after) the stretch
     dt = float(np.median(np.diff(t)))
     b = f.t_a + f.dur
     span = patch_span(f.t_a, b, max(t0 - dt, f.t_a), min(t1 + dt, b), length)
@@ -978,10 +973,20 @@ def fit_patch(
     with torch.no_grad():  # the body's shape stays the window's: the capture decodes one body
         g.beta.copy_(f.beta)
     g.shape_fixed = True
-    if bar is not None:  # beyond the planned total
-        bar.total += sum(stage_steps(s, len(g.starts), probe_combinations(g.body, s)).values())
-    g.optimise(bar)
-    ts = seq.timestamps[idx]
+    g.stretch, g.span = (t0, t1), span
+    return g
+
+
+def finish_patch(f: WindowFit, g: WindowFit, s: CaptureSettings, seq) -> WindowFit:
+    """Patch ``g`` of window ``f`` (:func:`plan_patch`), fitted -> ``g`` with its ``blend`` span
+    (seconds) and ramps, and its ``patch_gain``: the fraction by which it lowers the fitted Chamfer
+    of its frames against ``f`` (both on the patch's points, weighted as blended). The patch is
+    blended in from the frame before the stretch where its body is nearest the first fit's (a
+    frame spacing's ramp centred there), and back likewise after it (where the stretch does not
+    reach the patch's end)."""
+    (t0, t1), span = g.stretch, g.span
+    ts = seq.timestamps[g.idx]
+    dt = float(np.median(np.diff(seq.timestamps[f.idx])))
     with torch.no_grad():  # the hand-overs: where the two fits agree best, outside the stretch
         bodies = [
             h.body(f.beta[None], *h.decode(torch.as_tensor((ts - h.t_a) / h.dur, dtype=torch.float32))).vertices
@@ -1120,40 +1125,56 @@ def capture(
         unit="it",
         disable=True if not progress or total_iters == 0 else None,
     )
-    gen = torch.Generator().manual_seed(s.seed)
     fits, init, final, hist = [], [], [], []
 
-    # one window at a time: its points are dropped once it is fitted, so what capture adds to
-    # the input grows far slower than the input (benchmarks/bench_memory.py)
     def make_fit(idx, a, b) -> WindowFit:
         f = WindowFit(prior, encoder, body, norm, seq, idx, a, b, s, floor)
         f.idx = idx
         return f
 
-    patches: list[WindowFit] = []  # shorter windows fitted again over a poor stretch (patch_ratio)
-    for (a, b), idx in zip(windows, frames):
+    def fit_window(job) -> tuple:
+        """Fit one window and its patch -> (fit, Chamfer before and after (mm), history, patch or None)."""
+        k, (a, b), idx = job
+        wgen = torch.Generator().manual_seed(s.seed + 1000 * k)  # the reported Chamfer's samples
         f = make_fit(idx, a, b)
-        init.append(f.chamfer_mm(body_full, gen))
-        hist.append(f.optimise(bar))
-        final.append(f.chamfer_mm(body_full, gen) if total_iters else init[-1])
+        before = f.chamfer_mm(body_full, wgen)
+        h = f.optimise(bar)
+        after = f.chamfer_mm(body_full, wgen) if total_iters else before
+        best = None  # a patch of each length; the one whose blend fits the window's points best
         if s.patch_ratio > 0 and total_iters:
             with torch.no_grad():
                 cost = f.chamfer_per_frame(torch.Generator().manual_seed(s.seed)).double().numpy()
-            best = None  # a patch of each length; the one whose blend fits the window's points best
-            for length in s.patch_window_s:
-                g = fit_patch(f, cost, make_fit, s, seq, bar, length)
-                if g is None or g.patch_gain < s.patch_gain:
+            planned = [g for g in (plan_patch(f, cost, make_fit, s, seq, L) for L in s.patch_window_s) if g]
+            if bar is not None:  # beyond the planned total
+                bar.total += sum(
+                    sum(stage_steps(s, len(g.starts), probe_combinations(g.body, s)).values()) for g in planned
+                )
+            side_by_side(lambda g: g.optimise(bar), planned)  # the patches' fits are independent
+            for g in planned:
+                finish_patch(f, g, s, seq)
+                if g.patch_gain < s.patch_gain:
                     continue
                 r = patch_weights_of(g, seq.timestamps[idx], seq)
                 c = f.chamfer_mm(body_full, torch.Generator().manual_seed(s.seed), g, r)
                 if best is None or c < best[1]:
                     best = (g, c)
-            if best is not None:
-                patches.append(best[0])
-                final[-1] = best[1]
         f.release()
-        fits.append(f)
         return_freed_memory()
+        return f, before, h, after if best is None else best[1], None if best is None else best[0]
+
+    # windows side by side (as many as torch has threads; a lone window's patches side by side),
+    # each dropping its points once fitted, so that what capture adds to the input grows far
+    # slower than the input (benchmarks/bench_memory.py)
+    jobs, side = [(k, w, idx) for k, (w, idx) in enumerate(zip(windows, frames))], max(1, torch.get_num_threads())
+    patches: list[WindowFit] = []  # shorter windows fitted again over a poor stretch (patch_ratio)
+    for j in range(0, len(jobs), side):
+        for f, before, h, after, patch in side_by_side(fit_window, jobs[j : j + side]):
+            fits.append(f)
+            init.append(before)
+            hist.append(h)
+            final.append(after)
+            if patch is not None:
+                patches.append(patch)
     bar.close()
     nfr = np.array([len(f.idx) for f in fits], dtype=np.float64)
     shape = (
