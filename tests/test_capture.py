@@ -1516,15 +1516,17 @@ def test_front_back_recheck_decides_a_near_tie(_dec, monkeypatch):
     assert calls == [20, 20, 20] and len(h) == 20 and torch.equal(f.z0, f.starts[0][0])
 
 
-def _scripted_fit(monkeypatch, prior, enc, body, seq, s, probe_scores, final_scores, check_probe=None):
+def _scripted_fit(monkeypatch, prior, enc, body, seq, s, probe_scores, final_scores, check_probe=None, patch=False):
     """Run a window's stages with scripted Chamfers: each optimiser run returns the next of
     ``probe_scores`` (then 1.0) and marks z with its call number; each ``fit_score`` is the next
     of ``final_scores``. -> (the fit, the step count of every run, the state after the last
-    stage, z's mark before the refinement's last steps). ``check_probe(f)`` runs after the probe."""
+    stage, z's mark before the refinement's last steps). ``check_probe(f)`` runs after the probe;
+    ``patch``: the window is a patch."""
     from primocap.capture.capture import FitState, WindowFit, confirm_orientation, fit_latent, refine, settle
 
     t_a, t_b = float(seq.timestamps[0]), float(seq.timestamps[-1])
     f = WindowFit(prior, enc, body, Normalisation(), seq, np.arange(seq.num_frames), t_a, t_b, s)
+    f.is_patch = patch
     calls, finals = [], list(final_scores)
 
     def run(self, opt, iters, gen, bar, decay=1.0, average=0.0, span=None):
@@ -1550,8 +1552,8 @@ def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec,
     ``flip_confirm_margin`` the best start facing the other way is carried through the latent
     fit and the refinement's first steps as well, ends them nearer its points and is kept (the
     refinement's last steps are its own), with the margin of that comparison and every variable of
-    its own fit. With the confirmation off, or a margin above it, the probe's choice stands and
-    nothing more runs."""
+    its own fit. With the confirmation off, or a margin above it, or in a patch (unless
+    ``patch_confirm``), the probe's choice stands and nothing more runs."""
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.model.config import preset
     from primocap.model.prior import MotionPrior
@@ -1561,11 +1563,11 @@ def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec,
     seq, _ = synthesize(_static_motion(_dec, 0.0), _dec, SynthSettings(points=100, fps=10.0, duration=1.0, seed=0))
     enc = _encoder_reading(prior, 0.5, (0.0, 0.0))
 
-    def fit(probe_scores, final_scores, **kw):
+    def fit(probe_scores, final_scores, patch=False, **kw):
         s = CaptureSettings(
             headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, swap_limbs=(), **kw
         )
-        return _scripted_fit(monkeypatch, prior, enc, _dec, seq, s, probe_scores, final_scores)
+        return _scripted_fit(monkeypatch, prior, enc, _dec, seq, s, probe_scores, final_scores, patch=patch)
 
     # starts: reading 1 (facing h), reading 2 (h + pi), reading 1 turned round (h + pi); the
     # probe: 10, 12, 13 mm -> reading 1 by 20 %; its latent fit and the refinement's first 5 steps
@@ -1583,6 +1585,10 @@ def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec,
     assert calls == [20, 20, 20, 20, 5, 5] and f.orientation_margin == pytest.approx(0.2)
     f, calls, st, mark = fit([10.0, 20.0, 30.0], [])  # won by 100 %: no confirmation
     assert calls == [20, 20, 20, 20, 5, 5] and f.orientation_margin == pytest.approx(1.0)
+    f, calls, st, mark = fit([10.0, 12.0, 13.0], [], patch=True)  # a patch: none by default
+    assert calls == [20, 20, 20, 20, 5, 5] and f.orientation_margin == pytest.approx(0.2)
+    f, calls, st, mark = fit([10.0, 12.0, 13.0], [9.0, 6.0], patch=True, patch_confirm=True)
+    assert calls == [20, 20, 20, 20, 5, 20, 5, 5] and torch.equal(f.z0, f.starts[1][0])
 
 
 def test_quarter_turn_readings_carry_every_close_facing_through_the_confirmation(_dec, monkeypatch):
@@ -1697,7 +1703,7 @@ def test_fit_patch_fits_the_poor_stretch_with_the_windows_body_shape(models, seq
     g = fit_patch(f, cost, make_fit, s, seq, 0.6)
     assert g.t_a == pytest.approx(t[-9]) and g.t_a + g.dur == pytest.approx(t[-1])
     np.testing.assert_array_equal(g.idx, np.arange(seq.num_frames - 9, seq.num_frames))
-    assert g.shape_fixed and torch.equal(g.beta, f.beta)
+    assert g.shape_fixed and g.is_patch and not f.is_patch and torch.equal(g.beta, f.beta)
     assert g.patch_ramps == pytest.approx((0.1, 0.1)) and np.isfinite(g.patch_gain)
     # blended in from the frame before the stretch (the only one: its ramp centred there, kept
     # inside the patch) to the input's end

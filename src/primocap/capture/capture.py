@@ -206,6 +206,7 @@ class WindowFit:
         self.z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim, requires_grad=True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
         self.shape_fixed = False  # a patch keeps the shape of the window it patches (one body is decoded)
+        self.is_patch = False  # a window fitted again over another's poor stretch (plan_patch)
         self.t_mid = float(self.t_in.mean())
         self.offset = torch.zeros(2, 3, requires_grad=True)  # the path's shift and its drift over the window (m)
         self.yaw = torch.zeros(1, requires_grad=True)  # global turn about the vertical through the centre
@@ -764,16 +765,17 @@ def refine(f: WindowFit, st: FitState, bar) -> FitState:
 
 
 def confirm_orientation(f: WindowFit, st: FitState, bar) -> FitState:
-    """Stage 4 (beyond the paper): each runner-up facing of the front/back probe (the best start
-    of each other facing) that the kept one beat by less than ``flip_confirm_margin`` goes
-    through the latent fit and the first steps of the refinement too, from where its probe left
-    it, and the facing then nearest its points (:meth:`WindowFit.fit_score`) is kept; the margin
-    becomes that of this comparison (the best against the next). A wrong facing can lead after
-    the latent fit and fall behind once the residual lets both fit."""
+    """Stage 4 (beyond the paper; in a patch only with ``patch_confirm``): each runner-up facing
+    of the front/back probe (the best start of each other facing) that the kept one beat by less
+    than ``flip_confirm_margin`` goes through the latent fit and the first steps of the
+    refinement too, from where its probe left it, and the facing then nearest its points
+    (:meth:`WindowFit.fit_score`) is kept; the margin becomes that of this comparison (the best
+    against the next). A wrong facing can lead after the latent fit and fall behind once the
+    residual lets both fit."""
     s = f.s
     rivals = [(k, r) for k, r, m in f.rivals if m < s.flip_confirm_margin]
     f.rivals = []
-    if not rivals or s.iters == 0:
+    if not rivals or s.iters == 0 or (f.is_patch and not s.patch_confirm):
         return st
     fits = [(f.fit_score(), f._full_state(), st)]
     for k, rival in rivals:
@@ -972,7 +974,7 @@ def plan_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq
     g = make_fit(idx, *span)
     with torch.no_grad():  # the body's shape stays the window's: the capture decodes one body
         g.beta.copy_(f.beta)
-    g.shape_fixed = True
+    g.shape_fixed = g.is_patch = True
     g.stretch, g.span = (t0, t1), span
     return g
 

@@ -135,6 +135,10 @@ class CaptureSettings:
     would be most of it); of those that pass ``patch_gain``, the one whose blend fits the window's
     points best is kept. A short patch fits a short stretch on its own, a longer one keeps to the
     prior's shortest training windows (2 s); each won on one clip (docs/experiments.md)."""
+    patch_confirm: bool = False
+    """Whether the patch windows also run the front/back confirmation (``flip_confirm_margin``):
+    on the sample clip's patched windows it changed no patch and took 11 % of the time
+    (docs/experiments.md)."""
     patch_gain: float = 0.1
     """The fraction by which the patch must lower the fitted Chamfer of its frames (weighted as
     it is blended in) to be kept."""
