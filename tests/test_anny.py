@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import roma
@@ -380,3 +382,34 @@ def test_identity_pose_helper(anny_decimated):
     P[0, 0, 0, 0] = 5.0  # a fresh tensor, not a view of a shared eye
     assert anny_decimated.identity_pose(1)[0, 0, 0, 0] == 1.0
     np.testing.assert_allclose(P[1].numpy(), np.broadcast_to(np.eye(3), (31, 3, 3)))
+
+
+def test_skinning_kernel_built_once_skins_as_a_fresh_one(anny_decimated):
+    """The warp skinning kernel is built once per arguments (cached): a skinning then gives the
+    vertices and gradients of one with a freshly built kernel."""
+    import anny.skinning.warp_skinning as ws
+
+    body = anny_decimated
+    g = torch.Generator().manual_seed(0)
+    R = roma.rotvec_to_rotmat(torch.randn(3, body.num_joints, 3, generator=g) * 0.3)
+    R.requires_grad_(True)
+    tr = torch.zeros(3, 3)
+    beta = torch.zeros(1, body.shape_dim)
+
+    def skin():
+        R.grad = None
+        V = body(beta, R, tr).vertices
+        V.pow(2).sum().backward()
+        return V.detach(), R.grad.clone()
+
+    V1, G1 = skin()
+    hits = ws.get_kernel.cache_info().hits
+    V2, G2 = skin()
+    assert ws.get_kernel.cache_info().hits > hits  # built once
+    fresh = ws.get_kernel.__wrapped__
+    try:
+        ws.get_kernel = fresh  # a kernel built anew at every call, as Anny does
+        V3, G3 = skin()
+    finally:
+        ws.get_kernel = functools.cache(fresh)
+    assert torch.equal(V1, V2) and torch.equal(V1, V3) and torch.equal(G1, G3)

@@ -30,6 +30,7 @@ seconds.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 from pathlib import Path
@@ -68,6 +69,13 @@ with contextlib.redirect_stdout(io.StringIO()):
         warp.config.log_level = getattr(warp, "LOG_WARNING", 30)
         warp.init()
 from anny.models.rigged_model import RiggedModelWithLinearBlendShapes  # noqa: E402
+
+# Anny's warp skinning builds its kernel anew at every call (warp walks and hashes the kernel's
+# source each time: a third of a 40-frame skinning's forward and backward on CPU), though the
+# kernel depends on its arguments only (bone count, dtypes): built once per arguments instead
+_skin = anny.skinning.warp_skinning
+if not hasattr(_skin.get_kernel, "cache_info"):
+    _skin.get_kernel = functools.cache(_skin.get_kernel)
 
 from primocap.body.base import BodyModel, BodyOutput
 from primocap.errors import PrimocapError
