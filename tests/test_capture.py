@@ -702,7 +702,9 @@ def test_capture_windows_side_by_side_as_one_after_another(models, seq, _dec, _f
         np.testing.assert_allclose(a.rotations, b.rotations, atol=tol)
         np.testing.assert_allclose(a.trans, b.trans, atol=tol)
         np.testing.assert_allclose(a.patches, b.patches, atol=tol)
-        assert len(a.patches) == (0 if window_s < 1 else 1) and a.chamfer_mm == pytest.approx(b.chamfer_mm, rel=100 * tol)
+        assert len(a.patches) == (0 if window_s < 1 else 1) and a.chamfer_mm == pytest.approx(
+            b.chamfer_mm, rel=100 * tol
+        )
 
 
 def test_capture_deterministic(models, seq, _dec, _full):

@@ -469,45 +469,14 @@ def test_clip_groups_and_balanced_weights():
     np.testing.assert_allclose(half / half.sum(), np.sqrt([800, 100, 100]) / np.sqrt([800, 100, 100]).sum())
 
 
-def test_evaluate_prior_with_height_ref_ignores_the_root_height(anny_decimated):
-    """Under height_ref a motion lifted by 0.6 m is auto-encoded exactly as the original (the
-    move is outside the code); with absolute heights the lift changes the result."""
-    from dataclasses import replace
-
-    from primocap.data.motion import Motion
-    from primocap.evaluate.prior_eval import evaluate_prior
-    from primocap.model.checkpoint import prior_meta
-    from primocap.model.prior import MotionPrior
-
-    body = anny_decimated
-    cfg = preset("tiny", num_joints=len(body.modelled_indices), shape_dim=body.shape_dim)
-    torch.manual_seed(0)
-    model = MotionPrior(cfg).eval()
-    n = 60
-    g = torch.Generator().manual_seed(3)
-    rot = axis_angle_to_rotmat(torch.randn(n, body.num_joints, 3, generator=g) * 0.2).numpy()
-    trans = np.cumsum(np.full((n, 3), [0.01, 0.0, 0.0], np.float32), 0) + np.float32([0, 0, 0.9])
-    m = Motion(
-        timestamps=np.arange(n) / 30.0,
-        rotations=rot,
-        trans=trans.astype(np.float32),
-        shape=np.zeros(body.shape_dim, np.float32),
-        joint_names=body.joint_names,
-        body_id=body.body_id,
-    )
-    lifted = replace(m, trans=(trans + np.float32([0, 0, 0.6])).astype(np.float32))
-    for ref, same in ((0.85, True), (None, False)):
-        meta = prior_meta(cfg, Normalisation(canonical_heading=True, height_ref=ref), body, "test", 0)
-        a, b = (evaluate_prior(model, meta, [x], body, durations=(1.5,)) for x in (m, lifted))
-        assert (abs(a["mpjpe_mm"][0] - b["mpjpe_mm"][0]) < 1e-3) == same, (ref, a["mpjpe_mm"], b["mpjpe_mm"])
-
-
-def _random_motion(body, n: int, seed: int):
+def _random_motion(body, n: int, seed: int, scale: float = 0.3, step=(0.01, 0.005, 0.0)):
+    """A 30 fps motion of ``n`` frames: joint rotations of random axis-angles (``scale`` rad),
+    the root 0.9 m up moving by ``step`` metres a frame."""
     from primocap.data.motion import Motion
 
     g = torch.Generator().manual_seed(seed)
-    rot = axis_angle_to_rotmat(torch.randn(n, body.num_joints, 3, generator=g) * 0.3).numpy()
-    trans = np.cumsum(np.full((n, 3), [0.01, 0.005, 0.0], np.float32), 0) + np.float32([0, 0, 0.9])
+    rot = axis_angle_to_rotmat(torch.randn(n, body.num_joints, 3, generator=g) * scale).numpy()
+    trans = np.cumsum(np.full((n, 3), step, np.float32), 0) + np.float32([0, 0, 0.9])
     return Motion(
         timestamps=np.arange(n) / 30.0,
         rotations=rot,
@@ -516,6 +485,27 @@ def _random_motion(body, n: int, seed: int):
         joint_names=body.joint_names,
         body_id=body.body_id,
     )
+
+
+def test_evaluate_prior_with_height_ref_ignores_the_root_height(anny_decimated):
+    """Under height_ref a motion lifted by 0.6 m is auto-encoded exactly as the original (the
+    move is outside the code); with absolute heights the lift changes the result."""
+    from dataclasses import replace
+
+    from primocap.evaluate.prior_eval import evaluate_prior
+    from primocap.model.checkpoint import prior_meta
+    from primocap.model.prior import MotionPrior
+
+    body = anny_decimated
+    cfg = preset("tiny", num_joints=len(body.modelled_indices), shape_dim=body.shape_dim)
+    torch.manual_seed(0)
+    model = MotionPrior(cfg).eval()
+    m = _random_motion(body, 60, seed=3, scale=0.2, step=(0.01, 0.0, 0.0))
+    lifted = replace(m, trans=(m.trans + np.float32([0, 0, 0.6])).astype(np.float32))
+    for ref, same in ((0.85, True), (None, False)):
+        meta = prior_meta(cfg, Normalisation(canonical_heading=True, height_ref=ref), body, "test", 0)
+        a, b = (evaluate_prior(model, meta, [x], body, durations=(1.5,)) for x in (m, lifted))
+        assert (abs(a["mpjpe_mm"][0] - b["mpjpe_mm"][0]) < 1e-3) == same, (ref, a["mpjpe_mm"], b["mpjpe_mm"])
 
 
 def test_fitted_codes_decode_nearer_the_motion(anny_decimated):
