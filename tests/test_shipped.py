@@ -199,3 +199,23 @@ def test_shipped_prior_loads_and_decodes(anny_decimated):
         )
         dec = prior.decoder(mu, torch.zeros(1, prior.cfg.shape_dim), torch.linspace(0, 1, n)[None])
     assert torch.isfinite(dec.pose6d).all() and dec.seg_pose6d.shape[1] == 4
+
+
+@pytest.mark.slow
+def test_shipped_prior_holds_the_sample_clip_better_with_fitted_codes(anny_decimated):
+    """On the shipped sample clip (another skeleton than the training data's), 25 steps of
+    fitting the codes take a quarter off the shipped prior's 4 s auto-encoding error (global;
+    measured 120 -> 70 mm) and a tenth off its local error (52 -> 41 mm)."""
+    from primocap.data.load import load_motion_any
+    from primocap.evaluate.prior_eval import evaluate_prior
+    from primocap.model.shipped import ASSETS, shipped_prior_path
+
+    prior, meta = load_prior(shipped_prior_path(), anny_decimated)
+    with pytest.warns(UserWarning, match="calibration"):
+        m = load_motion_any(ASSETS / "samples" / "01_03.bvh", anny_decimated)
+    plain, fitted = (
+        evaluate_prior(prior, meta, [m], anny_decimated, durations=(4.0,), max_windows=2, fit_steps=k) for k in (0, 25)
+    )
+    assert fitted["windows"] == plain["windows"] == [2]
+    for key, ratio in (("mpjpe_mm", 0.75), ("local_mm", 0.9)):
+        assert fitted[key][0] < ratio * plain[key][0], (key, plain, fitted)
