@@ -373,7 +373,7 @@ def test_shape_read_needs_a_height_control_and_a_free_shape(models, seq, _dec):
     moved = f.beta.detach() != 0
     assert moved.tolist() == [lab == "height" for lab in ("gender", "age", "muscle", "weight", "height", "proportions")]
     f.beta.data.zero_()
-    f.shape_fixed = True
+    f.is_patch = True  # a patch's window
     assert f.read_shape(9) is None and not f.beta.detach().any()
     assert make_tiny_body().height_shape(0.5) is None
     with pytest.raises(PrimocapError, match="shape-candidates"):

@@ -205,7 +205,6 @@ class WindowFit:
         self.rival_cos = math.cos(0.5 * facing_spacing(encoder, s))  # facings further apart are rivals
         self.z = torch.zeros(prior.cfg.num_primitives, prior.cfg.latent_dim, requires_grad=True)
         self.beta = torch.zeros(body.shape_dim, requires_grad=True)
-        self.shape_fixed = False  # a patch keeps the shape of the window it patches (one body is decoded)
         self.is_patch = False  # a window fitted again over another's poor stretch (plan_patch)
         self.t_mid = float(self.t_in.mean())
         self.offset = torch.zeros(2, 3, requires_grad=True)  # the path's shift and its drift over the window (m)
@@ -234,6 +233,12 @@ class WindowFit:
         else:
             self.probe = (self.fit_pad, self.fit_len, self.fit_trees)
         self.probe_samples = max(1, round(s.surface_samples * max(self.probe[1]) / max(self.fit_len)))
+
+    @property
+    def shape_fixed(self) -> bool:
+        """Whether the body shape stays as set: a patch keeps the shape of the window it patches
+        (the capture decodes one body)."""
+        return self.is_patch
 
     @contextlib.contextmanager
     def on_points(self, pad, lengths, trees, samples: int):
@@ -974,7 +979,7 @@ def plan_patch(f: WindowFit, cost: np.ndarray, make_fit, s: CaptureSettings, seq
     g = make_fit(idx, *span)
     with torch.no_grad():  # the body's shape stays the window's: the capture decodes one body
         g.beta.copy_(f.beta)
-    g.shape_fixed = g.is_patch = True
+    g.is_patch = True
     g.stretch, g.span = (t0, t1), span
     return g
 
