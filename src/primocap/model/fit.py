@@ -57,9 +57,9 @@ def fit_codes(
         raise PrimocapError(f"fit steps must be >= 0, got {steps}")
     with torch.no_grad():
         z = model.encoder(pose6d, trans, t)[0].clone()
+        if steps == 0:
+            return z
         target = posed_joints(body, pose6d, trans * trans_scale, beta)
-    if steps == 0:
-        return z
     z.requires_grad_(True)
     opt = torch.optim.Adam([z], lr=lr)
     with torch.enable_grad():
