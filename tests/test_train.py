@@ -246,6 +246,58 @@ def test_tpose_openings_reach_the_training_sampler(cache_val, tmp_path, monkeypa
     assert meta["extra"]["train"]["tpose"] == 0.5
 
 
+def test_mapping_draws_the_motions_as_its_prior_was_trained_on(cache_val, tmp_path, monkeypatch):
+    """``train mapping --prior-augmentations`` gives its training windows (not validation's) the
+    motion augmentations recorded in the prior's checkpoint, mixing applied to every batch; off,
+    the clips as they are; a prior that records no training options is refused."""
+    import primocap.train.mapping as M
+    import primocap.train.prior as P
+
+    aug = dict(speed=(0.8, 1.25), bounce=(0.5, 2.0), jitter_deg=10.0, mix_upper=0.3, mix_limbs=0.5, reverse=0.2)
+    P.train_prior(_tiny_prior_cfg(cache_val, tmp_path / "prior", vertex_frames=0, **aug))
+    seen, real = [], M.WindowSampler
+
+    def spy(cache, split, *a, **k):
+        s = real(cache, split, *a, **k)
+        s.mixed = 0
+        mix = s.mix
+
+        def counted(b, step):
+            s.mixed += 1
+            return mix(b, step)
+
+        s.mix = counted
+        seen.append((split, s))
+        return s
+
+    monkeypatch.setattr(M, "WindowSampler", spy)
+    prior = tmp_path / "prior" / "last.safetensors"
+    M.train_mapping(_tiny_mapping_cfg(prior, cache_val, tmp_path / "on", prior_augmentations=True, steps=3))
+    (_, train), (_, val) = seen
+    got = {k: getattr(train, k) for k in ("speed", "bounce", "mix_upper", "mix_limbs", "reverse")}
+    assert got == {k: v for k, v in aug.items() if k != "jitter_deg"}
+    assert train.jitter == pytest.approx(np.deg2rad(10.0)) and train.mixed == 3
+    assert (val.speed, val.mix_limbs, val.jitter) == ((1.0, 1.0), 0.0, 0.0)
+    seen.clear()
+    M.train_mapping(_tiny_mapping_cfg(prior, cache_val, tmp_path / "off", steps=1))
+    train = seen[0][1]
+    assert (train.speed, train.bounce, train.mix_upper, train.mix_limbs, train.reverse, train.jitter) == (
+        (1.0, 1.0),
+        (1.0, 1.0),
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    )
+    meta, tensors = read_checkpoint(prior)
+    del meta["extra"]["train"]
+    save_checkpoint(tmp_path / "bare.safetensors", tensors, meta)
+    with pytest.raises(PrimocapError, match="records no training options"):
+        M.train_mapping(
+            _tiny_mapping_cfg(tmp_path / "bare.safetensors", cache_val, tmp_path / "x", prior_augmentations=True)
+        )
+
+
 def test_load_prior_strict(prior_run, body):
     model, meta = load_prior(prior_run / "last.safetensors", body)
     assert not model.training

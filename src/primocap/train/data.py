@@ -62,6 +62,28 @@ def upper_body_joints(joint_names: list[str], parents: list[int]) -> list[int]:
     return descendants(parents, [first])
 
 
+MOTION_AUGMENTATIONS = ("speed", "bounce", "jitter_deg", "mix_upper", "mix_limbs", "reverse")
+"""The options of ``train prior`` that vary the training motions themselves (beyond the
+still and T-pose windows, which each training command sets on its own)."""
+
+
+def motion_augmentations(options: dict, body) -> dict:
+    """:class:`WindowSampler` keyword arguments for the motion augmentations of a training
+    command's ``options`` (``train prior``'s fields by name: :data:`MOTION_AUGMENTATIONS`; those
+    missing are off), on ``body``'s skeleton."""
+    kw = {
+        "speed": tuple(options.get("speed", (1.0, 1.0))),
+        "bounce": tuple(options.get("bounce", (1.0, 1.0))),
+        "jitter_deg": float(options.get("jitter_deg", 0.0)),
+        "mix_upper": float(options.get("mix_upper", 0.0)),
+        "mix_limbs": float(options.get("mix_limbs", 0.0)),
+        "reverse": float(options.get("reverse", 0.0)),
+        "parents": body.parents,
+    }
+    kw["upper"] = upper_body_joints(body.joint_names, body.parents) if kw["mix_upper"] > 0 else None
+    return kw
+
+
 def descendants(parents: list[int], roots) -> list[int]:
     """Sorted indices of ``roots`` and all their descendants (joints are ordered parents first)."""
     out = set(roots)
@@ -227,10 +249,15 @@ class WindowSampler:
     def batch(self, step: int, batch_size: int) -> Batch:
         rng = np.random.default_rng([self.seed, step])
         out = [self.window(rng) for _ in range(batch_size)]
-        b = Batch(*(torch.stack(x) for x in zip(*out)))
-        if self.mix_upper > 0 and batch_size > 1:
+        return self.mix(Batch(*(torch.stack(x) for x in zip(*out))), step)
+
+    def mix(self, b: Batch, step: int) -> Batch:
+        """The batch-level augmentations of step ``step``, in place on the windows ``b``: upper
+        bodies and limbs taken from other windows, joint offsets. -> ``b``."""
+        B = b.t.shape[0]
+        if self.mix_upper > 0 and B > 1:
             self._mix_upper(b, np.random.default_rng([self.seed, step, 1]))
-        if self.mix_limbs > 0 and batch_size > 1:
+        if self.mix_limbs > 0 and B > 1:
             self._mix_limbs(b, np.random.default_rng([self.seed, step, 3]))
         if self.jitter > 0:
             self._jitter(b, np.random.default_rng([self.seed, step, 2]))

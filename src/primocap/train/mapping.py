@@ -36,7 +36,7 @@ from primocap.model.pointnet import (
 )
 from primocap.model.prior import kl_gaussians
 from primocap.runtime import denormals_flushed
-from primocap.train.data import WindowSampler
+from primocap.train.data import WindowSampler, motion_augmentations
 from primocap.train.losses import decoded_float, joint_loss
 from primocap.train.runstate import (
     RunConfig,
@@ -104,6 +104,11 @@ class TrainMappingConfig(RunConfig, BodyArgs):
     """Weight of the squared joint-position error (m^2, as ``train prior``'s joint term) of the
     motion the frozen decoder makes of the encoder's mean codes, beside the KL of eq. 5: the error
     capture starts from, rather than its distance in the latent space (0: off, eq. 5 alone)."""
+    prior_augmentations: bool = False
+    """Draw the training motions with the augmentations the frozen prior was trained with (as
+    recorded in its checkpoint: time scaling, vertical bounce, joint offsets, mixed upper bodies
+    and limbs, reversed windows), so that the encoder meets every motion the prior can decode;
+    off: the training clips as they are (mirrored, with still and T-pose windows)."""
     init_from_prior: bool = True
     """Without --init, start the encoder's transformer from the prior's parametric encoder."""
     init: Path | None = None
@@ -192,7 +197,7 @@ def make_batch(sampler, body, faces, norm, modelled, cfg: TrainMappingConfig, st
     items = [sampler.window(rng, duration=dur, frames=n) for _ in range(cfg.batch_size)]
     from primocap.train.data import Batch
 
-    batch = Batch(*(torch.stack(x) for x in zip(*items)))
+    batch = sampler.mix(Batch(*(torch.stack(x) for x in zip(*items))), step)
     P = int(rng.integers(cfg.points_range[0], cfg.points_range[1] + 1))
     noise = rng.uniform(0, cfg.noise_mm_max) / 1000 if rng.random() < 0.5 else 0.0
     partial = bool(rng.random() < cfg.partial_prob)
@@ -289,6 +294,11 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
             init_from_parametric(enc, prior)
         average = WeightAverage(enc, cfg.ema) if cfg.ema else None
         clear_run(out)
+    augment = {}
+    if cfg.prior_augmentations:
+        if "train" not in pmeta.get("extra", {}):
+            raise PrimocapError("--prior-augmentations: the prior's checkpoint records no training options", cfg.prior)
+        augment = motion_augmentations(pmeta["extra"]["train"], body)
     sampler = WindowSampler(
         cache,
         "train",
@@ -300,6 +310,7 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         balance=cfg.balance,
         tpose=cfg.tpose,
         tpose_rotations=body.t_pose(),
+        **augment,
     )
     val = (
         WindowSampler(cache, "val", modelled, val_norm, mirror=False, seed=cfg.seed + 1)

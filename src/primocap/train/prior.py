@@ -43,7 +43,7 @@ from primocap.model.config import (
 )
 from primocap.model.prior import MotionPrior
 from primocap.runtime import denormals_flushed, native_bf16
-from primocap.train.data import Batch, WindowSampler, upper_body_joints
+from primocap.train.data import Batch, WindowSampler, motion_augmentations
 from primocap.train.losses import LossWeights, decoded_float, joint_loss, prior_losses
 from primocap.train.runstate import (
     RunConfig,
@@ -308,18 +308,11 @@ def _train_prior(cfg: TrainPriorConfig) -> Path:
         norm,
         mirror=True,
         seed=cfg.seed,
-        speed=cfg.speed,
         still=cfg.still,
-        mix_upper=cfg.mix_upper,
-        upper=upper_body_joints(body.joint_names, body.parents) if cfg.mix_upper > 0 else None,
-        jitter_deg=cfg.jitter_deg,
         balance=cfg.balance,
-        mix_limbs=cfg.mix_limbs,
-        parents=body.parents,
-        reverse=cfg.reverse,
         tpose=cfg.tpose,
         tpose_rotations=body.t_pose(),
-        bounce=cfg.bounce,
+        **motion_augmentations(asdict(cfg), body),
     )
     val = (
         WindowSampler(cache, "val", modelled, val_norm, mirror=False, seed=cfg.seed + 1)
