@@ -272,23 +272,19 @@ def test_mapping_draws_the_motions_as_its_prior_was_trained_on(cache_val, tmp_pa
 
     monkeypatch.setattr(M, "WindowSampler", spy)
     prior = tmp_path / "prior" / "last.safetensors"
-    M.train_mapping(_tiny_mapping_cfg(prior, cache_val, tmp_path / "on", prior_augmentations=True, steps=3))
+    every = tuple(aug)
+    M.train_mapping(_tiny_mapping_cfg(prior, cache_val, tmp_path / "on", prior_augmentations=every, steps=3))
     (_, train), (_, val) = seen
     got = {k: getattr(train, k) for k in ("speed", "bounce", "mix_upper", "mix_limbs", "reverse")}
     assert got == {k: v for k, v in aug.items() if k != "jitter_deg"}
     assert train.jitter == pytest.approx(np.deg2rad(10.0)) and train.mixed == 3
     assert (val.speed, val.mix_limbs, val.jitter) == ((1.0, 1.0), 0.0, 0.0)
-    seen.clear()
-    M.train_mapping(_tiny_mapping_cfg(prior, cache_val, tmp_path / "off", steps=1))
-    train = seen[0][1]
-    assert (train.speed, train.bounce, train.mix_upper, train.mix_limbs, train.reverse, train.jitter) == (
-        (1.0, 1.0),
-        (1.0, 1.0),
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-    )
+    off = ((1.0, 1.0), (1.0, 1.0), 0.0, 0.0, 0.0, 0.0)
+    for picked, want in (((), off), (("speed", "mix_limbs"), ((0.8, 1.25), (1.0, 1.0), 0.0, 0.5, 0.0, 0.0))):
+        seen.clear()
+        M.train_mapping(_tiny_mapping_cfg(prior, cache_val, tmp_path / "p", prior_augmentations=picked, force=True))
+        train = seen[0][1]
+        assert (train.speed, train.bounce, train.mix_upper, train.mix_limbs, train.reverse, train.jitter) == want
     meta, tensors = read_checkpoint(prior)
     del meta["extra"]["train"]
     save_checkpoint(tmp_path / "bare.safetensors", tensors, meta)

@@ -17,6 +17,7 @@ window's joints (all but the root) are turned by a constant random rotation, a c
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -62,14 +63,14 @@ def upper_body_joints(joint_names: list[str], parents: list[int]) -> list[int]:
     return descendants(parents, [first])
 
 
-MOTION_AUGMENTATIONS = ("speed", "bounce", "jitter_deg", "mix_upper", "mix_limbs", "reverse")
+MotionAugmentation = Literal["speed", "bounce", "jitter_deg", "mix_upper", "mix_limbs", "reverse"]
 """The options of ``train prior`` that vary the training motions themselves (beyond the
 still and T-pose windows, which each training command sets on its own)."""
 
 
 def motion_augmentations(options: dict, body) -> dict:
     """:class:`WindowSampler` keyword arguments for the motion augmentations of a training
-    command's ``options`` (``train prior``'s fields by name: :data:`MOTION_AUGMENTATIONS`; those
+    command's ``options`` (``train prior``'s fields by name: :data:`MotionAugmentation`; those
     missing are off), on ``body``'s skeleton."""
     kw = {
         "speed": tuple(options.get("speed", (1.0, 1.0))),

@@ -36,7 +36,7 @@ from primocap.model.pointnet import (
 )
 from primocap.model.prior import kl_gaussians
 from primocap.runtime import denormals_flushed
-from primocap.train.data import WindowSampler, motion_augmentations
+from primocap.train.data import MotionAugmentation, WindowSampler, motion_augmentations
 from primocap.train.losses import decoded_float, joint_loss
 from primocap.train.runstate import (
     RunConfig,
@@ -104,11 +104,12 @@ class TrainMappingConfig(RunConfig, BodyArgs):
     """Weight of the squared joint-position error (m^2, as ``train prior``'s joint term) of the
     motion the frozen decoder makes of the encoder's mean codes, beside the KL of eq. 5: the error
     capture starts from, rather than its distance in the latent space (0: off, eq. 5 alone)."""
-    prior_augmentations: bool = False
-    """Draw the training motions with the augmentations the frozen prior was trained with (as
-    recorded in its checkpoint: time scaling, vertical bounce, joint offsets, mixed upper bodies
-    and limbs, reversed windows), so that the encoder meets every motion the prior can decode;
-    off: the training clips as they are (mirrored, with still and T-pose windows)."""
+    prior_augmentations: tuple[MotionAugmentation, ...] = ()
+    """Those of the augmentations the frozen prior was trained with (as recorded in its
+    checkpoint: ``speed`` time scaling, ``bounce`` vertical, ``jitter_deg`` joint offsets,
+    ``mix_upper`` and ``mix_limbs`` body parts from other windows, ``reverse`` windows played
+    backwards) that also vary the encoder's training motions, so that it meets the motions the
+    prior decodes; none: the training clips as they are (mirrored, with still and T-pose windows)."""
     init_from_prior: bool = True
     """Without --init, start the encoder's transformer from the prior's parametric encoder."""
     init: Path | None = None
@@ -298,7 +299,8 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
     if cfg.prior_augmentations:
         if "train" not in pmeta.get("extra", {}):
             raise PrimocapError("--prior-augmentations: the prior's checkpoint records no training options", cfg.prior)
-        augment = motion_augmentations(pmeta["extra"]["train"], body)
+        recorded = pmeta["extra"]["train"]
+        augment = motion_augmentations({k: recorded[k] for k in cfg.prior_augmentations if k in recorded}, body)
     sampler = WindowSampler(
         cache,
         "train",
