@@ -28,14 +28,14 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    from _shipped import shipped_models
-
-    from primocap.capture.capture import CaptureSettings, capture
+    from primocap.capture.capture import CaptureSettings
     from primocap.data.load import load_motion_any
     from primocap.data.synth import SynthSettings, synthesize
     from primocap.evaluate.benchmark import score
+    from primocap.evaluate.models import load_models
 
-    body, body_full, prior, enc, norm = shipped_models(a.encoder, a.prior)
+    models = load_models(a.prior, a.encoder)
+    body_full = models.body_full
     rows = ("as captured", "true shape", "true mean root position", "true root trajectory", "true root, all of it")
     print("| motion | " + " | ".join(rows) + " |")
     print("|---|" + "---|" * len(rows))
@@ -44,17 +44,7 @@ def main():
         seq, gt = synthesize(
             m, body_full, SynthSettings(points=a.points, fps=a.fps, duration=min(4.0, m.duration - 0.05))
         )
-        r = capture(
-            seq,
-            prior,
-            enc,
-            norm,
-            body,
-            body_full,
-            CaptureSettings(iters=0, refine_iters=0),
-            gt["timestamps"],
-            progress=False,
-        )
+        r = models.capture(seq, CaptureSettings(iters=0, refine_iters=0), gt["timestamps"], progress=False)
         got = {"rotations": np.asarray(r.rotations), "trans": np.asarray(r.trans), "shape": r.shape}
         true_trans = np.asarray(gt["trans"])
         root = got["rotations"].copy()

@@ -36,7 +36,7 @@ from primocap.model.pointnet import (
 )
 from primocap.model.prior import kl_gaussians
 from primocap.runtime import denormals_flushed
-from primocap.train.data import MotionAugmentation, WindowSampler, motion_augmentations
+from primocap.train.data import Batch, MotionAugmentation, WindowSampler, motion_augmentations
 from primocap.train.losses import decoded_float, joint_loss
 from primocap.train.runstate import (
     RunConfig,
@@ -196,8 +196,6 @@ def make_batch(sampler, body, faces, norm, modelled, cfg: TrainMappingConfig, st
     dur = rng.uniform(norm.window_min_s, norm.window_max_s)
     n = int(np.clip(round(fps * dur), 8, cfg.max_frames))
     items = [sampler.window(rng, duration=dur, frames=n) for _ in range(cfg.batch_size)]
-    from primocap.train.data import Batch
-
     batch = sampler.mix(Batch(*(torch.stack(x) for x in zip(*items))), step)
     P = int(rng.integers(cfg.points_range[0], cfg.points_range[1] + 1))
     noise = rng.uniform(0, cfg.noise_mm_max) / 1000 if rng.random() < 0.5 else 0.0
