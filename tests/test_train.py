@@ -249,7 +249,8 @@ def test_tpose_openings_reach_the_training_sampler(cache_val, tmp_path, monkeypa
 def test_mapping_draws_the_motions_as_its_prior_was_trained_on(cache_val, tmp_path, monkeypatch):
     """``train mapping --prior-augmentations`` gives its training windows (not validation's) the
     motion augmentations recorded in the prior's checkpoint, mixing applied to every batch; off,
-    the clips as they are; a prior that records no training options is refused."""
+    the clips as they are; with ``--heading-plain`` the heading pass reads windows of its own,
+    unaugmented; a prior that records no training options is refused."""
     import primocap.train.mapping as M
     import primocap.train.prior as P
 
@@ -285,6 +286,24 @@ def test_mapping_draws_the_motions_as_its_prior_was_trained_on(cache_val, tmp_pa
         M.train_mapping(_tiny_mapping_cfg(prior, cache_val, tmp_path / "p", prior_augmentations=picked, force=True))
         train = seen[0][1]
         assert (train.speed, train.bounce, train.mix_upper, train.mix_limbs, train.reverse, train.jitter) == want
+    # --heading-plain: the heading pass reads other windows, of the training clips as they are
+    seen.clear()
+    calls, losses = [], M.mapping_losses
+
+    def spy_losses(enc, cfg, target, batch, pts, mask, centre, gen, decoding=None, seen=None):
+        calls.append((batch, seen))
+        return losses(enc, cfg, target, batch, pts, mask, centre, gen, decoding, seen)
+
+    monkeypatch.setattr(M, "mapping_losses", spy_losses)
+    M.train_mapping(
+        _tiny_mapping_cfg(prior, cache_val, tmp_path / "hp", prior_augmentations=every, heading_plain=True, steps=3)
+    )
+    (s0, train), (s1, plain), (s2, _) = seen
+    assert (s0, s1, s2) == ("train", "train", "val") and train.mixed == 3
+    assert (plain.speed, plain.bounce, plain.mix_upper, plain.mix_limbs, plain.reverse, plain.jitter) == off
+    assert len(calls) == 3 and all(h is not None and not torch.equal(h[0].heading, b.heading) for b, h in calls)
+    with pytest.raises(PrimocapError, match="--heading-plain needs"):
+        M.train_mapping(_tiny_mapping_cfg(prior, cache_val, tmp_path / "hp0", heading_plain=True))
     meta, tensors = read_checkpoint(prior)
     del meta["extra"]["train"]
     save_checkpoint(tmp_path / "bare.safetensors", tensors, meta)
@@ -719,6 +738,36 @@ def test_train_mapping_joint_term_in_float32_under_bf16(prior_run, cache_val, tm
     cfg = _tiny_mapping_cfg(prior_run / "last.safetensors", cache_val, tmp_path / "m", joints_weight=50.0, bf16=True)
     M.train_mapping(cfg)
     assert seen and all(s == (torch.float32, torch.float32, False) for s in seen)
+
+
+def test_mapping_heading_pass_reads_the_windows_it_is_given(prior_run, cache_val, body):
+    """``mapping_losses(..., seen=(batch, clouds, mask))``: the heading term is that of those
+    windows, as if they were the batch; the KL and centre terms stay the batch's."""
+    from primocap.data.prepare import MotionCache
+    from primocap.model.pointnet import PointCloudEncoder, PointEncoderConfig
+    from primocap.train.mapping import make_batch, mapping_losses
+
+    prior, pmeta = load_prior(prior_run / "last.safetensors", body)
+    norm = Normalisation(**pmeta["normalisation"])
+    cfg = _tiny_mapping_cfg("unused", cache_val, "unused")
+    sampler = WindowSampler(MotionCache.load(cache_val), "train", body.modelled_indices, norm, seed=0)
+    enc = PointCloudEncoder(prior.cfg, PointEncoderConfig(heading=True)).eval()
+
+    def terms(step, seen=None):
+        b, pts, mask, centre = make_batch(sampler, body, body.faces(), norm, body.modelled_indices, cfg, step)
+        with torch.no_grad():
+            target = prior.encoder(b.pose6d, b.trans, b.t)
+            gen = torch.Generator().manual_seed(3)
+            return (b, pts, mask), mapping_losses(enc, cfg, target, b, pts, mask, centre, gen, seen=seen)
+
+    first, own = terms(0)
+    other, theirs = terms(1)
+    _, mixed = terms(0, seen=other)
+    assert not torch.equal(first[0].heading, other[0].heading)
+    torch.testing.assert_close(mixed["heading"], theirs["heading"])
+    for k in ("kl", "centre"):
+        torch.testing.assert_close(mixed[k], own[k])
+    assert not torch.allclose(mixed["heading"], own["heading"])
 
 
 def test_train_mapping_bad_balance(prior_run, cache_val, tmp_path):

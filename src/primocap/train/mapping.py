@@ -110,6 +110,10 @@ class TrainMappingConfig(RunConfig, BodyArgs):
     ``mix_upper`` and ``mix_limbs`` body parts from other windows, ``reverse`` windows played
     backwards) that also vary the encoder's training motions, so that it meets the motions the
     prior decodes; none: the training clips as they are (mirrored, with still and T-pose windows)."""
+    heading_plain: bool = False
+    """With ``prior_augmentations``, read the heading from a second draw of windows as the clips
+    show them (no augmentation), the codes and root centre from the augmented ones: the heading
+    is learned on the motions capture meets, not on motions with their joints offset."""
     init_from_prior: bool = True
     """Without --init, start the encoder's transformer from the prior's parametric encoder."""
     init: Path | None = None
@@ -312,6 +316,22 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         tpose_rotations=body.t_pose(),
         **augment,
     )
+    plain = None  # the heading pass's windows, without the augmentations
+    if cfg.heading_plain:
+        if not (cfg.heading and augment):
+            raise PrimocapError("--heading-plain needs --heading and --prior-augmentations")
+        plain = WindowSampler(
+            cache,
+            "train",
+            modelled,
+            windows,
+            mirror=True,
+            seed=cfg.seed + 2,
+            still=cfg.static_prob,
+            balance=cfg.balance,
+            tpose=cfg.tpose,
+            tpose_rotations=body.t_pose(),
+        )
     val = (
         WindowSampler(cache, "val", modelled, val_norm, mirror=False, seed=cfg.seed + 1)
         if cache.clip_indices("val")
@@ -326,8 +346,9 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
         gen = torch.Generator().manual_seed(cfg.seed * 104729 + step)
+        seen = make_batch(plain, body, faces, windows, modelled, cfg, step)[:3] if plain is not None else None
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            terms = mapping_losses(enc, cfg, (mu, lv), batch, pts, mask, centre, gen, (prior, body, norm))
+            terms = mapping_losses(enc, cfg, (mu, lv), batch, pts, mask, centre, gen, (prior, body, norm), seen)
         loss = terms["total"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -376,23 +397,25 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
 
 
 def mapping_losses(
-    enc, cfg: TrainMappingConfig, target, batch, pts, mask, centre, gen, decoding=None
+    enc, cfg: TrainMappingConfig, target, batch, pts, mask, centre, gen, decoding=None, seen=None
 ) -> dict[str, torch.Tensor]:
     """Eq. 5's KL to the parametric encoder's Gaussians ``target`` (mu, logvar), and with
-    ``cfg.heading`` the heading error (on the clouds as given) and the root-centre error (on the
-    clouds turned to the true heading plus jitter, which also give the codes); with
-    ``cfg.joints_weight`` the joint-position error of the codes' means decoded by ``decoding``
-    (prior, body, normalisation); ``total``: their weighted sum, the training loss."""
+    ``cfg.heading`` the heading error (on the clouds as given, or on ``seen``: other windows'
+    (batch, clouds, mask)) and the root-centre error (on the clouds turned to the true heading
+    plus jitter, which also give the codes); with ``cfg.joints_weight`` the joint-position error
+    of the codes' means decoded by ``decoding`` (prior, body, normalisation); ``total``: their
+    weighted sum, the training loss."""
     mu, lv = target
     if not cfg.heading:
         mu2, lv2 = enc(pts, mask, batch.t)
         kl = kl_gaussians(mu, lv, mu2.float(), lv2.float())
         terms = {"kl": kl, "total": kl}
     else:
+        hb, hp, hm = (batch, pts, mask) if seen is None else seen
+        sub, smask = subsample_points(hp, hm, enc.pcfg.heading_points, gen)
+        out1 = enc.read(sub, smask, hb.t)[2].float()
+        heading = (out1[:, :4] - heading_targets(hb.heading.float())).pow(2).sum(-1).mean()
         h = batch.heading.float()
-        sub, smask = subsample_points(pts, mask, enc.pcfg.heading_points, gen)
-        out1 = enc.read(sub, smask, batch.t)[2].float()
-        heading = (out1[:, :4] - heading_targets(h)).pow(2).sum(-1).mean()
         hc = h + torch.randn(h.shape, generator=gen) * cfg.heading_jitter
         mu2, lv2, out2 = enc.read(turn_about_z(pts, -hc), mask, batch.t)
         root = turn_about_z(-centre, -hc)  # root centre from the clouds' centre, turned frame
