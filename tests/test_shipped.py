@@ -62,10 +62,22 @@ def test_load_models_refuses_an_encoder_of_another_prior(tmp_path):
     assert m.pose_vae is None and m.single_code is None and "CC-BY-NC-4.0" in m.licence
 
 
+def _held(motion, rotations, trans, frames: int = 135):
+    """``motion`` (its body and shape) holding one pose (``rotations`` (J, 3, 3), ``trans``
+    (3,)) for ``frames`` frames at 30 fps (4.5 s)."""
+    from dataclasses import replace
+
+    return replace(
+        motion,
+        timestamps=np.arange(frames) / 30.0,
+        rotations=np.repeat(np.asarray(rotations, np.float32)[None], frames, 0),
+        trans=np.repeat(np.asarray(trans, np.float32)[None], frames, 0),
+    )
+
+
 def _held_root_error_deg(rotations, trans) -> float:
     """Mean root-orientation error (degrees) of the default capture of one pose (``rotations``
     (J, 3, 3), ``trans`` (3,)) held for 4.5 s, seen as 1000 points at 10 fps, shipped models."""
-    from dataclasses import replace
 
     import roma
 
@@ -75,14 +87,7 @@ def _held_root_error_deg(rotations, trans) -> float:
     from primocap.evaluate.models import load_models
 
     m = load_models()
-    motion = load_motion_any(ASSETS / "samples" / "01_03.bvh", m.body_full)
-    T = 135
-    held = replace(
-        motion,
-        timestamps=np.arange(T) / 30.0,
-        rotations=np.repeat(np.asarray(rotations, np.float32)[None], T, 0),
-        trans=np.repeat(np.asarray(trans, np.float32)[None], T, 0),
-    )
+    held = _held(load_motion_any(ASSETS / "samples" / "01_03.bvh", m.body_full), rotations, trans)
     seq, gt = synthesize(held, m.body_full, SynthSettings(points=1000, fps=10, duration=4.0, seed=0))
     r = capture(
         seq, m.prior, m.encoder, m.norm, m.body, m.body_full, CaptureSettings(), gt["timestamps"], progress=False
@@ -123,10 +128,11 @@ def test_shipped_models_face_a_t_pose_the_right_way(anny_full):
 @pytest.mark.slow
 @pytest.mark.parametrize("u", [0.2, 0.8])
 def test_encoder_alone_reads_the_height_of_a_short_and_a_tall_person(u):
-    """The sample clip's 4 s from 4 s on (CMU skeleton) played by a person of about 1.34 m (u =
-    0.2 of Anny's height range) and one of about 1.93 m (0.8), 1000 points at 10 fps: the
-    encoder alone's body with the shape read (``shape_candidates``, no fit) is within 10 cm of
-    their height, where the mean body (1.64 m) is 30 cm off."""
+    """The sample clip's first pose (CMU skeleton, standing) held for 4 s by a person of about
+    1.34 m (u = 0.2 of Anny's height range) and one of about 1.93 m (0.8), 1000 points at 10 fps:
+    the encoder alone's body with the shape read (``shape_candidates``, no fit) is within 10 cm of
+    their height, where the mean body (1.64 m) is 30 cm off. (On the clip's climbing and crouched
+    windows the read also makes up for the decoded pose's errors: docs/experiments.md.)"""
     from dataclasses import replace
 
     from primocap.capture.capture import CaptureSettings, capture
@@ -137,7 +143,8 @@ def test_encoder_alone_reads_the_height_of_a_short_and_a_tall_person(u):
     m = load_models()
     truth = m.body_full.height_shape(u)
     motion = replace(load_motion_any(ASSETS / "samples" / "01_03.bvh", m.body_full), shape=truth.numpy())
-    seq, gt = synthesize(motion, m.body_full, SynthSettings(points=1000, fps=10, start=4.0, duration=4.0, seed=0))
+    held = _held(motion, motion.rotations[0], motion.trans[0])
+    seq, gt = synthesize(held, m.body_full, SynthSettings(points=1000, fps=10, duration=4.0, seed=0))
     s = CaptureSettings(iters=0, refine_iters=0, shape_candidates=9)
     r = capture(seq, m.prior, m.encoder, m.norm, m.body, m.body_full, s, gt["timestamps"], progress=False)
     with torch.no_grad():

@@ -55,12 +55,12 @@ class CaptureSettings:
     encoder alone it is far better for people of 1.29 m or 1.98 m, a little worse at the mean
     height (the read also makes up for pose errors); the fits estimate the shape either way
     (docs/experiments.md)."""
-    heading_readings: int = 2
+    heading_readings: int = 4
     """With an encoder that reads the heading: how many of its readings start the front/back
     probe, 2 (the heading read and the opposite one) or 4 (also the two quarter turns between
-    them, each read again with the clouds turned to it: for an encoder that reads a window
-    sideways). Starts then count as rivals when they face more than 180 / ``heading_readings``
-    degrees apart."""
+    them, each read again with the clouds turned to it: for a window the encoder reads a quarter
+    turn off, such as one in which the person turns round). Starts then count as rivals when they
+    face more than 180 / ``heading_readings`` degrees apart."""
     heading_turns: int = 1
     """With an encoder that reads the heading: read it from this many copies of the window's
     clouds, turned about the vertical by equal steps round the circle (each with its own random

@@ -17,7 +17,7 @@ reads each window's heading, horizontal centre and root height."""
 CAPTURE_PRIOR = PRIOR
 """The prior whose latent space the shipped encoder maps into: capture, the benchmark and the demo
 decode the encoder's codes with it. While an encoder is being trained into a newer prior, a copy
-of the older one ships under its own name here; now (encoder leg 40 into run 42) :data:`PRIOR`
+of the older one ships under its own name here; now (encoder leg 51 into run 42) :data:`PRIOR`
 itself."""
 
 
