@@ -689,6 +689,7 @@ def test_capture_windows_side_by_side_as_one_after_another(models, seq, _dec, _f
             patch_min_s=0.2,
             patch_window_s=(0.6, 0.9),
             patch_gain=0.0,
+            heading_readings=2,  # fewer starts: a lone window's two-thread rounding stays under tol
         )
         runs = []
         try:
@@ -1366,14 +1367,17 @@ def test_heading_encoder_starts_include_the_first_reading_turned_round(_dec):
     enc = _encoder_reading(prior, 0.5, (0.0, 0.0))
     idx = np.arange(seq.num_frames)
     t0, t1 = float(seq.timestamps[0]), float(seq.timestamps[-1])
-    f = WindowFit(prior, enc, _dec, Normalisation(), seq, idx, t0, t1, CaptureSettings())
+    f = WindowFit(prior, enc, _dec, Normalisation(), seq, idx, t0, t1, CaptureSettings(heading_readings=2))
     (z1, h1, c1, f1), (z2, h2, _, f2), (z3, h3, c3, f3) = f.starts
     assert (h1, f1) == pytest.approx((0.5, 0.0)) and (h2, f2) == pytest.approx((0.5 + math.pi, 0.0))
     assert h3 == h1 and f3 == pytest.approx(math.pi) and torch.equal(z3, z1) and torch.equal(c3, c1)
     assert not torch.equal(z2, z1)  # reading 2 has codes of its own
-    off = WindowFit(prior, enc, _dec, Normalisation(), seq, idx, t0, t1, CaptureSettings(flip_first_reading=False))
+    two = CaptureSettings(heading_readings=2, flip_first_reading=False)
+    off = WindowFit(prior, enc, _dec, Normalisation(), seq, idx, t0, t1, two)
     assert len(off.starts) == 2
-    assert start_count(enc, CaptureSettings()) == 3 and start_count(enc, CaptureSettings(flip_first_reading=False)) == 2
+    assert start_count(enc, CaptureSettings(heading_readings=2)) == 3 and start_count(enc, two) == 2
+    default = WindowFit(prior, enc, _dec, Normalisation(), seq, idx, t0, t1, CaptureSettings())
+    assert len(default.starts) == start_count(enc, CaptureSettings()) == 5  # and the two quarter turns
 
 
 @pytest.mark.parametrize(
@@ -1409,6 +1413,7 @@ def test_stage_steps_count_every_optimiser_step(models, seq, _dec, kw):
         "unfold_probe_iters": 1,
         "flip_recheck_margin": 0.0,
         "flip_confirm_margin": 0.0,
+        "heading_readings": 2,  # one facing other than the kept one: one runner-up confirmed
     }
     s = replace(CaptureSettings(**{**base, **kw}), surface_samples=200, fit_points=100)
     f = WindowFit(prior, enc, _dec, norm, seq, np.arange(seq.num_frames), seq.timestamps[0], seq.timestamps[-1], s)
@@ -1491,7 +1496,7 @@ def test_front_back_recheck_decides_a_near_tie(_dec, monkeypatch):
     idx = np.arange(seq.num_frames)
 
     def fit(script, **kw):
-        s = CaptureSettings(headings=1, iters=40, flip_probe_iters=20, surface_samples=100, **kw)
+        s = CaptureSettings(headings=1, iters=40, flip_probe_iters=20, surface_samples=100, heading_readings=2, **kw)
         f = WindowFit(
             prior, enc, _dec, Normalisation(), seq, idx, float(seq.timestamps[0]), float(seq.timestamps[-1]), s
         )
@@ -1567,7 +1572,14 @@ def test_front_back_confirmation_carries_the_runner_up_into_the_refinement(_dec,
 
     def fit(probe_scores, final_scores, patch=False, **kw):
         s = CaptureSettings(
-            headings=1, iters=40, flip_probe_iters=20, refine_iters=10, unfold=False, swap_limbs=(), **kw
+            headings=1,
+            iters=40,
+            flip_probe_iters=20,
+            refine_iters=10,
+            unfold=False,
+            swap_limbs=(),
+            heading_readings=2,
+            **kw,
         )
         return _scripted_fit(monkeypatch, prior, enc, _dec, seq, s, probe_scores, final_scores, patch=patch)
 
