@@ -303,35 +303,26 @@ def _train_mapping(cfg: TrainMappingConfig) -> Path:
             raise PrimocapError("--prior-augmentations: the prior's checkpoint records no training options", cfg.prior)
         recorded = pmeta["extra"]["train"]
         augment = motion_augmentations({k: recorded[k] for k in cfg.prior_augmentations if k in recorded}, body)
-    sampler = WindowSampler(
-        cache,
-        "train",
-        modelled,
-        windows,
-        mirror=True,
-        seed=cfg.seed,
-        still=cfg.static_prob,
-        balance=cfg.balance,
-        tpose=cfg.tpose,
-        tpose_rotations=body.t_pose(),
-        **augment,
-    )
-    plain = None  # the heading pass's windows, without the augmentations
-    if cfg.heading_plain:
-        if not (cfg.heading and augment):
-            raise PrimocapError("--heading-plain needs --heading and --prior-augmentations")
-        plain = WindowSampler(
+    if cfg.heading_plain and not (cfg.heading and augment):
+        raise PrimocapError("--heading-plain needs --heading and --prior-augmentations")
+
+    def training_windows(seed: int, **kw) -> WindowSampler:
+        return WindowSampler(
             cache,
             "train",
             modelled,
             windows,
             mirror=True,
-            seed=cfg.seed + 2,
+            seed=seed,
             still=cfg.static_prob,
             balance=cfg.balance,
             tpose=cfg.tpose,
             tpose_rotations=body.t_pose(),
+            **kw,
         )
+
+    sampler = training_windows(cfg.seed, **augment)
+    plain = training_windows(cfg.seed + 2) if cfg.heading_plain else None  # the heading pass's, unaugmented
     val = (
         WindowSampler(cache, "val", modelled, val_norm, mirror=False, seed=cfg.seed + 1)
         if cache.clip_indices("val")
